@@ -1,9 +1,9 @@
 //! Train every known model on one split and score them by the paper's protocol.
 
-use crate::baselines::{Arx, LastObs};
+use crate::baselines::{Arx, Gru, GruConfig, LastObs, N4sid, RffArx};
 use crate::config::{Config, Stage1Method};
 use crate::data::Trajectory;
-use crate::eval::{Forecaster, Protocol, test_variance};
+use crate::eval::{Forecaster, Protocol, coordinate_variance, test_variance};
 use crate::learn;
 use crate::model::Model;
 use crate::refine;
@@ -12,9 +12,12 @@ use anyhow::{Context, Result, bail};
 use std::time::Instant;
 
 /// Every model `bench` knows, in report order.
-pub const MODEL_NAMES: [&str; 6] = [
+pub const MODEL_NAMES: [&str; 9] = [
     "last-obs",
     "arx",
+    "rff-arx",
+    "n4sid",
+    "gru",
     "pscm-joint",
     "pscm-cond",
     "pscm-joint-refined",
@@ -69,18 +72,32 @@ pub fn parse_models(spec: Option<&str>, refined: bool) -> Result<Vec<String>> {
     Ok(out)
 }
 
+/// What one benchmark run produced.
+pub struct BenchRun {
+    /// The MSE table.
+    pub report: Report,
+    /// The trained PSCMs (to be written as model folders).
+    pub models: Vec<(String, Model)>,
+    /// Every trained model as a forecaster, in report order (for the trace plots).
+    pub forecasters: Vec<(String, Box<dyn Forecaster>)>,
+    /// The protocol the report used (clamp range from training).
+    pub protocol: Protocol,
+}
+
 /// Trains each named model on `split.train` (validation where a model chooses settings),
-/// scores it on `split.test`. Returns the report and the trained PSCMs.
+/// scores it on `split.test`.
 pub fn run(
     split: &Split<'_>,
     models: &[String],
     cfg: &Config,
+    gru: &GruConfig,
     progress: &dyn Fn(&str),
-) -> Result<(Report, Vec<(String, Model)>)> {
+) -> Result<BenchRun> {
     let k = cfg.horizon;
     let protocol = Protocol::from_training(&split.train, split.d_o, k);
     let mut scores = Vec::new();
     let mut trained: Vec<(String, Model)> = Vec::new();
+    let mut forecasters: Vec<(String, Box<dyn Forecaster>)> = Vec::new();
     // Unrefined PSCMs of this run and their fit time, reused as the refinement's start.
     let mut fitted: Vec<(Stage1Method, Model, f64)> = Vec::new();
     for name in models {
@@ -94,6 +111,43 @@ pub fn run(
                     Arx::fit(&split.train, &split.val, split.d_o, split.d_a, k, cfg.past)
                         .context("ARX")?,
                 ),
+                None,
+            ),
+            "rff-arx" => (
+                Box::new(
+                    RffArx::fit(
+                        &split.train,
+                        &split.val,
+                        split.d_o,
+                        split.d_a,
+                        k,
+                        cfg.past,
+                        cfg.num_freqs,
+                        cfg.seed,
+                    )
+                    .context("RFF-ARX")?,
+                ),
+                None,
+            ),
+            "n4sid" => (
+                Box::new(
+                    N4sid::fit(&split.train, &split.val, split.d_o, split.d_a, k, cfg.past)
+                        .context("N4SID")?,
+                ),
+                None,
+            ),
+            "gru" => (
+                Box::new(Gru::fit(
+                    &split.train,
+                    &split.val,
+                    split.d_o,
+                    split.d_a,
+                    k,
+                    &GruConfig {
+                        seed: cfg.seed,
+                        ..gru.clone()
+                    },
+                )),
                 None,
             ),
             "pscm-joint" | "pscm-cond" | "pscm-joint-refined" | "pscm-cond-refined" => {
@@ -155,6 +209,7 @@ pub fn run(
         if let Some(m) = model {
             trained.push((name.clone(), m));
         }
+        forecasters.push((name.clone(), forecaster));
     }
     let report = Report {
         dataset: split.label.clone(),
@@ -163,5 +218,49 @@ pub fn run(
         seeds: None,
         models: scores,
     };
-    Ok((report, trained))
+    Ok(BenchRun {
+        report,
+        models: trained,
+        forecasters,
+        protocol,
+    })
+}
+
+/// Forecast-vs-truth panels: for each given test trajectory and horizon h, the coordinate of
+/// largest test variance as observed, and each model's forecast of it made h steps earlier
+/// (clamped to the training range as the protocol does).
+pub fn traces(
+    run: &BenchRun,
+    test: &[&Trajectory],
+    horizons: &[usize],
+) -> Result<Vec<crate::plot::TracePanel>> {
+    let d_o = run.protocol.d_o;
+    let var = |c: usize| coordinate_variance(test, d_o, c);
+    let coord = (0..d_o)
+        .max_by(|&a, &b| var(a).total_cmp(&var(b)))
+        .unwrap_or(0);
+    let (lo, hi) = (run.protocol.obs_min[coord], run.protocol.obs_max[coord]);
+    let mut panels = Vec::new();
+    for traj in test {
+        for &h in horizons {
+            let truth = (0..traj.len(d_o))
+                .map(|t| (t as f64, traj.obs[t * d_o + coord]))
+                .collect();
+            let mut models = Vec::new();
+            for (name, f) in &run.forecasters {
+                let mut series = Vec::new();
+                f.forecasts(traj, run.protocol.burn_in, &mut |i, out| {
+                    series.push(((i + h - 1) as f64, out[(h - 1) * d_o + coord].clamp(lo, hi)))
+                })
+                .with_context(|| format!("traces of {name}"))?;
+                models.push((name.clone(), series));
+            }
+            panels.push(crate::plot::TracePanel {
+                title: format!("trajectory {}, obs_{coord}, horizon {h}", traj.id),
+                truth,
+                models,
+            });
+        }
+    }
+    Ok(panels)
 }

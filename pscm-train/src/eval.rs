@@ -123,17 +123,18 @@ impl Protocol {
 
 /// Variance of the test observations, summed over coordinates (the scale of the MSE).
 pub fn test_variance(test: &[&Trajectory], d_o: usize) -> f64 {
-    (0..d_o)
-        .map(|c| {
-            let xs: Vec<f64> = test
-                .iter()
-                .flat_map(|t| t.obs.iter().skip(c).step_by(d_o).copied())
-                .collect();
-            let n = xs.len().max(1) as f64;
-            let mean = xs.iter().sum::<f64>() / n;
-            xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n
-        })
-        .sum()
+    (0..d_o).map(|c| coordinate_variance(test, d_o, c)).sum()
+}
+
+/// Variance of observation coordinate `c` over the trajectories.
+pub fn coordinate_variance(test: &[&Trajectory], d_o: usize, c: usize) -> f64 {
+    let xs: Vec<f64> = test
+        .iter()
+        .flat_map(|t| t.obs.iter().skip(c).step_by(d_o).copied())
+        .collect();
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n
 }
 
 /// Filters `traj` with the core in precision `S` from q_0 and visits every forecast of the

@@ -40,7 +40,11 @@ fn orthonormal(y: &Mat<f64>) -> Mat<f64> {
 }
 
 /// Top-`rank` eigenvectors (descending eigenvalues) of the symmetric `g`.
-fn top_eigenvectors(g: &Mat<f64>, rank: usize, what: &str) -> Result<Mat<f64>, LinalgError> {
+pub(crate) fn top_eigenvectors(
+    g: &Mat<f64>,
+    rank: usize,
+    what: &str,
+) -> Result<Mat<f64>, LinalgError> {
     let evd = g
         .self_adjoint_eigen(Side::Lower)
         .map_err(|_| LinalgError::Eigen {

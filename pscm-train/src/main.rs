@@ -4,6 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use pscm_core::blob::WeightType;
+use pscm_train::baselines::{GruConfig, LastObs};
 use pscm_train::bench::{self, Split};
 use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::{Dataset, parse_id_ranges};
@@ -14,7 +15,7 @@ use pscm_train::output::{ensure_dir, write_atomic};
 use pscm_train::refine::{Optimizer, RefineConfig};
 use pscm_train::report::{ModelScore, Report};
 use pscm_train::synth::{self, SynthConfig};
-use pscm_train::{baselines::LastObs, learn, plot, refine};
+use pscm_train::{learn, plot, refine};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -84,14 +85,21 @@ enum Command {
         /// Take the test trajectories from this file instead (same dimensions).
         #[arg(long)]
         test_data: Option<PathBuf>,
-        /// Comma-separated models: last-obs, arx, pscm-joint, pscm-cond (default: all).
+        /// Comma-separated models: last-obs, arx, rff-arx, n4sid, gru, pscm-joint, pscm-cond,
+        /// pscm-joint-refined, pscm-cond-refined (default: all; the refined ones with --refine).
         #[arg(long)]
         models: Option<String>,
         /// Run once per seed in this id range (e.g. `0-4`) and report mean, min and max.
         #[arg(long, conflicts_with = "seed")]
         seeds: Option<String>,
+        /// Write `mse.png` (MSE against horizon, every model) and `traces.png` (forecast vs truth
+        /// on the first two test trajectories at horizons 1 and k), with their CSVs, here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
         #[command(flatten)]
         hyper: HyperArgs,
+        #[command(flatten)]
+        gru: GruArgs,
         /// Print exactly one JSON object on stdout instead of the table.
         #[arg(long)]
         json: bool,
@@ -184,8 +192,37 @@ struct DataArgs {
     data: PathBuf,
 }
 
-/// Hyper-parameters; defaults are the paper's.
+/// Settings of the GRU baseline of `bench`.
 #[derive(Args, Clone)]
+struct GruArgs {
+    /// GRU baseline: hidden sizes to choose among on validation.
+    #[arg(long, value_delimiter = ',', default_values_t = [8usize, 16, 32])]
+    gru_hidden: Vec<usize>,
+    /// GRU baseline: epochs at most (early stopping on validation ends it sooner).
+    #[arg(long, default_value_t = 400)]
+    gru_epochs: usize,
+    /// GRU baseline: initial Adam step size.
+    #[arg(long, default_value_t = 1e-2)]
+    gru_learning_rate: f64,
+    /// GRU baseline: epochs without a better validation loss before the step is halved.
+    #[arg(long, default_value_t = 20)]
+    gru_patience: usize,
+}
+
+impl GruArgs {
+    fn config(&self) -> GruConfig {
+        GruConfig {
+            hidden: self.gru_hidden.clone(),
+            max_epochs: self.gru_epochs,
+            learning_rate: self.gru_learning_rate,
+            patience: self.gru_patience,
+            ..GruConfig::default()
+        }
+    }
+}
+
+/// Hyper-parameters; defaults are the paper's.
+#[derive(Args, Debug, Clone)]
 struct HyperArgs {
     /// Past window length L.
     #[arg(long, default_value_t = 20)]
@@ -522,10 +559,13 @@ fn run(cli: Cli) -> Result<()> {
             test_data,
             models,
             seeds,
+            plot: plot_dir,
             hyper,
+            gru,
             json,
         } => {
             let cfg = hyper.config()?;
+            let gru = gru.config();
             let models = bench::parse_models(models.as_deref(), cfg.refine.is_some())?;
             let ds = load(&data.data)?;
             let test_ds = test_data.as_deref().map(load).transpose()?;
@@ -571,15 +611,20 @@ fn run(cli: Cli) -> Result<()> {
             };
             let bar = spinner();
             let mut runs = Vec::new();
+            let mut panels = Vec::new();
             for &seed in &seed_list {
                 let cfg = Config {
                     seed,
                     ..cfg.clone()
                 };
-                let (report, _) = bench::run(&split, &models, &cfg, &|s| {
+                let run = bench::run(&split, &models, &cfg, &gru, &|s| {
                     bar.set_message(format!("seed {seed}: {s}"))
                 })?;
-                runs.push(report);
+                if plot_dir.is_some() && panels.is_empty() {
+                    let two = &split.test[..split.test.len().min(2)];
+                    panels = bench::traces(&run, two, &[1, cfg.horizon])?;
+                }
+                runs.push(run.report);
             }
             bar.finish_and_clear();
             let report = if seeds.is_some() {
@@ -587,6 +632,9 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 runs.remove(0)
             };
+            if let Some(dir) = &plot_dir {
+                write_bench_plots(dir, &report, &panels)?;
+            }
             print_or_json(&report, json);
             Ok(())
         }
@@ -820,6 +868,31 @@ fn to_csv(ds: &Dataset) -> String {
     s
 }
 
+/// Writes the benchmark's plots and their data: `mse.png`, `mse.csv`, `traces.png`,
+/// `traces.csv`.
+fn write_bench_plots(dir: &Path, report: &Report, panels: &[plot::TracePanel]) -> Result<()> {
+    ensure_dir(dir)?;
+    let seeds = report
+        .seeds
+        .as_ref()
+        .map(|s| format!(", seeds {}–{} (bars: min–max)", s[0], s[s.len() - 1]))
+        .unwrap_or_default();
+    let title = format!("MSE against horizon{seeds}");
+    let png =
+        plot::mse_vs_horizon_png(report, &title).map_err(|e| anyhow::anyhow!("MSE plot: {e}"))?;
+    write_atomic(&dir.join("mse.png"), &png)?;
+    write_atomic(&dir.join("mse.csv"), plot::mse_csv(report).as_bytes())?;
+    let png = plot::traces_png(panels, 2).map_err(|e| anyhow::anyhow!("trace plot: {e}"))?;
+    write_atomic(&dir.join("traces.png"), &png)?;
+    write_atomic(&dir.join("traces.csv"), plot::traces_csv(panels).as_bytes())?;
+    eprintln!(
+        "wrote {} and {}",
+        dir.join("mse.png").display(),
+        dir.join("traces.png").display()
+    );
+    Ok(())
+}
+
 fn demo(out: &Path, seed: u64) -> Result<()> {
     let ds = synth::generate(&SynthConfig {
         seed,
@@ -839,7 +912,14 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
     };
     let models = bench::parse_models(None, false)?;
     let bar = spinner();
-    let (report, trained) = bench::run(&split, &models, &cfg, &|s| bar.set_message(s.to_string()))?;
+    let gru = GruConfig {
+        seed,
+        ..GruConfig::default()
+    };
+    let run = bench::run(&split, &models, &cfg, &gru, &|s| {
+        bar.set_message(s.to_string())
+    })?;
+    let (report, trained) = (run.report, run.models);
     bar.finish_and_clear();
     let table = report.table();
     print!("{table}");

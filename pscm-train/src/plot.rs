@@ -1,11 +1,13 @@
-//! Plots people look at, as SVG (no font files needed): the learning curve of a refinement,
-//! drawn on a log axis (log10 of the loss, labelled in loss units).
+//! Plots people look at: the learning curve of a refinement (SVG), the benchmark's MSE against
+//! horizon and forecast-vs-truth traces (PNG, text in the embedded DejaVu Sans so that no
+//! system font is needed). Loss and MSE axes are log10, labelled in loss units.
 
 use crate::refine::CurvePoint;
 use plotters::prelude::*;
 
 /// The learning curve (training and validation loss per epoch, log scale) as SVG text.
 pub fn learning_curve_svg(curve: &[CurvePoint], title: &str) -> Result<String, String> {
+    ensure_font()?;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (800, 480)).into_drawing_area();
@@ -82,6 +84,260 @@ pub fn learning_curve_csv(curve: &[CurvePoint]) -> String {
             "{},{:?},{val},{:?}\n",
             c.iteration, c.train_loss, c.learning_rate
         ));
+    }
+    s
+}
+
+/// A series of (x, y) points with its label.
+pub type Series = (String, Vec<(f64, f64)>);
+
+/// One panel of forecast-vs-truth traces: the truth of one coordinate of one test trajectory
+/// and each model's forecast of it made `horizon` steps earlier.
+#[derive(Clone, Debug)]
+pub struct TracePanel {
+    /// Title (trajectory, coordinate, horizon).
+    pub title: String,
+    /// The observed coordinate, (t, o_t).
+    pub truth: Vec<(f64, f64)>,
+    /// Per model, (t, ô_t) of the forecast made at t − horizon + 1.
+    pub models: Vec<Series>,
+}
+
+/// Registers the embedded DejaVu Sans for the bitmap backend (once; SVG output needs no font
+/// file but shares the text layout).
+fn ensure_font() -> Result<(), String> {
+    static FONT: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    FONT.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+            .map_err(|_| "embedded DejaVu Sans is not a valid font".to_string())
+    })
+    .clone()
+}
+
+/// Distinct colours for up to ten models, then repeating.
+fn palette(i: usize) -> RGBColor {
+    const C: [RGBColor; 10] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+    ];
+    C[i % C.len()]
+}
+
+/// Encodes an RGB buffer as PNG bytes.
+fn encode_png(rgb: &[u8], (w, h): (u32, u32)) -> Result<Vec<u8>, String> {
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(|e| e.to_string())?;
+        writer.write_image_data(rgb).map_err(|e| e.to_string())?;
+    }
+    Ok(bytes)
+}
+
+/// MSE against horizon for every model, log axis, with the min–max band over seeds drawn as
+/// error bars when given (the paper's Figure 1a layout), as PNG bytes.
+pub fn mse_vs_horizon_png(report: &crate::report::Report, title: &str) -> Result<Vec<u8>, String> {
+    ensure_font()?;
+    let size = (960u32, 600u32);
+    let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let values: Vec<f64> = report
+            .models
+            .iter()
+            .flat_map(|m| {
+                m.mse
+                    .iter()
+                    .chain(m.mse_min.iter().flatten())
+                    .chain(m.mse_max.iter().flatten())
+            })
+            .copied()
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let lo = values
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .max(1e-12);
+        let hi = values.iter().copied().fold(0.0f64, f64::max).max(lo * 1.01);
+        let k = report.horizons.last().copied().unwrap_or(1) as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(80)
+            .build_cartesian_2d(0.5f64..k + 0.5, (lo * 0.8).log10()..(hi * 1.25).log10())
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_labels(report.horizons.len().min(20))
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_labels(10)
+            .y_label_formatter(&|v| format!("{:.2e}", 10f64.powf(*v)))
+            .x_desc("forecast horizon")
+            .y_desc("MSE (log scale)")
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, m) in report.models.iter().enumerate() {
+            let color = palette(i);
+            let pts: Vec<(f64, f64)> = report
+                .horizons
+                .iter()
+                .zip(&m.mse)
+                .filter(|(_, v)| v.is_finite() && **v > 0.0)
+                .map(|(h, v)| (*h as f64, v.log10()))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                .map_err(|e| e.to_string())?
+                .label(m.name.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| e.to_string())?;
+            if let (Some(lo), Some(hi)) = (&m.mse_min, &m.mse_max) {
+                let positive = |v: &f64| v.is_finite() && *v > 0.0;
+                let bars = report
+                    .horizons
+                    .iter()
+                    .zip(lo.iter().zip(hi))
+                    .filter(|(_, (a, b))| positive(a) && positive(b))
+                    .map(|(h, (a, b))| {
+                        // Offset each model a little so the bars do not overlap.
+                        let x = *h as f64 + (i as f64 - 4.0) * 0.025;
+                        let (a, b) = (a.log10(), b.log10());
+                        ErrorBar::new_vertical(x, a, (a + b) / 2.0, b, color, 6)
+                    });
+                chart.draw_series(bars).map_err(|e| e.to_string())?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font(("sans-serif", 15))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| e.to_string())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    encode_png(&rgb, size)
+}
+
+/// Forecast-vs-truth panels in a grid (`columns` wide), as PNG bytes.
+pub fn traces_png(panels: &[TracePanel], columns: usize) -> Result<Vec<u8>, String> {
+    ensure_font()?;
+    let columns = columns.max(1);
+    let rows = panels.len().div_ceil(columns).max(1);
+    let size = (720 * columns as u32, 420 * rows as u32);
+    let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let areas = root.split_evenly((rows, columns));
+        for (panel, area) in panels.iter().zip(areas) {
+            let all = panel
+                .truth
+                .iter()
+                .chain(panel.models.iter().flat_map(|(_, s)| s.iter()));
+            let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+            for &(x, y) in all.filter(|(x, y)| x.is_finite() && y.is_finite()) {
+                (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+            }
+            if x0 > x1 {
+                (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+            }
+            let pad = ((y1 - y0) * 0.05).max(1e-9);
+            let mut chart = ChartBuilder::on(&area)
+                .caption(&panel.title, ("sans-serif", 17))
+                .margin(10)
+                .x_label_area_size(35)
+                .y_label_area_size(55)
+                .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+                .map_err(|e| e.to_string())?;
+            chart
+                .configure_mesh()
+                .x_desc("step t")
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .label_style(("sans-serif", 13))
+                .draw()
+                .map_err(|e| e.to_string())?;
+            chart
+                .draw_series(LineSeries::new(panel.truth.clone(), BLACK.stroke_width(3)))
+                .map_err(|e| e.to_string())?
+                .label("observed")
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(3))
+                });
+            for (i, (name, series)) in panel.models.iter().enumerate() {
+                let color = palette(i);
+                chart
+                    .draw_series(LineSeries::new(series.clone(), color.stroke_width(1)))
+                    .map_err(|e| e.to_string())?
+                    .label(name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font(("sans-serif", 12))
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| e.to_string())?;
+        }
+        root.present().map_err(|e| e.to_string())?;
+    }
+    encode_png(&rgb, size)
+}
+
+/// MSE per model and horizon as CSV: `model,horizon,mse,mse_min,mse_max`.
+pub fn mse_csv(report: &crate::report::Report) -> String {
+    let mut s = String::from("model,horizon,mse,mse_min,mse_max\n");
+    for m in &report.models {
+        for (j, h) in report.horizons.iter().enumerate() {
+            let opt = |v: &Option<Vec<f64>>| {
+                v.as_ref()
+                    .map(|v| format!("{:?}", v[j]))
+                    .unwrap_or_default()
+            };
+            s.push_str(&format!(
+                "{},{h},{:?},{},{}\n",
+                m.name,
+                m.mse[j],
+                opt(&m.mse_min),
+                opt(&m.mse_max)
+            ));
+        }
+    }
+    s
+}
+
+/// The trace panels as CSV: `panel,series,t,value` (series `observed` or a model name).
+pub fn traces_csv(panels: &[TracePanel]) -> String {
+    let mut s = String::from("panel,series,t,value\n");
+    for p in panels {
+        let rows = std::iter::once(("observed", &p.truth))
+            .chain(p.models.iter().map(|(n, v)| (n.as_str(), v)));
+        for (name, series) in rows {
+            for (t, v) in series {
+                s.push_str(&format!("\"{}\",{name},{t},{v:?}\n", p.title));
+            }
+        }
     }
     s
 }

@@ -207,6 +207,10 @@ fn same_seed_same_bits_other_seed_other_features() {
         "8",
         "--past",
         "10",
+        "--gru-hidden",
+        "3",
+        "--gru-epochs",
+        "3",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -216,7 +220,18 @@ fn same_seed_same_bits_other_seed_other_features() {
         .iter()
         .map(|m| m["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["last-obs", "arx", "pscm-joint", "pscm-cond"]);
+    assert_eq!(
+        names,
+        [
+            "last-obs",
+            "arx",
+            "rff-arx",
+            "n4sid",
+            "gru",
+            "pscm-joint",
+            "pscm-cond"
+        ]
+    );
     assert_eq!(v["horizons"].as_array().unwrap().len(), 10);
     for m in v["models"].as_array().unwrap() {
         assert_eq!(m["mse"].as_array().unwrap().len(), 10);
@@ -258,7 +273,19 @@ fn demo_writes_report_and_models() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let models = report["models"].as_array().unwrap();
-    assert_eq!(models.len(), 4);
+    let names: Vec<&str> = models.iter().map(|m| m["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "last-obs",
+            "arx",
+            "rff-arx",
+            "n4sid",
+            "gru",
+            "pscm-joint",
+            "pscm-cond"
+        ]
+    );
     // The joint PSCM beats last-observation from horizon 3 on (the demo's point).
     let mse = |i: usize| -> Vec<f64> {
         models[i]["mse"]
@@ -268,7 +295,7 @@ fn demo_writes_report_and_models() {
             .map(|v| v.as_f64().unwrap())
             .collect()
     };
-    let (last, joint) = (mse(0), mse(2));
+    let (last, joint) = (mse(0), mse(5));
     assert!((2..10).all(|h| joint[h] < last[h]), "{joint:?} vs {last:?}");
     for name in ["pscm-joint", "pscm-cond"] {
         assert!(

@@ -1,39 +1,12 @@
-//! Reference models computed in the same run as the PSCM: last observation, and linear ARX.
+//! Linear ARX: a direct multi-horizon ridge regression on past observations and actions.
 
+use super::{selection_sets, validation_score};
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Forecaster, Protocol};
+use crate::eval::{EvalError, Forecaster};
 use crate::linalg::ridge;
 use crate::rows::Rows;
 use crate::windows::Standardizer;
 use faer::Mat;
-
-/// Forecasts every horizon as the last observation seen, o_{i−1}.
-pub struct LastObs {
-    /// Observation dimension.
-    pub d_o: usize,
-    /// Horizon k.
-    pub k: usize,
-}
-
-impl Forecaster for LastObs {
-    fn forecasts(
-        &self,
-        traj: &Trajectory,
-        burn_in: usize,
-        visit: &mut dyn FnMut(usize, &[f64]),
-    ) -> Result<(), EvalError> {
-        let len = traj.len(self.d_o);
-        let mut out = vec![0.0; self.k * self.d_o];
-        for i in burn_in.max(1)..=len.saturating_sub(self.k) {
-            let last = &traj.obs[(i - 1) * self.d_o..i * self.d_o];
-            for h in 0..self.k {
-                out[h * self.d_o..(h + 1) * self.d_o].copy_from_slice(last);
-            }
-            visit(i, &out);
-        }
-        Ok(())
-    }
-}
 
 /// Linear ARX, direct multi-horizon: one ridge regression from
 /// `[o_{i−lag}..o_{i−1} ; a_{i−lag}..a_{i−1} ; a_i..a_{i+k−1} ; 1]` to `[o_i..o_{i+k−1}]`, in
@@ -54,7 +27,8 @@ pub const ARX_LAGS: [usize; 6] = [1, 2, 3, 5, 10, 20];
 pub const ARX_LAMBDAS: [f64; 9] = [1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0];
 
 impl Arx {
-    fn regressors(
+    /// The regressor row of window i, written into `out`.
+    pub(crate) fn regressors(
         std_o: &[f64],
         std_a: &[f64],
         d_o: usize,
@@ -130,24 +104,16 @@ impl Arx {
         k: usize,
         max_lag: usize,
     ) -> Result<Arx, crate::linalg::LinalgError> {
-        let (fit_set, val_set): (Vec<&Trajectory>, Vec<&Trajectory>) = if !val.is_empty() {
-            (train.to_vec(), val.to_vec())
-        } else if train.len() >= 2 {
-            let cut = train.len() - (train.len() / 5).max(1);
-            (train[..cut].to_vec(), train[cut..].to_vec())
-        } else {
+        let Some((fit_set, val_set)) = selection_sets(train, val) else {
             return Self::fit_with(train, d_o, d_a, k, max_lag.min(10), 1e-3);
         };
-        let protocol = Protocol::from_training(&fit_set, d_o, k);
         let mut best: Option<(f64, usize, f64)> = None;
         for &lag in ARX_LAGS.iter().filter(|&&l| l <= max_lag.max(1)) {
             for &lambda in &ARX_LAMBDAS {
                 let m = Self::fit_with(&fit_set, d_o, d_a, k, lag, lambda)?;
-                let Ok(mse) = protocol.mse(&m, &val_set) else {
-                    continue;
-                };
-                let score = mse.iter().sum::<f64>() / k as f64;
-                if score.is_finite() && best.is_none_or(|(b, _, _)| score < b) {
+                if let Some(score) = validation_score(&m, &fit_set, &val_set, d_o, k)
+                    && best.is_none_or(|(b, _, _)| score < b)
+                {
                     best = Some((score, lag, lambda));
                 }
             }
@@ -192,6 +158,7 @@ impl Forecaster for Arx {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::Protocol;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

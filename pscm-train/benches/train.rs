@@ -1,0 +1,107 @@
+#![allow(missing_docs)] // criterion_group! generates undocumented functions
+//! Training time against the number of training steps N: the synthetic system at 1×, 2×, …,
+//! 64× the paper's training set (10 trajectories × 100 steps each), joint two-stage
+//! regression at the paper's defaults (L=20, k=10, D=1000, p=20). Throughput is N, so
+//! criterion's `elem/s` is training steps per second and linear scaling shows as a constant.
+//! Also the paper's setting at D = 5000, for the comparison with the authors' code.
+//!
+//! `cargo bench -p pscm-train --bench train`
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use pscm_train::config::Config;
+use pscm_train::data::Trajectory;
+use pscm_train::synth::{self, SynthConfig};
+use std::hint::black_box;
+
+fn training_time_vs_n(c: &mut Criterion) {
+    let mut g = c.benchmark_group("train_vs_n");
+    g.sample_size(10);
+    for m in [1usize, 2, 4, 8, 16, 32, 64] {
+        let ds = synth::generate(&SynthConfig {
+            trajectories: 10 * m,
+            steps: 100,
+            seed: 1,
+            ..Default::default()
+        });
+        let train: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let n: usize = train.iter().map(|t| t.obs.len()).sum();
+        g.throughput(Throughput::Elements(n as u64));
+        g.bench_with_input(BenchmarkId::from_parameter(n), &train, |b, train| {
+            b.iter(|| {
+                black_box(pscm_train::learn::fit(
+                    train,
+                    1,
+                    1,
+                    &Config::default(),
+                    &|_| {},
+                ))
+                .expect("training")
+            })
+        });
+    }
+    g.finish();
+}
+
+fn paper_setting(c: &mut Criterion) {
+    let ds = pscm_train::data::Dataset::load(std::path::Path::new("../../shared/data/synth.csv"))
+        .or_else(|_| {
+            pscm_train::data::Dataset::load(std::path::Path::new("../shared/data/synth.csv"))
+        });
+    let Ok(ds) = ds else {
+        eprintln!("../shared/data/synth.csv not found: skipping the paper-setting benchmark");
+        return;
+    };
+    let train = ds.select("0-9").expect("ids 0-9");
+    let mut g = c.benchmark_group("paper_synth");
+    g.sample_size(10);
+    for num_freqs in [1000usize, 5000] {
+        let cfg = Config {
+            num_freqs,
+            ..Config::default()
+        };
+        g.bench_with_input(BenchmarkId::new("joint", num_freqs), &cfg, |b, cfg| {
+            b.iter(|| {
+                black_box(pscm_train::learn::fit(&train, 1, 1, cfg, &|_| {})).expect("training")
+            })
+        });
+    }
+    g.finish();
+}
+
+/// Multiply-add throughput of this machine for code built like ours (x86-64 baseline, no
+/// `target-cpu`): 16 independent chains `acc = acc·x + y` in f64 and f32, enough to hide the
+/// latency, so the loop runs at the issue rate of the vector units the baseline target uses.
+fn peak(c: &mut Criterion) {
+    const CHAINS: usize = 16;
+    const ITERS: usize = 100_000;
+    let mut g = c.benchmark_group("peak");
+    g.throughput(Throughput::Elements((CHAINS * ITERS) as u64));
+    g.bench_function("f64_mul_add", |b| {
+        b.iter(|| {
+            let mut acc = [1.0f64; CHAINS];
+            let (x, y) = (black_box(0.999_999f64), black_box(1e-7f64));
+            for _ in 0..ITERS {
+                for a in acc.iter_mut() {
+                    *a = *a * x + y;
+                }
+            }
+            black_box(acc)
+        })
+    });
+    g.bench_function("f32_mul_add", |b| {
+        b.iter(|| {
+            let mut acc = [1.0f32; CHAINS * 2];
+            let (x, y) = (black_box(0.999_99f32), black_box(1e-6f32));
+            for _ in 0..ITERS / 2 {
+                for a in acc.iter_mut() {
+                    *a = *a * x + y;
+                }
+            }
+            black_box(acc)
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, peak, paper_setting, training_time_vs_n);
+criterion_main!(benches);

@@ -1,0 +1,743 @@
+//! A GRU forecaster (Cho et al. 2014) trained by back-propagation through time on the
+//! k-step rollout loss, with Adam, gradient-norm clipping and validation early stopping;
+//! hidden size chosen on validation.
+//!
+//! Cell (PyTorch convention), input `x = [ô or o of the previous step ; a_t]`, standardised:
+//!   z = σ(W_z x + U_z h + b_z),  r = σ(W_r x + U_r h + b_r),
+//!   n = tanh(W_n x + b_n + r ⊙ (U_n h + c_n)),  h' = (1 − z) ⊙ n + z ⊙ h,
+//! readout `ô = V h' + v`.
+//!
+//! Filtering runs the cell on the observed `x_t = [o_{t−1} ; a_t]` (o_{−1} = 0) from h_0 = 0;
+//! `ô_t = V h_{t+1} + v` is the horizon-1 forecast. The window at i continues from h_{i+1}
+//! with its own forecasts fed back, `x = [ô_{i+j−1} ; a_{i+j}]`, for horizons 2..k. The loss is
+//! the protocol's: squared error in raw units summed over coordinates, mean over windows
+//! (i ≥ burn-in) and horizons; its gradient flows through every rollout into the filter.
+
+use super::selection_sets;
+use crate::data::Trajectory;
+use crate::eval::{BURN_IN, EvalError, Forecaster};
+use crate::windows::Standardizer;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Training settings of the GRU baseline.
+#[derive(Clone, Debug)]
+pub struct GruConfig {
+    /// Hidden sizes tried; the one with the best validation loss is kept.
+    pub hidden: Vec<usize>,
+    /// Epochs at most (one pass over the training trajectories each).
+    pub max_epochs: usize,
+    /// Initial Adam step size.
+    pub learning_rate: f64,
+    /// Trajectories per gradient step.
+    pub batch: usize,
+    /// Epochs without a better validation loss before the step is halved (best weights
+    /// restored).
+    pub patience: usize,
+    /// Stop after this many halvings.
+    pub max_halvings: usize,
+    /// Global gradient-norm clip.
+    pub clip_norm: f64,
+    /// Seed of the initial weights and of the batch order.
+    pub seed: u64,
+}
+
+impl Default for GruConfig {
+    fn default() -> Self {
+        GruConfig {
+            hidden: vec![8, 16, 32],
+            max_epochs: 400,
+            learning_rate: 1e-2,
+            batch: 2,
+            patience: 20,
+            max_halvings: 4,
+            clip_norm: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+/// Sizes of one GRU: hidden h, input i = d_o + d_a, output o = d_o.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Shape {
+    h: usize,
+    i: usize,
+    o: usize,
+}
+
+impl Shape {
+    /// Parameters: W (3h×i), U (3h×h), b (3h), c_n (h), V (o×h), v (o).
+    fn len(self) -> usize {
+        let Shape { h, i, o } = self;
+        3 * h * i + 3 * h * h + 3 * h + h + o * h + o
+    }
+}
+
+/// The parameter blocks of a flat parameter (or gradient) vector, row-major.
+struct Blocks<T> {
+    w: T,
+    u: T,
+    b: T,
+    cn: T,
+    v: T,
+    bv: T,
+}
+
+fn blocks(p: &[f64], s: Shape) -> Blocks<&[f64]> {
+    let (w, rest) = p.split_at(3 * s.h * s.i);
+    let (u, rest) = rest.split_at(3 * s.h * s.h);
+    let (b, rest) = rest.split_at(3 * s.h);
+    let (cn, rest) = rest.split_at(s.h);
+    let (v, bv) = rest.split_at(s.o * s.h);
+    Blocks { w, u, b, cn, v, bv }
+}
+
+fn blocks_mut(p: &mut [f64], s: Shape) -> Blocks<&mut [f64]> {
+    let (w, rest) = p.split_at_mut(3 * s.h * s.i);
+    let (u, rest) = rest.split_at_mut(3 * s.h * s.h);
+    let (b, rest) = rest.split_at_mut(3 * s.h);
+    let (cn, rest) = rest.split_at_mut(s.h);
+    let (v, bv) = rest.split_at_mut(s.o * s.h);
+    Blocks { w, u, b, cn, v, bv }
+}
+
+/// `Σ a_j b_j` with eight partial sums (lets the compiler vectorise).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `y += α x`.
+fn axpy(y: &mut [f64], alpha: f64, x: &[f64]) {
+    for (a, b) in y.iter_mut().zip(x) {
+        *a += alpha * b;
+    }
+}
+
+fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// What a cell's backward pass needs of its forward pass.
+struct Tape {
+    x: Vec<f64>,
+    h: Vec<f64>,
+    z: Vec<f64>,
+    r: Vec<f64>,
+    n: Vec<f64>,
+    /// U_n h + c_n.
+    hn: Vec<f64>,
+    /// h'.
+    out: Vec<f64>,
+}
+
+/// One cell step from `h` on input `x`.
+fn cell(p: &Blocks<&[f64]>, s: Shape, x: &[f64], h: &[f64]) -> Tape {
+    let (hd, id) = (s.h, s.i);
+    let row_w = |g: usize, u: usize| &p.w[(g * hd + u) * id..(g * hd + u + 1) * id];
+    let row_u = |g: usize, u: usize| &p.u[(g * hd + u) * hd..(g * hd + u + 1) * hd];
+    let mut t = Tape {
+        x: x.to_vec(),
+        h: h.to_vec(),
+        z: vec![0.0; hd],
+        r: vec![0.0; hd],
+        n: vec![0.0; hd],
+        hn: vec![0.0; hd],
+        out: vec![0.0; hd],
+    };
+    for u in 0..hd {
+        t.z[u] = sigmoid(p.b[u] + dot(row_w(0, u), x) + dot(row_u(0, u), h));
+        t.r[u] = sigmoid(p.b[hd + u] + dot(row_w(1, u), x) + dot(row_u(1, u), h));
+        t.hn[u] = p.cn[u] + dot(row_u(2, u), h);
+        t.n[u] = (p.b[2 * hd + u] + dot(row_w(2, u), x) + t.r[u] * t.hn[u]).tanh();
+        t.out[u] = (1.0 - t.z[u]) * t.n[u] + t.z[u] * h[u];
+    }
+    t
+}
+
+/// Back-propagates `dout` (∂L/∂h') through one cell: accumulates the parameter gradient in
+/// `g`, returns (∂L/∂h, ∂L/∂x).
+fn cell_backward(
+    p: &Blocks<&[f64]>,
+    g: &mut Blocks<&mut [f64]>,
+    s: Shape,
+    t: &Tape,
+    dout: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
+    let (hd, id) = (s.h, s.i);
+    let mut dh = vec![0.0; hd];
+    let mut dx = vec![0.0; id];
+    for u in 0..hd {
+        // h' = (1−z)n + zh
+        let dz = dout[u] * (t.h[u] - t.n[u]);
+        let dn = dout[u] * (1.0 - t.z[u]);
+        dh[u] += dout[u] * t.z[u];
+        let dan = dn * (1.0 - t.n[u] * t.n[u]);
+        let dr = dan * t.hn[u];
+        let dhn = dan * t.r[u];
+        let daz = dz * t.z[u] * (1.0 - t.z[u]);
+        let dar = dr * t.r[u] * (1.0 - t.r[u]);
+        for (gate, da) in [(0, daz), (1, dar), (2, dan)] {
+            let row = gate * hd + u;
+            axpy(&mut g.w[row * id..(row + 1) * id], da, &t.x);
+            axpy(&mut dx, da, &p.w[row * id..(row + 1) * id]);
+            g.b[row] += da;
+        }
+        for (gate, da) in [(0, daz), (1, dar), (2, dhn)] {
+            let row = gate * hd + u;
+            axpy(&mut g.u[row * hd..(row + 1) * hd], da, &t.h);
+            axpy(&mut dh, da, &p.u[row * hd..(row + 1) * hd]);
+        }
+        g.cn[u] += dhn;
+    }
+    (dh, dx)
+}
+
+/// `ô = V h + v`.
+fn readout(p: &Blocks<&[f64]>, s: Shape, h: &[f64]) -> Vec<f64> {
+    (0..s.o)
+        .map(|c| p.bv[c] + dot(&p.v[c * s.h..(c + 1) * s.h], h))
+        .collect()
+}
+
+/// A trajectory in standardised units with the loss weight of each coordinate.
+struct Sequence {
+    o: Vec<f64>,
+    a: Vec<f64>,
+    len: usize,
+}
+
+/// The main (filtering) chain over a sequence: tapes of every step.
+fn filter_chain(p: &Blocks<&[f64]>, s: Shape, seq: &Sequence) -> Vec<Tape> {
+    let d_o = s.o;
+    let d_a = s.i - s.o;
+    let mut tapes: Vec<Tape> = Vec::with_capacity(seq.len);
+    let mut x = vec![0.0; s.i];
+    for t in 0..seq.len {
+        if t > 0 {
+            x[..d_o].copy_from_slice(&seq.o[(t - 1) * d_o..t * d_o]);
+        }
+        x[d_o..].copy_from_slice(&seq.a[t * d_a..(t + 1) * d_a]);
+        let h = tapes
+            .last()
+            .map(|t| t.out.clone())
+            .unwrap_or(vec![0.0; s.h]);
+        tapes.push(cell(p, s, &x, &h));
+    }
+    tapes
+}
+
+/// The rollout of the window at i: forecasts of horizons 1..k and the tapes of horizons 2..k.
+fn rollout(
+    p: &Blocks<&[f64]>,
+    s: Shape,
+    seq: &Sequence,
+    chain: &[Tape],
+    i: usize,
+    k: usize,
+) -> (Vec<Vec<f64>>, Vec<Tape>) {
+    let d_a = s.i - s.o;
+    let mut preds = vec![readout(p, s, &chain[i].out)];
+    let mut tapes: Vec<Tape> = Vec::with_capacity(k.saturating_sub(1));
+    for j in 1..k {
+        let mut x = preds[j - 1].clone();
+        x.extend_from_slice(&seq.a[(i + j) * d_a..(i + j + 1) * d_a]);
+        let h = tapes
+            .last()
+            .map(|t| &t.out)
+            .unwrap_or(&chain[i].out)
+            .clone();
+        let t = cell(p, s, &x, &h);
+        preds.push(readout(p, s, &t.out));
+        tapes.push(t);
+    }
+    (preds, tapes)
+}
+
+/// Windows of a sequence that carry loss.
+fn windows(len: usize, k: usize, burn_in: usize) -> std::ops::RangeInclusive<usize> {
+    burn_in..=len.saturating_sub(k)
+}
+
+/// Sum of the weighted squared errors of one sequence and its gradient (added to `grad`).
+/// `weight[c]` is the raw-unit scale² of coordinate c divided by the loss's normaliser.
+fn sequence_loss_grad(
+    params: &[f64],
+    s: Shape,
+    seq: &Sequence,
+    k: usize,
+    burn_in: usize,
+    weight: &[f64],
+    grad: Option<&mut [f64]>,
+) -> f64 {
+    let p = blocks(params, s);
+    let chain = filter_chain(&p, s, seq);
+    let d_o = s.o;
+    let mut loss = 0.0;
+    let Some(grad) = grad else {
+        for i in windows(seq.len, k, burn_in) {
+            let (preds, _) = rollout(&p, s, seq, &chain, i, k);
+            for (j, pred) in preds.iter().enumerate() {
+                for c in 0..d_o {
+                    loss += weight[c] * (pred[c] - seq.o[(i + j) * d_o + c]).powi(2);
+                }
+            }
+        }
+        return loss;
+    };
+    let mut g = blocks_mut(grad, s);
+    // ∂L/∂h_{t+1} of the filter chain, collected from the rollouts.
+    let mut dchain = vec![vec![0.0; s.h]; seq.len];
+    for i in windows(seq.len, k, burn_in) {
+        let (preds, tapes) = rollout(&p, s, seq, &chain, i, k);
+        // ∂L/∂ô_j: the error term, plus what feeding ô_j into step j+1 contributes.
+        let mut dpred: Vec<Vec<f64>> = preds
+            .iter()
+            .enumerate()
+            .map(|(j, pred)| {
+                (0..d_o)
+                    .map(|c| {
+                        let e = pred[c] - seq.o[(i + j) * d_o + c];
+                        loss += weight[c] * e * e;
+                        2.0 * weight[c] * e
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut dh = vec![0.0; s.h];
+        for j in (0..k).rev() {
+            let h = if j == 0 {
+                &chain[i].out
+            } else {
+                &tapes[j - 1].out
+            };
+            // ô_j = V h + v
+            for c in 0..d_o {
+                axpy(&mut g.v[c * s.h..(c + 1) * s.h], dpred[j][c], h);
+                g.bv[c] += dpred[j][c];
+                axpy(&mut dh, dpred[j][c], &p.v[c * s.h..(c + 1) * s.h]);
+            }
+            if j > 0 {
+                let (dprev, dx) = cell_backward(&p, &mut g, s, &tapes[j - 1], &dh);
+                axpy(&mut dpred[j - 1], 1.0, &dx[..d_o]);
+                dh = dprev;
+            }
+        }
+        axpy(&mut dchain[i], 1.0, &dh);
+    }
+    // The filter chain, backwards: h_{t+1} = cell(h_t, x_t).
+    let mut carry = vec![0.0; s.h];
+    for t in (0..seq.len).rev() {
+        axpy(&mut carry, 1.0, &dchain[t]);
+        let (dprev, _) = cell_backward(&p, &mut g, s, &chain[t], &carry);
+        carry = dprev;
+    }
+    loss
+}
+
+/// Loss (and gradient when `grad` is given) over several sequences, each in its own thread
+/// slot; per-sequence results are summed in sequence order, so the bits do not depend on
+/// the number of threads.
+fn batch_loss_grad(
+    params: &[f64],
+    s: Shape,
+    seqs: &[&Sequence],
+    k: usize,
+    burn_in: usize,
+    weight: &[f64],
+    want_grad: bool,
+) -> (f64, Vec<f64>) {
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .clamp(1, seqs.len().max(1));
+    let per = seqs.len().div_ceil(threads).max(1);
+    let results: Vec<(f64, Vec<f64>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = seqs
+            .chunks(per)
+            .map(|chunk| {
+                scope.spawn(move || {
+                    chunk
+                        .iter()
+                        .map(|seq| {
+                            let mut g = vec![0.0; if want_grad { s.len() } else { 0 }];
+                            let l = sequence_loss_grad(
+                                params,
+                                s,
+                                seq,
+                                k,
+                                burn_in,
+                                weight,
+                                want_grad.then_some(&mut g[..]),
+                            );
+                            (l, g)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_default())
+            .collect()
+    });
+    let mut grad = vec![0.0; if want_grad { s.len() } else { 0 }];
+    let mut loss = 0.0;
+    for (l, g) in results {
+        loss += l;
+        axpy(&mut grad, 1.0, &g);
+    }
+    (loss, grad)
+}
+
+/// A trained GRU forecaster.
+#[derive(Clone, Debug)]
+pub struct Gru {
+    std: Standardizer,
+    k: usize,
+    shape: Shape,
+    params: Vec<f64>,
+    /// Validation loss (protocol MSE summed over horizons / k) of the kept weights.
+    pub val_loss: f64,
+    /// Epochs run at the chosen size.
+    pub epochs: usize,
+}
+
+/// The loss weights of coordinates: scale² / (windows · k), so that the sum over a set is its
+/// mean squared error in raw units, per horizon.
+fn loss_weights(
+    std: &Standardizer,
+    lens: impl Iterator<Item = usize>,
+    k: usize,
+    burn_in: usize,
+) -> Vec<f64> {
+    let windows: usize = lens.map(|len| windows(len, k, burn_in).count()).sum();
+    let norm = (windows.max(1) * k) as f64;
+    std.obs_scale.iter().map(|s| s * s / norm).collect()
+}
+
+impl Gru {
+    /// The hidden size.
+    pub fn hidden(&self) -> usize {
+        self.shape.h
+    }
+
+    fn sequences(std: &Standardizer, trajs: &[&Trajectory], d_o: usize) -> Vec<Sequence> {
+        trajs
+            .iter()
+            .map(|t| {
+                let (o, a) = std.apply(t);
+                Sequence {
+                    o,
+                    a,
+                    len: t.len(d_o),
+                }
+            })
+            .collect()
+    }
+
+    /// Trains one hidden size on `train`, early-stopped on `val`; returns the best weights.
+    fn train_size(
+        std: &Standardizer,
+        train: &[Sequence],
+        val: &[Sequence],
+        shape: Shape,
+        k: usize,
+        cfg: &GruConfig,
+    ) -> (Vec<f64>, f64, usize) {
+        let burn_in = BURN_IN;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (shape.h as u64) << 40);
+        let bound = 1.0 / (shape.h as f64).sqrt();
+        let mut params: Vec<f64> = (0..shape.len())
+            .map(|_| rng.random_range(-bound..bound))
+            .collect();
+        let val_w = loss_weights(std, val.iter().map(|s| s.len), k, burn_in);
+        let val_refs: Vec<&Sequence> = val.iter().collect();
+        let val_loss = |p: &[f64]| {
+            let (l, _) = batch_loss_grad(p, shape, &val_refs, k, burn_in, &val_w, false);
+            if l.is_finite() { l } else { f64::INFINITY }
+        };
+        let (mut m, mut v) = (vec![0.0; params.len()], vec![0.0; params.len()]);
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
+        let mut lr = cfg.learning_rate;
+        let mut best = (val_loss(&params), params.clone());
+        let (mut since, mut halvings, mut t, mut epochs) = (0usize, 0usize, 0i32, 0usize);
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        for _ in 0..cfg.max_epochs {
+            epochs += 1;
+            order.shuffle(&mut rng);
+            for batch in order.chunks(cfg.batch.max(1)) {
+                let seqs: Vec<&Sequence> = batch.iter().map(|&j| &train[j]).collect();
+                let w = loss_weights(std, seqs.iter().map(|s| s.len), k, burn_in);
+                let (_, mut g) = batch_loss_grad(&params, shape, &seqs, k, burn_in, &w, true);
+                let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+                if !norm.is_finite() {
+                    continue;
+                }
+                if cfg.clip_norm > 0.0 && norm > cfg.clip_norm {
+                    g.iter_mut().for_each(|x| *x *= cfg.clip_norm / norm);
+                }
+                t += 1;
+                let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+                for j in 0..params.len() {
+                    m[j] = b1 * m[j] + (1.0 - b1) * g[j];
+                    v[j] = b2 * v[j] + (1.0 - b2) * g[j] * g[j];
+                    params[j] -= lr * (m[j] / c1) / ((v[j] / c2).sqrt() + eps);
+                }
+            }
+            let l = val_loss(&params);
+            if l < best.0 * (1.0 - 1e-4) {
+                best = (l, params.clone());
+                since = 0;
+            } else {
+                since += 1;
+                if since >= cfg.patience {
+                    halvings += 1;
+                    if halvings > cfg.max_halvings {
+                        break;
+                    }
+                    lr *= 0.5;
+                    params = best.1.clone();
+                    since = 0;
+                }
+            }
+        }
+        (best.1, best.0, epochs)
+    }
+
+    /// Trains every hidden size of `cfg` and keeps the best on validation (the last fifth of
+    /// training when there is no validation set).
+    pub fn fit(
+        train: &[&Trajectory],
+        val: &[&Trajectory],
+        d_o: usize,
+        d_a: usize,
+        k: usize,
+        cfg: &GruConfig,
+    ) -> Gru {
+        let (fit_set, val_set) =
+            selection_sets(train, val).unwrap_or((train.to_vec(), train.to_vec()));
+        let std = Standardizer::fit(&fit_set, d_o, d_a, true);
+        let tr = Self::sequences(&std, &fit_set, d_o);
+        let va = Self::sequences(&std, &val_set, d_o);
+        let mut best: Option<Gru> = None;
+        for &h in &cfg.hidden {
+            let shape = Shape {
+                h: h.max(1),
+                i: d_o + d_a,
+                o: d_o,
+            };
+            let (params, val_loss, epochs) = Self::train_size(&std, &tr, &va, shape, k, cfg);
+            if best.as_ref().is_none_or(|b| val_loss < b.val_loss) {
+                best = Some(Gru {
+                    std: std.clone(),
+                    k,
+                    shape,
+                    params,
+                    val_loss,
+                    epochs,
+                });
+            }
+        }
+        best.unwrap_or_else(|| Gru {
+            std: std.clone(),
+            k,
+            shape: Shape {
+                h: 1,
+                i: d_o + d_a,
+                o: d_o,
+            },
+            params: vec![
+                0.0;
+                Shape {
+                    h: 1,
+                    i: d_o + d_a,
+                    o: d_o
+                }
+                .len()
+            ],
+            val_loss: f64::INFINITY,
+            epochs: 0,
+        })
+    }
+}
+
+impl Forecaster for Gru {
+    fn forecasts(
+        &self,
+        traj: &Trajectory,
+        burn_in: usize,
+        visit: &mut dyn FnMut(usize, &[f64]),
+    ) -> Result<(), EvalError> {
+        let s = self.shape;
+        let (o, a) = self.std.apply(traj);
+        let seq = Sequence {
+            o,
+            a,
+            len: traj.len(s.o),
+        };
+        let p = blocks(&self.params, s);
+        let chain = filter_chain(&p, s, &seq);
+        let mut out = vec![0.0; self.k * s.o];
+        for i in burn_in..=seq.len.saturating_sub(self.k) {
+            let (preds, _) = rollout(&p, s, &seq, &chain, i, self.k);
+            for (j, pred) in preds.iter().enumerate() {
+                for c in 0..s.o {
+                    out[j * s.o + c] = pred[c] * self.std.obs_scale[c] + self.std.obs_mean[c];
+                }
+            }
+            visit(i, &out);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::Protocol;
+
+    fn random_sequence(rng: &mut ChaCha8Rng, len: usize, d_o: usize, d_a: usize) -> Sequence {
+        Sequence {
+            o: (0..len * d_o)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            a: (0..len * d_a)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            len,
+        }
+    }
+
+    /// The hand-written reverse mode against central finite differences, per parameter block.
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let s = Shape { h: 5, i: 3, o: 2 };
+        let seq = random_sequence(&mut rng, 14, 2, 1);
+        let params: Vec<f64> = (0..s.len()).map(|_| rng.random_range(-0.8..0.8)).collect();
+        let (k, burn_in, weight) = (4, 2, [0.7, 1.3]);
+        let mut grad = vec![0.0; s.len()];
+        sequence_loss_grad(&params, s, &seq, k, burn_in, &weight, Some(&mut grad));
+        let eps = 1e-6;
+        let numeric: Vec<f64> = (0..s.len())
+            .map(|j| {
+                let mut p = params.clone();
+                p[j] += eps;
+                let up = sequence_loss_grad(&p, s, &seq, k, burn_in, &weight, None);
+                p[j] -= 2.0 * eps;
+                let down = sequence_loss_grad(&p, s, &seq, k, burn_in, &weight, None);
+                (up - down) / (2.0 * eps)
+            })
+            .collect();
+        let names = ["W", "U", "b", "c_n", "V", "v"];
+        let a = blocks(&grad, s);
+        let n = blocks(&numeric, s);
+        for (name, (ga, gn)) in names.iter().zip([
+            (a.w, n.w),
+            (a.u, n.u),
+            (a.b, n.b),
+            (a.cn, n.cn),
+            (a.v, n.v),
+            (a.bv, n.bv),
+        ]) {
+            let diff = ga.iter().zip(gn).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+            let norm = gn.iter().map(|y| y * y).sum::<f64>();
+            let rel = (diff / norm.max(1e-30)).sqrt();
+            assert!(rel < 1e-6, "block {name}: relative error {rel:.2e}");
+        }
+    }
+
+    /// Loss with weights scale²/(windows·k) equals the protocol MSE averaged over horizons
+    /// (no clamping needed here: forecasts stay inside the range), so training minimises
+    /// what is reported.
+    #[test]
+    fn loss_is_the_protocol_mse() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let trajs: Vec<Trajectory> = (0..2)
+            .map(|id| Trajectory {
+                id,
+                obs: (0..40).map(|t| (t as f64 * 0.3).sin() * 3.0).collect(),
+                act: (0..40).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                first_line: 0,
+            })
+            .collect();
+        let refs: Vec<&Trajectory> = trajs.iter().collect();
+        let cfg = GruConfig {
+            hidden: vec![4],
+            max_epochs: 0,
+            ..GruConfig::default()
+        };
+        let g = Gru::fit(&refs[..1], &refs[1..], 1, 1, 3, &cfg);
+        let seqs = Gru::sequences(&g.std, &refs[..1], 1);
+        let w = loss_weights(&g.std, seqs.iter().map(|s| s.len), 3, BURN_IN);
+        let seq_refs: Vec<&Sequence> = seqs.iter().collect();
+        let (loss, _) = batch_loss_grad(&g.params, g.shape, &seq_refs, 3, BURN_IN, &w, false);
+        let mut p = Protocol::from_training(&refs[..1], 1, 3);
+        p.obs_min = vec![-1e9];
+        p.obs_max = vec![1e9];
+        let mse = p.mse(&g, &refs[..1]).unwrap();
+        let mean = mse.iter().sum::<f64>() / 3.0;
+        assert!(
+            (loss - mean).abs() < 1e-12 * mean.max(1.0),
+            "{loss} vs {mean}"
+        );
+    }
+
+    /// Training lowers the validation loss well below that of the untrained network on a
+    /// small driven oscillator.
+    #[test]
+    fn training_learns_a_driven_oscillator() {
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let trajs: Vec<Trajectory> = (0..5)
+            .map(|id| {
+                let act: Vec<f64> = (0..60).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let (mut p, mut v) = (0.0f64, 0.0f64);
+                let obs = act
+                    .iter()
+                    .map(|a| {
+                        (p, v) = (p + 0.2 * v, 0.9 * v - 0.3 * p + 0.4 * a);
+                        p
+                    })
+                    .collect();
+                Trajectory {
+                    id,
+                    obs,
+                    act,
+                    first_line: 0,
+                }
+            })
+            .collect();
+        let refs: Vec<&Trajectory> = trajs.iter().collect();
+        let untrained = GruConfig {
+            hidden: vec![8],
+            max_epochs: 0,
+            ..GruConfig::default()
+        };
+        let trained = GruConfig {
+            max_epochs: 40,
+            ..untrained.clone()
+        };
+        let before = Gru::fit(&refs[..4], &refs[4..], 1, 1, 3, &untrained);
+        let after = Gru::fit(&refs[..4], &refs[4..], 1, 1, 3, &trained);
+        assert!(
+            after.val_loss < 0.2 * before.val_loss,
+            "{} → {}",
+            before.val_loss,
+            after.val_loss
+        );
+    }
+}
