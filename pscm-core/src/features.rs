@@ -79,8 +79,9 @@ impl FeatureMapRef<'_> {
         for j in 0..n_freq {
             // u_j = ω_jᵀ s;  φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :])
             let u = self.freqs.dot_row(j, 0, s);
-            self.proj.axpy_row(j, u.cos() * r, out);
-            self.proj.axpy_row(n_freq + j, u.sin() * r, out);
+            let (sin, cos) = u.sin_cos();
+            self.proj.axpy_row(j, cos * r, out);
+            self.proj.axpy_row(n_freq + j, sin * r, out);
         }
     }
 }

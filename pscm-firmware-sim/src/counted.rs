@@ -135,6 +135,12 @@ impl Real for Counted {
         bump(|c| c.trig += 1);
         Counted(Real::sin(self.0))
     }
+    /// Counted as two trigonometric evaluations (a conservative cost: one shared reduction).
+    fn sin_cos(self) -> (Self, Self) {
+        bump(|c| c.trig += 2);
+        let (s, c) = Real::sin_cos(self.0);
+        (Counted(s), Counted(c))
+    }
     fn abs(self) -> Self {
         Counted(self.0.abs())
     }

@@ -180,9 +180,9 @@ impl FeatureMap {
                 let row = &mut out[i * 2 * nf..(i + 1) * 2 * nf];
                 let (cos_part, sin_part) = row.split_at_mut(nf);
                 for j in 0..nf {
-                    let v = u[(j, i)];
-                    cos_part[j] = r * pscm_core::Real::cos(v);
-                    sin_part[j] = r * pscm_core::Real::sin(v);
+                    let (sin, cos) = pscm_core::Real::sin_cos(u[(j, i)]);
+                    cos_part[j] = r * cos;
+                    sin_part[j] = r * sin;
                 }
             }
         })

@@ -13,9 +13,9 @@
 //!    `O_t = L_wᵀw_t` (= Γ_f x_t, Γ_f the extended observability matrix).
 //! 2. The state sequence spans the dominant row space of `O`: with `V_n` the top-n
 //!    eigenvectors of `Σ_t O_t O_tᵀ`, `x_t = S⁻¹V_nᵀO_t` (S scales each state to unit variance).
-//! 3. `[x_{t+1} ; o_t] ≈ [A B ; C D]·[x_t ; u_t]` by least squares over consecutive t, and the
-//!    innovation gain `K` from regressing the state residuals on the output residuals — the
-//!    steady-state Kalman gain of the identified model.
+//! 3. `[x_{t+1} ; o_t] ≈ [A B ; C D]·[x_t ; u_t]` by least squares over consecutive t; the
+//!    residuals give the noise covariances Q = cov(w), R = cov(e), S = cov(w, e), and the
+//!    Riccati recursion the Kalman gains.
 //!
 //! Forecast at i: Kalman-filter `x̂_{t+1} = A x̂_t + B a_t + K_t(o_t − C x̂_t − D a_t)` from
 //! x̂_0 = 0 with prior covariance the identified states' covariance (time-varying gain K_t from
