@@ -207,6 +207,10 @@ struct GruArgs {
     /// GRU baseline: epochs without a better validation loss before the step is halved.
     #[arg(long, default_value_t = 20)]
     gru_patience: usize,
+    /// GRU baseline: forecast the observation itself instead of its change from the
+    /// observation fed to the cell.
+    #[arg(long)]
+    gru_direct: bool,
 }
 
 impl GruArgs {
@@ -216,6 +220,7 @@ impl GruArgs {
             max_epochs: self.gru_epochs,
             learning_rate: self.gru_learning_rate,
             patience: self.gru_patience,
+            residual: !self.gru_direct,
             ..GruConfig::default()
         }
     }

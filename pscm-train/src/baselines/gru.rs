@@ -5,7 +5,8 @@
 //! Cell (PyTorch convention), input `x = [ô or o of the previous step ; a_t]`, standardised:
 //!   z = σ(W_z x + U_z h + b_z),  r = σ(W_r x + U_r h + b_r),
 //!   n = tanh(W_n x + b_n + r ⊙ (U_n h + c_n)),  h' = (1 − z) ⊙ n + z ⊙ h,
-//! readout `ô = V h' + v`.
+//! readout `ô = x_o + V h' + v` (x_o the observation fed to the cell: the GRU predicts the change;
+//! `residual: false` drops x_o).
 //!
 //! Filtering runs the cell on the observed `x_t = [o_{t−1} ; a_t]` (o_{−1} = 0) from h_0 = 0;
 //! `ô_t = V h_{t+1} + v` is the horizon-1 forecast. The window at i continues from h_{i+1}
@@ -39,6 +40,9 @@ pub struct GruConfig {
     pub max_halvings: usize,
     /// Global gradient-norm clip.
     pub clip_norm: f64,
+    /// Forecast the change from the fed observation (`ô = x_o + V h' + v`) instead of the
+    /// observation itself.
+    pub residual: bool,
     /// Seed of the initial weights and of the batch order.
     pub seed: u64,
 }
@@ -53,23 +57,26 @@ impl Default for GruConfig {
             patience: 20,
             max_halvings: 4,
             clip_norm: 1.0,
+            residual: true,
             seed: 0,
         }
     }
 }
 
-/// Sizes of one GRU: hidden h, input i = d_o + d_a, output o = d_o.
+/// Architecture of one GRU: hidden h, input i = d_o + d_a, output o = d_o, and whether the
+/// readout adds the observation the cell was fed (`ô = x_o + V h' + v`, predicting the change).
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Shape {
     h: usize,
     i: usize,
     o: usize,
+    residual: bool,
 }
 
 impl Shape {
     /// Parameters: W (3h×i), U (3h×h), b (3h), c_n (h), V (o×h), v (o).
     fn len(self) -> usize {
-        let Shape { h, i, o } = self;
+        let Shape { h, i, o, .. } = self;
         3 * h * i + 3 * h * h + 3 * h + h + o * h + o
     }
 }
@@ -206,10 +213,14 @@ fn cell_backward(
     (dh, dx)
 }
 
-/// `ô = V h + v`.
-fn readout(p: &Blocks<&[f64]>, s: Shape, h: &[f64]) -> Vec<f64> {
+/// `ô = V h' + v`, plus the fed observation `x_o` in residual mode; `t` is the tape of the
+/// cell that produced h'.
+fn readout(p: &Blocks<&[f64]>, s: Shape, t: &Tape) -> Vec<f64> {
     (0..s.o)
-        .map(|c| p.bv[c] + dot(&p.v[c * s.h..(c + 1) * s.h], h))
+        .map(|c| {
+            let base = if s.residual { t.x[c] } else { 0.0 };
+            base + p.bv[c] + dot(&p.v[c * s.h..(c + 1) * s.h], &t.out)
+        })
         .collect()
 }
 
@@ -250,7 +261,7 @@ fn rollout(
     k: usize,
 ) -> (Vec<Vec<f64>>, Vec<Tape>) {
     let d_a = s.i - s.o;
-    let mut preds = vec![readout(p, s, &chain[i].out)];
+    let mut preds = vec![readout(p, s, &chain[i])];
     let mut tapes: Vec<Tape> = Vec::with_capacity(k.saturating_sub(1));
     for j in 1..k {
         let mut x = preds[j - 1].clone();
@@ -261,7 +272,7 @@ fn rollout(
             .unwrap_or(&chain[i].out)
             .clone();
         let t = cell(p, s, &x, &h);
-        preds.push(readout(p, s, &t.out));
+        preds.push(readout(p, s, &t));
         tapes.push(t);
     }
     (preds, tapes)
@@ -333,6 +344,11 @@ fn sequence_loss_grad(
             if j > 0 {
                 let (dprev, dx) = cell_backward(&p, &mut g, s, &tapes[j - 1], &dh);
                 axpy(&mut dpred[j - 1], 1.0, &dx[..d_o]);
+                if s.residual {
+                    // ô_j = ô_{j−1} + …: the skip path.
+                    let skip = dpred[j].clone();
+                    axpy(&mut dpred[j - 1], 1.0, &skip);
+                }
                 dh = dprev;
             }
         }
@@ -539,6 +555,7 @@ impl Gru {
                 h: h.max(1),
                 i: d_o + d_a,
                 o: d_o,
+                residual: cfg.residual,
             };
             let (params, val_loss, epochs) = Self::train_size(&std, &tr, &va, shape, k, cfg);
             if best.as_ref().is_none_or(|b| val_loss < b.val_loss) {
@@ -552,25 +569,22 @@ impl Gru {
                 });
             }
         }
-        best.unwrap_or_else(|| Gru {
-            std: std.clone(),
-            k,
-            shape: Shape {
+        // No hidden size given: a zero network (forecasts the fed observation or the mean).
+        best.unwrap_or_else(|| {
+            let shape = Shape {
                 h: 1,
                 i: d_o + d_a,
                 o: d_o,
-            },
-            params: vec![
-                0.0;
-                Shape {
-                    h: 1,
-                    i: d_o + d_a,
-                    o: d_o
-                }
-                .len()
-            ],
-            val_loss: f64::INFINITY,
-            epochs: 0,
+                residual: cfg.residual,
+            };
+            Gru {
+                std: std.clone(),
+                k,
+                shape,
+                params: vec![0.0; shape.len()],
+                val_loss: f64::INFINITY,
+                epochs: 0,
+            }
         })
     }
 }
@@ -625,8 +639,18 @@ mod tests {
     /// The hand-written reverse mode against central finite differences, per parameter block.
     #[test]
     fn gradient_matches_finite_differences() {
+        for residual in [false, true] {
+            gradient_check(Shape {
+                h: 5,
+                i: 3,
+                o: 2,
+                residual,
+            });
+        }
+    }
+
+    fn gradient_check(s: Shape) {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let s = Shape { h: 5, i: 3, o: 2 };
         let seq = random_sequence(&mut rng, 14, 2, 1);
         let params: Vec<f64> = (0..s.len()).map(|_| rng.random_range(-0.8..0.8)).collect();
         let (k, burn_in, weight) = (4, 2, [0.7, 1.3]);
@@ -657,7 +681,11 @@ mod tests {
             let diff = ga.iter().zip(gn).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
             let norm = gn.iter().map(|y| y * y).sum::<f64>();
             let rel = (diff / norm.max(1e-30)).sqrt();
-            assert!(rel < 1e-6, "block {name}: relative error {rel:.2e}");
+            assert!(
+                rel < 1e-6,
+                "block {name} (residual {}): relative error {rel:.2e}",
+                s.residual
+            );
         }
     }
 
