@@ -134,6 +134,7 @@ fn bad_inputs_fail_cleanly_and_write_nothing() {
 fn same_seed_same_bits_other_seed_other_features() {
     let dir = tempfile::tempdir().unwrap();
     let data = generated(dir.path(), 4, 80, 3);
+    let plots = dir.path().join("plots");
     let train = |seed: &str, out: &str| {
         let out = dir.path().join(out);
         let mut args = vec![
@@ -211,6 +212,8 @@ fn same_seed_same_bits_other_seed_other_features() {
         "3",
         "--gru-epochs",
         "3",
+        "--plot",
+        plots.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -237,6 +240,28 @@ fn same_seed_same_bits_other_seed_other_features() {
         assert_eq!(m["mse"].as_array().unwrap().len(), 10);
         assert!(m["train_seconds"].as_f64().unwrap() >= 0.0);
     }
+    // The plots are PNG files of the drawn size; their CSVs hold what they show.
+    for (file, size) in [("mse.png", (960, 600)), ("traces.png", (1440, 420))] {
+        let bytes = std::fs::read(plots.join(file)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{file}");
+        let w = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+        assert_eq!((w, h), size, "{file}");
+    }
+    let mse_csv = std::fs::read_to_string(plots.join("mse.csv")).unwrap();
+    assert_eq!(mse_csv.lines().count(), 1 + 7 * 10);
+    let first = v["models"][1]["mse"][0].as_f64().unwrap();
+    assert!(mse_csv.contains(&format!("arx,1,{first:?},")), "{mse_csv}");
+    let traces = std::fs::read_to_string(plots.join("traces.csv")).unwrap();
+    // One test trajectory of 80 steps, horizons 1 and 10: truth rows plus the models' forecasts.
+    assert!(traces.contains("\"trajectory 3, obs_0, horizon 10\",gru,"));
+    assert_eq!(
+        traces
+            .lines()
+            .filter(|l| l.starts_with("\"trajectory 3, obs_0, horizon 1\",observed,"))
+            .count(),
+        80
+    );
 }
 
 #[test]
