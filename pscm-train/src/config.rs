@@ -160,6 +160,20 @@ impl Config {
                     "must be a finite number ≥ 0 (0 = no clipping)",
                 );
             }
+            if !(r.weight_decay >= 0.0 && r.weight_decay.is_finite()) {
+                return fail(
+                    "refine.weight_decay",
+                    r.weight_decay.to_string(),
+                    "must be a finite number ≥ 0",
+                );
+            }
+            if !(r.horizon_weight_power.is_finite() && r.horizon_weight_power.abs() <= 8.0) {
+                return fail(
+                    "refine.horizon_weight_power",
+                    r.horizon_weight_power.to_string(),
+                    "must be a finite number in [−8, 8]",
+                );
+            }
         }
         if let Some(c) = self.state_norm_clamp {
             if !(c > 0.0 && c.is_finite()) {

@@ -304,6 +304,9 @@ struct HyperArgs {
     /// Decoupled weight decay of the refined weight matrices (AdamW style).
     #[arg(long, default_value_t = 0.0)]
     weight_decay: f64,
+    /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
+    #[arg(long, default_value_t = 0.0)]
+    horizon_weight_power: f64,
 }
 
 impl HyperArgs {
@@ -335,6 +338,7 @@ impl HyperArgs {
                 max_halvings: self.max_halvings,
                 patience: self.patience,
                 weight_decay: self.weight_decay,
+                horizon_weight_power: self.horizon_weight_power,
                 seed: self.seed,
             }),
         };

@@ -3,7 +3,8 @@
 //! Two-stage regression is consistent but statistically inefficient; it initialises a local
 //! optimisation of the k-step forecast loss over the training trajectories,
 //!
-//! `L = (1/N) Σ_t Σ_c w_c·(W_hᵀ(q_t⊗ψa_t) − ō_t)_c²`,  w_c = obs_scale_c² (raw units),
+//! `L = (1/N) Σ_t Σ_{h,c} w_h·s_c²·(W_hᵀ(q_t⊗ψa_t) − ō_t)_{h,c}²`, s_c = obs_scale_c (raw
+//! units), w_h = h^α / mean_h(h^α) (α = `horizon_weight_power`, 0: every horizon alike),
 //!
 //! where q_t runs the filter of §5 from q_0, with respect to W_ex, W_oo, W_h and q_0. The
 //! gradient is exact reverse mode through every step, the regularised solve included
@@ -56,6 +57,10 @@ pub struct RefineConfig {
     /// Decoupled weight decay (AdamW): each step also shrinks the weights by `lr·decay·w`.
     #[serde(default)]
     pub weight_decay: f64,
+    /// Loss weight of horizon h ∝ h^α (normalised to mean 1); 0 weighs every horizon alike,
+    /// α > 0 favours the long horizons.
+    #[serde(default)]
+    pub horizon_weight_power: f64,
     /// Seed of the mini-batch order.
     pub seed: u64,
 }
@@ -74,9 +79,17 @@ impl Default for RefineConfig {
             max_halvings: 6,
             patience: 3,
             weight_decay: 0.0,
+            horizon_weight_power: 0.0,
             seed: 0,
         }
     }
+}
+
+/// `w_h = h^α / mean_h(h^α)` for h = 1..k.
+pub fn horizon_weights(k: usize, power: f64) -> Vec<f64> {
+    let raw: Vec<f64> = (1..=k).map(|h| (h as f64).powf(power)).collect();
+    let mean = raw.iter().sum::<f64>() / k.max(1) as f64;
+    raw.iter().map(|w| w / mean).collect()
 }
 
 fn default_patience() -> usize {
@@ -196,11 +209,14 @@ struct Fixed<'a> {
     u_xo: &'a [f64],
     u_st: &'a [f64],
     lambda: f64,
+    /// Loss weight of each output `(h, c)`: w_h·s_c².
     weight: Vec<f64>,
 }
 
 impl<'a> Fixed<'a> {
-    fn of(m: &'a Model) -> Fixed<'a> {
+    fn of(m: &'a Model, cfg: &RefineConfig) -> Fixed<'a> {
+        let (k, d_o) = (m.dims.k, m.dims.d_o);
+        let wh = horizon_weights(k, cfg.horizon_weight_power);
         Fixed {
             d: m.dims,
             u_xa: &m.u_xa,
@@ -208,7 +224,9 @@ impl<'a> Fixed<'a> {
             u_xo: &m.u_xo,
             u_st: &m.u_st,
             lambda: m.config.lambda_filter,
-            weight: m.obs_scale.iter().map(|s| s * s).collect(),
+            weight: (0..k * d_o)
+                .map(|i| wh[i / d_o] * m.obs_scale[i % d_o].powi(2))
+                .collect(),
         }
     }
 }
@@ -438,9 +456,9 @@ pub fn loss_and_grad(
     cfg: &RefineConfig,
     mut grad: Option<&mut Params>,
 ) -> Result<f64, pscm_core::Error> {
-    let f = Fixed::of(m);
+    let f = Fixed::of(m, cfg);
     let d = f.d;
-    let (k, d_o, p_fa, n_out) = (d.k, d.d_o, d.p_fa, d.k * d.d_o);
+    let (k, p_fa, n_out) = (d.k, d.p_fa, d.k * d.d_o);
     let windows: usize = seqs
         .iter()
         .map(|s| (cfg.burn_in..=s.len.saturating_sub(k)).count())
@@ -469,7 +487,7 @@ pub fn loss_and_grad(
                 let mut gy = vec![0.0; n_out];
                 for c in 0..n_out {
                     let e = y[c] - target[c];
-                    let w = f.weight[c % d_o];
+                    let w = f.weight[c];
                     total += scale * w * e * e;
                     gy[c] = 2.0 * scale * w * e;
                 }
@@ -733,7 +751,7 @@ mod tests {
     #[test]
     fn tape_forward_equals_the_core_step() {
         let (m, trajs) = small(1);
-        let f = Fixed::of(&m);
+        let f = Fixed::of(&m, &RefineConfig::default());
         let p = Params::of(&m);
         let core = m.as_core().unwrap();
         let seq = Sequence::new(&m, &trajs[0]);
@@ -770,15 +788,25 @@ mod tests {
         );
     }
 
+    #[test]
+    fn horizon_weights_have_mean_one_and_follow_the_power() {
+        assert_eq!(horizon_weights(4, 0.0), vec![1.0; 4]);
+        let w = horizon_weights(10, 1.0);
+        assert!((w.iter().sum::<f64>() - 10.0).abs() < 1e-12);
+        assert!((w[9] / w[0] - 10.0).abs() < 1e-12);
+    }
+
     /// Central finite differences against the analytic gradient, per parameter block.
     #[test]
     fn gradient_matches_finite_differences_per_block() {
-        for seed in [2, 3] {
+        // Seed 3 also weighs the horizons (α = 1.5).
+        for (seed, power) in [(2, 0.0), (3, 1.5)] {
             let (m, trajs) = small(seed);
             let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, t)).collect();
             let refs: Vec<&Sequence> = seqs.iter().collect();
             let cfg = RefineConfig {
                 burn_in: 2,
+                horizon_weight_power: power,
                 ..RefineConfig::default()
             };
             let p = Params::of(&m);
