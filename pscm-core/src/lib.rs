@@ -14,7 +14,8 @@
 //! - [`tensor`]: [`Tensor`], a matrix read in place from f64 memory or blob bytes (f32, i16, i8);
 //! - [`model`]: [`ModelRef`], a checked view of every parameter tensor;
 //! - [`filter`]: `q_{t+1} = f(q_t, a_t, o_t)`, the kernel-Bayes-rule state update (§5);
-//! - [`mod@forecast`]: the k-step forecast given the planned actions (§6).
+//! - [`mod@forecast`]: the k-step forecast given the planned actions (§6);
+//! - [`increments`]: models of observation increments for drifting observations.
 #![no_std]
 #![forbid(unsafe_code)]
 
@@ -24,6 +25,7 @@ pub mod error;
 pub mod features;
 pub mod filter;
 pub mod forecast;
+pub mod increments;
 pub mod linalg;
 pub mod model;
 pub mod real;

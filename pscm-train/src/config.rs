@@ -54,6 +54,11 @@ pub struct Config {
     pub state_norm_clamp: Option<f64>,
     /// Seed of every random choice (frequencies, sketches, subsamples).
     pub seed: u64,
+    /// Model the observation increments `Δo_t = o_t − o_{t−1}` instead of the observations
+    /// (forecasts are summed back onto the last observation); omitted from `config.json`
+    /// when off, so other models keep their bytes.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub increments: bool,
     /// Local refinement by BPTT after the two-stage regression, if any (omitted from
     /// `config.json` when absent, so unrefined models keep their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -77,6 +82,7 @@ impl Default for Config {
             standardize: true,
             state_norm_clamp: None,
             seed: 0,
+            increments: false,
             refine: None,
         }
     }

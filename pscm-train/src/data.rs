@@ -27,6 +27,23 @@ impl Trajectory {
     pub fn len(&self, d_o: usize) -> usize {
         self.obs.len() / d_o.max(1)
     }
+
+    /// The same trajectory with observation increments `Δo_t = o_t − o_{t−1}` (`Δo_0 = 0`) in
+    /// place of the observations (see [`pscm_core::increments`]).
+    pub fn increments(&self, d_o: usize) -> Trajectory {
+        let mut obs = vec![0.0; self.obs.len()];
+        for t in 1..self.len(d_o) {
+            pscm_core::increments::delta(
+                &self.obs[(t - 1) * d_o..t * d_o],
+                &self.obs[t * d_o..(t + 1) * d_o],
+                &mut obs[t * d_o..(t + 1) * d_o],
+            );
+        }
+        Trajectory {
+            obs,
+            ..self.clone()
+        }
+    }
 }
 
 /// A loaded trajectory file.

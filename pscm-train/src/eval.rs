@@ -139,8 +139,10 @@ pub fn coordinate_variance(test: &[&Trajectory], d_o: usize, c: usize) -> f64 {
 
 /// Filters `traj` with the core in precision `S` from q_0 and visits every forecast of the
 /// protocol (in f64): the one loop behind the reference and the device-path forecasters.
+/// A model of `increments` is fed Δo_t and its forecasts are summed onto o_{i−1}.
 fn core_forecasts<S: Real, const P: usize, const W: usize>(
     core: &ModelRef<'_>,
+    increments: bool,
     traj: &Trajectory,
     burn_in: usize,
     visit: &mut dyn FnMut(usize, &[f64]),
@@ -157,13 +159,23 @@ fn core_forecasts<S: Real, const P: usize, const W: usize>(
     // Boxed: the host capacities make the state about 100 KB.
     let mut state: Box<State<S, P, W>> = Box::new(State::initial(core).map_err(core_err(0))?);
     let cast = |x: &[f64]| x.iter().map(|&v| S::from_f64(v)).collect::<Vec<S>>();
-    let (obs, act) = (cast(&traj.obs), cast(&traj.act));
+    let (raw, act) = (cast(&traj.obs), cast(&traj.act));
+    let obs = if increments {
+        cast(&traj.increments(d.d_o).obs)
+    } else {
+        raw.clone()
+    };
     let mut out = vec![S::ZERO; d.k * d.d_o];
     let mut out64 = vec![0.0f64; d.k * d.d_o];
     for i in 0..len {
-        if i >= burn_in && i + d.k <= len {
+        // A forecast of increments needs a level o_{i−1}: none at i = 0.
+        if i >= burn_in && i + d.k <= len && !(increments && i == 0) {
             forecast(core, &*state, &act[i * d.d_a..(i + d.k) * d.d_a], &mut out)
                 .map_err(core_err(i))?;
+            if increments {
+                let last = &raw[(i - 1) * d.d_o..i * d.d_o];
+                pscm_core::increments::integrate(last, &mut out);
+            }
             out64
                 .iter_mut()
                 .zip(&out)
@@ -195,7 +207,11 @@ impl Forecaster for Model {
             source,
         })?;
         core_forecasts::<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
-            &core, traj, burn_in, visit,
+            &core,
+            self.config.increments,
+            traj,
+            burn_in,
+            visit,
         )
     }
 }
@@ -227,7 +243,7 @@ impl Forecaster for DeviceModel {
             source,
         })?;
         core_forecasts::<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
-            &core, traj, burn_in, visit,
+            &core, false, traj, burn_in, visit,
         )
     }
 }

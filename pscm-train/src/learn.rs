@@ -93,6 +93,18 @@ pub fn fit(
     progress: &dyn Fn(&str),
 ) -> Result<Model, LearnError> {
     cfg.check()?;
+    // With `increments`, every stage sees Δo_t in place of o_t.
+    let increments: Vec<Trajectory> = if cfg.increments {
+        train.iter().map(|t| t.increments(d_o)).collect()
+    } else {
+        Vec::new()
+    };
+    let train: Vec<&Trajectory> = if cfg.increments {
+        increments.iter().collect()
+    } else {
+        train.to_vec()
+    };
+    let train = &train[..];
     let (l, k) = (cfg.past, cfg.horizon);
     progress("windows");
     let std = Standardizer::fit(train, d_o, d_a, cfg.standardize);

@@ -304,6 +304,10 @@ struct HyperArgs {
     /// Decoupled weight decay of the refined weight matrices (AdamW style).
     #[arg(long, default_value_t = 0.0)]
     weight_decay: f64,
+    /// Model the observation increments o_t − o_{t−1} (for drifting observations such as
+    /// positions); forecasts are summed back onto the last observation.
+    #[arg(long)]
+    increments: bool,
     /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
     #[arg(long, default_value_t = 0.0)]
     horizon_weight_power: f64,
@@ -326,6 +330,7 @@ impl HyperArgs {
             standardize: !self.no_standardize,
             state_norm_clamp: self.state_norm_clamp,
             seed: self.seed,
+            increments: self.increments,
             refine: (self.refine > 0).then_some(RefineConfig {
                 iterations: self.refine,
                 optimizer: self.optimizer,

@@ -211,6 +211,8 @@ struct Fixed<'a> {
     lambda: f64,
     /// Loss weight of each output `(h, c)`: w_h·s_c².
     weight: Vec<f64>,
+    /// The model forecasts increments: the loss is on their running sums (the observations).
+    integrate: bool,
 }
 
 impl<'a> Fixed<'a> {
@@ -227,6 +229,7 @@ impl<'a> Fixed<'a> {
             weight: (0..k * d_o)
                 .map(|i| wh[i / d_o] * m.obs_scale[i % d_o].powi(2))
                 .collect(),
+            integrate: m.config.increments,
         }
     }
 }
@@ -485,11 +488,28 @@ pub fn loss_and_grad(
                 }
                 let target = &s.target[t * n_out..(t + 1) * n_out];
                 let mut gy = vec![0.0; n_out];
-                for c in 0..n_out {
-                    let e = y[c] - target[c];
-                    let w = f.weight[c];
-                    total += scale * w * e * e;
-                    gy[c] = 2.0 * scale * w * e;
+                if f.integrate {
+                    // Forecasts of increments: the observation error at horizon h is
+                    // s_c·E_{h,c}, E_{h,c} = Σ_{j≤h} (ŷ_{j,c} − Δō_{j,c}) (standardised units);
+                    // L += Σ w_{h,c}·E_{h,c}², ∂L/∂ŷ_{j,c} = Σ_{h≥j} 2·w_{h,c}·E_{h,c}.
+                    let d_o = d.d_o;
+                    let mut cum = vec![0.0; n_out];
+                    for c in 0..n_out {
+                        let before = if c >= d_o { cum[c - d_o] } else { 0.0 };
+                        cum[c] = before + y[c] - target[c];
+                        total += scale * f.weight[c] * cum[c] * cum[c];
+                    }
+                    for c in (0..n_out).rev() {
+                        let after = if c + d_o < n_out { gy[c + d_o] } else { 0.0 };
+                        gy[c] = after + 2.0 * scale * f.weight[c] * cum[c];
+                    }
+                } else {
+                    for c in 0..n_out {
+                        let e = y[c] - target[c];
+                        let w = f.weight[c];
+                        total += scale * w * e * e;
+                        gy[c] = 2.0 * scale * w * e;
+                    }
                 }
                 g_yhat[t] = Some(gy);
             }
@@ -583,8 +603,17 @@ pub fn refine(
     progress: &dyn Fn(usize, f64, Option<f64>),
 ) -> Result<RefineReport, pscm_core::Error> {
     let start = std::time::Instant::now();
-    let train_seqs: Vec<Sequence> = train.iter().map(|t| Sequence::new(model, t)).collect();
-    let val_seqs: Vec<Sequence> = val.iter().map(|t| Sequence::new(model, t)).collect();
+    // A model of increments is refined on increments (its targets are Δō).
+    let d_o = model.dims.d_o;
+    let view = |t: &&Trajectory| {
+        if model.config.increments {
+            Sequence::new(model, &t.increments(d_o))
+        } else {
+            Sequence::new(model, t)
+        }
+    };
+    let train_seqs: Vec<Sequence> = train.iter().map(view).collect();
+    let val_seqs: Vec<Sequence> = val.iter().map(view).collect();
     let train_refs: Vec<&Sequence> = train_seqs.iter().collect();
     let val_refs: Vec<&Sequence> = val_seqs.iter().collect();
     let mut params = Params::of(model);
@@ -735,6 +764,8 @@ mod tests {
             past: 4,
             horizon: 3,
             seed,
+            // Seed 7 models increments (the loss on their running sums).
+            increments: seed == 6,
             ..Config::default()
         };
         let refs: Vec<&Trajectory> = ds.trajectories.iter().collect();
@@ -799,13 +830,21 @@ mod tests {
     /// Central finite differences against the analytic gradient, per parameter block.
     #[test]
     fn gradient_matches_finite_differences_per_block() {
-        // Seed 3 also weighs the horizons (α = 1.5).
-        for (seed, power) in [(2, 0.0), (3, 1.5)] {
+        // Seed 3 also weighs the horizons (α = 1.5); seed 7 is a model of increments.
+        for (seed, power) in [(2, 0.0), (3, 1.5), (6, 0.5)] {
             let (m, trajs) = small(seed);
-            let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, t)).collect();
+            let view = |t: &Trajectory| {
+                if m.config.increments {
+                    t.increments(1)
+                } else {
+                    t.clone()
+                }
+            };
+            let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, &view(t))).collect();
             let refs: Vec<&Sequence> = seqs.iter().collect();
             let cfg = RefineConfig {
-                burn_in: 2,
+                // From t = 0 on, so that q_0's gradient is large enough to check.
+                burn_in: if m.config.increments { 0 } else { 2 },
                 horizon_weight_power: power,
                 ..RefineConfig::default()
             };
@@ -817,7 +856,7 @@ mod tests {
                 let n = p.blocks()[b].len();
                 let (mut diff2, mut norm2) = (0.0, 0.0);
                 for i in 0..n {
-                    let h = 1e-6 * p.blocks()[b][i].abs().max(1e-2);
+                    let h = 1e-5 * p.blocks()[b][i].abs().max(1e-2);
                     let mut plus = p.clone();
                     plus.blocks_mut()[b][i] += h;
                     let mut minus = p.clone();
@@ -830,8 +869,9 @@ mod tests {
                 }
                 let rel = (diff2 / norm2).sqrt();
                 eprintln!(
-                    "gradient check seed {seed} {}: relative error {rel:.2e}",
-                    names[b]
+                    "gradient check seed {seed} {}: relative error {rel:.2e} (|g| {:.2e})",
+                    names[b],
+                    norm2.sqrt()
                 );
                 assert!(
                     rel < 1e-6,
