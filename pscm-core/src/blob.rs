@@ -6,7 +6,8 @@
 //! 0       4     magic "PSCM"
 //! 4       2     format version, u16 LE (FORMAT_VERSION)
 //! 6       2     flags, u16 LE: bits 0–1 weight type (0 f32, 1 i16, 2 i8),
-//!               bit 2 frequencies regenerated from the seed; other bits 0
+//!               bit 2 frequencies regenerated from the seed,
+//!               bit 3 model of observation increments; other bits 0
 //! 8       4     payload length n, u32 LE
 //! 12      n     payload: postcard encoding of [`Payload`]
 //! 12+n    4     CRC-32 (IEEE) of bytes 0..12+n, u32 LE
@@ -36,6 +37,8 @@ pub const TRAILER_LEN: usize = 4;
 pub const MAX_DIM: u32 = 4096;
 /// Flag bit: frequencies are regenerated from the seed instead of stored.
 pub const FLAG_REGENERATED: u16 = 1 << 2;
+/// Flag bit: the model filters and forecasts observation increments.
+pub const FLAG_INCREMENTS: u16 = 1 << 3;
 
 /// How the weight tensors are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -68,6 +71,8 @@ pub struct Header {
     pub weights: WeightType,
     /// Frequencies regenerated from the seed.
     pub regenerated: bool,
+    /// A model of observation increments.
+    pub increments: bool,
     /// Payload length in bytes.
     pub payload_len: usize,
     /// The CRC-32 stored in the trailer.
@@ -76,8 +81,10 @@ pub struct Header {
 
 impl Header {
     /// The flags field for these settings.
-    pub const fn flags(weights: WeightType, regenerated: bool) -> u16 {
-        weights as u16 | if regenerated { FLAG_REGENERATED } else { 0 }
+    pub const fn flags(weights: WeightType, regenerated: bool, increments: bool) -> u16 {
+        weights as u16
+            | if regenerated { FLAG_REGENERATED } else { 0 }
+            | if increments { FLAG_INCREMENTS } else { 0 }
     }
 }
 
@@ -176,7 +183,7 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         2 => WeightType::I8,
         _ => return Err(Error::BadFlags { found: flags }),
     };
-    if flags & !(0b11 | FLAG_REGENERATED) != 0 {
+    if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS) != 0 {
         return Err(Error::BadFlags { found: flags });
     }
     let payload_len = u32_at(blob, 8) as usize;
@@ -200,6 +207,7 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         version,
         weights,
         regenerated: flags & FLAG_REGENERATED != 0,
+        increments: flags & FLAG_INCREMENTS != 0,
         payload_len,
         crc,
     })
@@ -312,6 +320,7 @@ pub fn model_from_payload<'a>(header: &Header, p: &Payload<'a>) -> Result<ModelR
         dims,
         lambda: p.lambda,
         state_norm_clamp: p.state_norm_clamp,
+        increments: header.increments,
         obs_map: map(&p.obs_map, d_o, p_o)?,
         act_map: map(&p.act_map, d_a, p_a)?,
         fut_act_map: map(&p.fut_act_map, k.saturating_mul(d_a), p_fa)?,
@@ -335,6 +344,7 @@ pub fn encode(
     payload: &Payload<'_>,
     weights: WeightType,
     regenerated: bool,
+    increments: bool,
     out: &mut [u8],
 ) -> Result<usize, Error> {
     if out.len() < HEADER_LEN + TRAILER_LEN {
@@ -355,7 +365,7 @@ pub fn encode(
         .len();
     head[0..4].copy_from_slice(&MAGIC);
     head[4..6].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
-    head[6..8].copy_from_slice(&Header::flags(weights, regenerated).to_le_bytes());
+    head[6..8].copy_from_slice(&Header::flags(weights, regenerated, increments).to_le_bytes());
     head[8..12].copy_from_slice(&(n as u32).to_le_bytes());
     let end = HEADER_LEN + n;
     let crc = crc32(&out[..end]);
@@ -431,7 +441,7 @@ mod tests {
     #[test]
     fn golden_blob_bytes() {
         let mut out = [0u8; 512];
-        let n = encode(&tiny_payload(), WeightType::F32, false, &mut out).unwrap();
+        let n = encode(&tiny_payload(), WeightType::F32, false, false, &mut out).unwrap();
         assert_eq!(&out[..n], &GOLDEN[..]);
         assert_eq!(
             crc32(&GOLDEN[..n - 4]),
@@ -462,7 +472,7 @@ mod tests {
             m.freqs = &[];
         }
         let mut buf = [0u8; 512];
-        let n = encode(&p, WeightType::F32, true, &mut buf).unwrap();
+        let n = encode(&p, WeightType::F32, true, false, &mut buf).unwrap();
         assert_eq!(n, GOLDEN.len() - 3 * 4);
         let regen = load(&buf[..n]).unwrap();
         let f = regen.parts().obs_map.freqs;

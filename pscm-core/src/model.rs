@@ -83,6 +83,9 @@ pub struct ModelParts<'a> {
     pub lambda: f64,
     /// Optional bound on ‖q‖: a state leaving the ball is scaled back onto it.
     pub state_norm_clamp: Option<f64>,
+    /// The model filters observation increments `Δo_t` and forecasts increments (see
+    /// [`crate::increments`]); `obs_*` then describe the increments.
+    pub increments: bool,
     /// `φ_o`: observation features (`d_o → p_o`).
     pub obs_map: FeatureMapRef<'a>,
     /// `φ_a`: action features (`d_a → p_a`).

@@ -118,6 +118,8 @@ pub struct Firmware<'a, S: Real> {
     lo: Vec<f32>,
     hi: Vec<f32>,
     last_obs: Vec<f32>,
+    /// The last observation the filter took (models of increments feed `o_t − level`).
+    level: Option<Vec<f32>>,
     same: usize,
     /// Ticks run.
     pub ticks: u64,
@@ -149,6 +151,7 @@ impl<'a, S: Real> Firmware<'a, S> {
             lo,
             hi,
             last_obs: vec![f32::NAN; d.d_o],
+            level: None,
             same: 0,
             ticks: 0,
         })
@@ -177,8 +180,15 @@ impl<'a, S: Real> Firmware<'a, S> {
         if let Some(i) = obs.iter().position(|o| !o.is_finite()) {
             return Err(Fault::NonFinite(i));
         }
-        if let Some(i) =
-            (0..obs.len().min(self.lo.len())).find(|&i| obs[i] < self.lo[i] || obs[i] > self.hi[i])
+        // What the filter takes: the observation, or for a model of increments its change
+        // since the last observation taken (0 at the first); the range check applies to it.
+        let input: Vec<f32> = match (&self.level, self.model.parts().increments) {
+            (Some(level), true) => obs.iter().zip(level).map(|(o, l)| o - l).collect(),
+            (None, true) => vec![0.0; obs.len()],
+            (_, false) => obs.to_vec(),
+        };
+        if let Some(i) = (0..input.len().min(self.lo.len()))
+            .find(|&i| input[i] < self.lo[i] || input[i] > self.hi[i])
         {
             return Err(Fault::OutOfRange(i));
         }
@@ -194,15 +204,25 @@ impl<'a, S: Real> Firmware<'a, S> {
             return Err(Fault::Stuck);
         }
         let a: Vec<S> = action.iter().map(|&x| S::from_f32(x)).collect();
-        let o: Vec<S> = obs.iter().map(|&x| S::from_f32(x)).collect();
-        step(&self.model, &mut self.state, &a, &o).map_err(Fault::Core)
+        let o: Vec<S> = input.iter().map(|&x| S::from_f32(x)).collect();
+        step(&self.model, &mut self.state, &a, &o).map_err(Fault::Core)?;
+        self.level = Some(obs.to_vec());
+        Ok(())
     }
 
-    /// The k-step forecast for the planned actions (`k·d_a`), into `out` (`k·d_o`).
+    /// The k-step forecast for the planned actions (`k·d_a`), into `out` (`k·d_o`). A model
+    /// of increments sums its forecasts onto the last observation taken (and needs one).
     pub fn forecast(&self, plan: &[f32], out: &mut [f32]) -> Result<(), Error> {
         let plan: Vec<S> = plan.iter().map(|&x| S::from_f32(x)).collect();
         let mut o = vec![S::ZERO; out.len()];
         forecast(&self.model, &self.state, &plan, &mut o)?;
+        if self.model.parts().increments {
+            let level = self.level.as_ref().ok_or(Error::InvalidParameter {
+                name: "level (a model of increments forecasts after its first observation)",
+            })?;
+            let level: Vec<S> = level.iter().map(|&x| S::from_f32(x)).collect();
+            pscm_core::increments::integrate(&level, &mut o);
+        }
         for (y, v) in out.iter_mut().zip(&o) {
             *y = v.to_f64() as f32;
         }

@@ -155,12 +155,22 @@ pub fn conform(
         let mut sr: Box<HostState> =
             Box::new(HostState::initial(&core).map_err(|e| e.to_string())?);
         let len = t.len(d_o);
+        // The reference filter's input: Δo_t for a model of increments.
+        let fed = if core.parts().increments {
+            t.increments(d_o).obs
+        } else {
+            t.obs.clone()
+        };
         let (mut wr, mut wd, mut n) = (vec![0.0; k], vec![0.0; k], 0usize);
         let (mut out_ref, mut out_dev) = (vec![0.0f64; k * d_o], vec![0.0f32; k * d_o]);
         for i in 0..len {
             if i >= pscm_train::eval::BURN_IN && i + k <= len {
                 let plan = &t.act[i * d_a..(i + k) * d_a];
                 pscm_core::forecast(&core, &*sr, plan, &mut out_ref).map_err(|e| e.to_string())?;
+                if core.parts().increments {
+                    let last = &t.obs[(i - 1) * d_o..i * d_o];
+                    pscm_core::increments::integrate(last, &mut out_ref);
+                }
                 let plan32: Vec<f32> = plan.iter().map(|&x| x as f32).collect();
                 fw.forecast(&plan32, &mut out_dev)
                     .map_err(|e| e.to_string())?;
@@ -178,11 +188,10 @@ pub fn conform(
                 f_worst = f_worst.max((diff / norm.max(f64::MIN_POSITIVE)).sqrt());
                 n += 1;
             }
-            let (a, o) = (
-                &t.act[i * d_a..(i + 1) * d_a],
-                &t.obs[i * d_o..(i + 1) * d_o],
-            );
-            pscm_core::step(&core, &mut *sr, a, o).map_err(|e| e.to_string())?;
+            let a = &t.act[i * d_a..(i + 1) * d_a];
+            let o = &t.obs[i * d_o..(i + 1) * d_o];
+            pscm_core::step(&core, &mut *sr, a, &fed[i * d_o..(i + 1) * d_o])
+                .map_err(|e| e.to_string())?;
             let (a32, o32): (Vec<f32>, Vec<f32>) = (
                 a.iter().map(|&x| x as f32).collect(),
                 o.iter().map(|&x| x as f32).collect(),
@@ -262,6 +271,8 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
     let mut sr: Box<HostState> = Box::new(HostState::initial(&core).map_err(|e| e.to_string())?);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut x = [0.0, 0.0];
+    // The reference's last observation taken (models of increments feed its change).
+    let mut level: Option<f64> = None;
     let mut report = Soak {
         ticks,
         faults: 0,
@@ -278,7 +289,15 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
         x = pscm_train::synth::advance(x, u, 10);
         match fw.tick(&[u as f32], Some(&[x[0] as f32])) {
             // The reference takes the same update; on a refused tick both hold their state.
-            Ok(()) => pscm_core::step(&core, &mut *sr, &[u], &[x[0]]).map_err(|e| e.to_string())?,
+            Ok(()) => {
+                let input = match (level, core.parts().increments) {
+                    (Some(l), true) => x[0] - l,
+                    (None, true) => 0.0,
+                    (_, false) => x[0],
+                };
+                pscm_core::step(&core, &mut *sr, &[u], &[input]).map_err(|e| e.to_string())?;
+                level = Some(x[0]);
+            }
             Err(f) => {
                 report.faults += 1;
                 *report.fault_kinds.entry(format!("{f:?}")).or_default() += 1;

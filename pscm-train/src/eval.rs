@@ -139,10 +139,9 @@ pub fn coordinate_variance(test: &[&Trajectory], d_o: usize, c: usize) -> f64 {
 
 /// Filters `traj` with the core in precision `S` from q_0 and visits every forecast of the
 /// protocol (in f64): the one loop behind the reference and the device-path forecasters.
-/// A model of `increments` is fed Δo_t and its forecasts are summed onto o_{i−1}.
+/// A model of increments is fed Δo_t and its forecasts are summed onto o_{i−1}.
 fn core_forecasts<S: Real, const P: usize, const W: usize>(
     core: &ModelRef<'_>,
-    increments: bool,
     traj: &Trajectory,
     burn_in: usize,
     visit: &mut dyn FnMut(usize, &[f64]),
@@ -155,6 +154,7 @@ fn core_forecasts<S: Real, const P: usize, const W: usize>(
         }
     };
     let d = core.dims();
+    let increments = core.parts().increments;
     let len = traj.len(d.d_o);
     // Boxed: the host capacities make the state about 100 KB.
     let mut state: Box<State<S, P, W>> = Box::new(State::initial(core).map_err(core_err(0))?);
@@ -207,11 +207,7 @@ impl Forecaster for Model {
             source,
         })?;
         core_forecasts::<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
-            &core,
-            self.config.increments,
-            traj,
-            burn_in,
-            visit,
+            &core, traj, burn_in, visit,
         )
     }
 }
@@ -243,14 +239,24 @@ impl Forecaster for DeviceModel {
             source,
         })?;
         core_forecasts::<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
-            &core, false, traj, burn_in, visit,
+            &core, traj, burn_in, visit,
         )
     }
 }
 
-/// ‖device − reference‖ / ‖reference‖ (Euclidean), the device vector in any precision.
+/// Below this reference norm [`relative_error`] is absolute: a state that has collapsed to
+/// ~0 (seen: ‖q‖ = 6e-60 in f64 against an f32 underflow to 0) is not a precision failure.
+pub const RELATIVE_ERROR_FLOOR: f64 = 1e-6;
+
+/// ‖device − reference‖ / max(‖reference‖, [`RELATIVE_ERROR_FLOOR`]) (Euclidean), the device
+/// vector in any precision.
 pub fn relative_error<S: Real>(reference: &[f64], device: &[S]) -> f64 {
-    let norm = reference.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let norm = reference
+        .iter()
+        .map(|x| x * x)
+        .sum::<f64>()
+        .sqrt()
+        .max(RELATIVE_ERROR_FLOOR);
     let diff = reference
         .iter()
         .zip(device)
@@ -273,6 +279,13 @@ pub fn state_error(
     let d = r.dims();
     let (mut worst, mut sum, mut n) = (0.0f64, 0.0f64, 0usize);
     for t in trajs {
+        // The filter input: Δo_t for a model of increments.
+        let fed = if r.parts().increments {
+            t.increments(d.d_o)
+        } else {
+            (*t).clone()
+        };
+        let t = &fed;
         let mut sr: Box<HostState> = Box::new(HostState::initial(&r).map_err(err(t.id, 0))?);
         let mut sd: Box<DeviceState> = Box::new(DeviceState::initial(&dv).map_err(err(t.id, 0))?);
         for i in 0..t.len(d.d_o) {
@@ -328,6 +341,8 @@ mod tests {
     fn relative_error_is_norm_of_difference_over_norm_of_reference() {
         assert!((relative_error(&[3.0, 4.0], &[3.0f32, 4.5]) - 0.1).abs() < 1e-12);
         assert_eq!(relative_error(&[1.0, 2.0], &[1.0f64, 2.0]), 0.0);
+        // A collapsed reference state: the difference is absolute, not relative to ~0.
+        assert_eq!(relative_error(&[6e-60, 0.0], &[0.0f32, 0.0]), 6e-54);
     }
 
     /// Forecasts are clamped to the training range before scoring.

@@ -148,7 +148,13 @@ pub fn to_blob(model: &Model, kind: WeightType, regenerate: bool) -> Result<Vec<
         + vectors.iter().map(Vec::len).sum::<usize>()
         + 1024;
     let mut out = vec![0u8; bound];
-    let n = blob::encode(&payload, kind, regenerate, &mut out)?;
+    let n = blob::encode(
+        &payload,
+        kind,
+        regenerate,
+        model.config.increments,
+        &mut out,
+    )?;
     out.truncate(n);
     Ok(out)
 }

@@ -129,6 +129,7 @@ impl Model {
             dims: d.into(),
             lambda: self.config.lambda_filter,
             state_norm_clamp: self.config.state_norm_clamp,
+            increments: self.config.increments,
             obs_map: self.obs_map.as_core(),
             act_map: self.act_map.as_core(),
             fut_act_map: self.fut_act_map.as_core(),

@@ -157,7 +157,7 @@ fn oversized_and_inconsistent_dimensions_are_refused() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let reencode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, WeightType::F32, false, &mut out).unwrap();
+        let n = blob::encode(p, WeightType::F32, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -210,7 +210,7 @@ proptest! {
         prop_assume!(p.dims[which] != value);
         p.dims[which] = value;
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, WeightType::F32, false, &mut out).unwrap();
+        let n = blob::encode(&p, WeightType::F32, false, false, &mut out).unwrap();
         let r = blob::load(&out[..n]);
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);

@@ -19,7 +19,7 @@ fn tolerances() -> [(WeightType, f64, f64); 3] {
     })
 }
 
-fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str) {
+fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str, cfg: &Config) {
     let data = |f: &str| {
         Dataset::load(&Path::new("../../shared/data").join(f))
             .expect("shared data beside the repository")
@@ -27,14 +27,7 @@ fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str) {
     let (train_ds, test_ds) = (data(train_file), data(test_file));
     let train = train_ds.select(train_ids).unwrap();
     let test = test_ds.select(test_ids).unwrap();
-    let model = learn::fit(
-        &train,
-        train_ds.d_o,
-        train_ds.d_a,
-        &Config::default(),
-        &|_| {},
-    )
-    .unwrap();
+    let model = learn::fit(&train, train_ds.d_o, train_ds.d_a, cfg, &|_| {}).unwrap();
     let protocol = Protocol {
         obs_min: model.obs_min.clone(),
         obs_max: model.obs_max.clone(),
@@ -46,6 +39,8 @@ fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str) {
             let device = DeviceModel {
                 blob: to_blob(&model, kind, regenerate).unwrap(),
             };
+            let header = pscm_core::blob::parse_header(&device.blob).unwrap();
+            assert_eq!(header.increments, cfg.increments);
             let mse = protocol.mse(&device, &test).unwrap();
             for (h, (r, d)) in reference.iter().zip(&mse).enumerate() {
                 let rel = (d - r).abs() / r;
@@ -67,7 +62,7 @@ fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str) {
 
 #[test]
 fn synth_device_path_within_tolerance() {
-    check("synth.csv", "0-9", "synth.csv", "15-24");
+    check("synth.csv", "0-9", "synth.csv", "15-24", &Config::default());
 }
 
 #[test]
@@ -77,5 +72,22 @@ fn swimmer_device_path_within_tolerance() {
         "0-19",
         "swimmer_blind0.8.csv",
         "15-24",
+        &Config::default(),
+    );
+}
+
+/// A model of observation increments: the blob says so and the device path sums its
+/// forecasts onto the last observation as the reference does.
+#[test]
+fn swimmer_increments_device_path_within_tolerance() {
+    check(
+        "swimmer_blind1.0.csv",
+        "0-19",
+        "swimmer_blind0.8.csv",
+        "15-24",
+        &Config {
+            increments: true,
+            ..Config::default()
+        },
     );
 }

@@ -65,28 +65,37 @@ fn paper_data_conforms_at_every_weight_type() {
         Dataset::load(&Path::new("../../shared/data").join(f))
             .expect("shared data beside the repository")
     };
-    for (train_file, train_ids, test_file, test_ids) in [
-        ("synth.csv", "0-9", "synth.csv", "15-24"),
+    // (train, ids, test, ids, model of increments)
+    for (train_file, train_ids, test_file, test_ids, increments) in [
+        ("synth.csv", "0-9", "synth.csv", "15-24", false),
         (
             "swimmer_blind1.0.csv",
             "0-19",
             "swimmer_blind0.8.csv",
             "15-24",
+            false,
+        ),
+        (
+            "swimmer_blind1.0.csv",
+            "0-19",
+            "swimmer_blind0.8.csv",
+            "15-24",
+            true,
         ),
     ] {
         let (a, b) = (data(train_file), data(test_file));
-        let m = learn::fit(
-            &a.select(train_ids).unwrap(),
-            a.d_o,
-            a.d_a,
-            &Config::default(),
-            &|_| {},
-        )
-        .unwrap();
+        let cfg = Config {
+            increments,
+            ..Config::default()
+        };
+        let m = learn::fit(&a.select(train_ids).unwrap(), a.d_o, a.d_a, &cfg, &|_| {}).unwrap();
         let test = b.select(test_ids).unwrap();
         for kind in KINDS {
             let r = sim::conform(&to_blob(&m, kind, false).unwrap(), &m, &test).unwrap();
-            assert!(r.pass, "{train_file} {kind:?}: {r:?}");
+            assert!(
+                r.pass,
+                "{train_file} {kind:?} increments {increments}: {r:?}"
+            );
         }
     }
 }
@@ -180,4 +189,61 @@ fn counted_arithmetic_is_the_f32_arithmetic_and_counts_are_data_independent() {
     assert!(per_step[0].mac() > (2 * (60 + 2 * 60 * d.p_o)) as u64);
     let budget = sim::budget(&blob).unwrap();
     assert_eq!(budget.step, per_step[0]);
+}
+
+/// A model of increments on the firmware: no forecast before the first observation (there
+/// is no level to sum onto); afterwards forecasts are the reference's increments summed onto
+/// the last observation taken, and a skipped tick keeps that level.
+#[test]
+fn increments_firmware_sums_forecasts_onto_the_last_observation() {
+    let ds = generate(&SynthConfig {
+        trajectories: 6,
+        steps: 80,
+        seed: 4,
+        ..Default::default()
+    });
+    let cfg = Config {
+        num_freqs: 60,
+        p: 6,
+        past: 8,
+        horizon: 5,
+        increments: true,
+        ..Config::default()
+    };
+    let m = learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let blob = to_blob(&m, WeightType::F32, false).unwrap();
+    let mut fw: Firmware<'_, f32> = Firmware::boot(&blob, usize::MAX).unwrap();
+    let plan = [0.1f32; 5];
+    let mut out = [0.0f32; 5];
+    assert!(fw.forecast(&plan, &mut out).is_err());
+    let t = &ds.trajectories[4];
+    for i in 0..20 {
+        fw.tick(&[t.act[i] as f32], Some(&[t.obs[i] as f32]))
+            .unwrap();
+    }
+    fw.forecast(&plan, &mut out).unwrap();
+    // The core's forecast of increments from the same state, summed by hand.
+    let core = pscm_core::blob::load(&blob).unwrap();
+    let mut state: Box<pscm_core::State<f32, 64, 12672>> =
+        Box::new(pscm_core::State::initial(&core).unwrap());
+    for i in 0..20 {
+        let delta = if i == 0 {
+            0.0
+        } else {
+            t.obs[i] as f32 - t.obs[i - 1] as f32
+        };
+        pscm_core::step(&core, &mut *state, &[t.act[i] as f32], &[delta]).unwrap();
+    }
+    let mut inc = [0.0f32; 5];
+    pscm_core::forecast(&core, &*state, &plan, &mut inc).unwrap();
+    let mut level = t.obs[19] as f32;
+    for h in 0..5 {
+        level += inc[h];
+        assert_eq!(out[h].to_bits(), level.to_bits(), "horizon {}", h + 1);
+    }
+    // A dropped sample: state and level held, the forecast unchanged.
+    assert_eq!(fw.tick(&[0.0], None), Err(Fault::Dropped));
+    let mut again = [0.0f32; 5];
+    fw.forecast(&plan, &mut again).unwrap();
+    assert_eq!(again, out);
 }
