@@ -215,7 +215,8 @@ pub fn mse_vs_horizon_png(report: &crate::report::Report, title: &str) -> Result
                     .horizons
                     .iter()
                     .zip(lo.iter().zip(hi))
-                    .filter(|(_, (a, b))| positive(a) && positive(b))
+                    // Deterministic models have min = max: no bar.
+                    .filter(|(_, (a, b))| positive(a) && positive(b) && a != b)
                     .map(|(h, (a, b))| {
                         // Offset each model a little so the bars do not overlap.
                         let x = *h as f64 + (i as f64 - 4.0) * 0.025;
