@@ -154,6 +154,13 @@ enum Command {
         #[arg(long, default_value_t = 10)]
         substeps: usize,
     },
+    /// Redraw the plots of a `bench --plot DIR` folder from its `report.json` and
+    /// `traces.csv` (no retraining).
+    Plot {
+        /// The folder `bench --plot` wrote.
+        #[arg(long)]
+        dir: PathBuf,
+    },
     /// Print summary statistics of a trajectory CSV (or of a selection of it).
     Summary {
         #[command(flatten)]
@@ -851,6 +858,20 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Command::Plot { dir } => {
+            let read = |name: &str| {
+                let path = dir.join(name);
+                std::fs::read_to_string(&path)
+                    .with_context(|| format!("{}: cannot read", path.display()))
+            };
+            let report: Report =
+                serde_json::from_str(&read("report.json")?).with_context(|| {
+                    format!("{}: not a bench report", dir.join("report.json").display())
+                })?;
+            let panels = plot::traces_from_csv(&read("traces.csv")?)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("traces.csv").display()))?;
+            write_bench_plots(&dir, &report, &panels)
+        }
         Command::Summary { data, select } => {
             let ds = load(&data.data)?;
             let set = match &select {
@@ -882,8 +903,8 @@ fn to_csv(ds: &Dataset) -> String {
     s
 }
 
-/// Writes the benchmark's plots and their data: `mse.png`, `mse.csv`, `traces.png`,
-/// `traces.csv`.
+/// Writes the benchmark's plots and their data: `mse.png`, `mse.csv`, `report.json`,
+/// `traces.png`, `traces.csv`.
 fn write_bench_plots(dir: &Path, report: &Report, panels: &[plot::TracePanel]) -> Result<()> {
     ensure_dir(dir)?;
     let seeds = report
@@ -896,6 +917,12 @@ fn write_bench_plots(dir: &Path, report: &Report, panels: &[plot::TracePanel]) -
         plot::mse_vs_horizon_png(report, &title).map_err(|e| anyhow::anyhow!("MSE plot: {e}"))?;
     write_atomic(&dir.join("mse.png"), &png)?;
     write_atomic(&dir.join("mse.csv"), plot::mse_csv(report).as_bytes())?;
+    write_atomic(
+        &dir.join("report.json"),
+        serde_json::to_string_pretty(report)
+            .context("report")?
+            .as_bytes(),
+    )?;
     let png = plot::traces_png(panels, 2).map_err(|e| anyhow::anyhow!("trace plot: {e}"))?;
     write_atomic(&dir.join("traces.png"), &png)?;
     write_atomic(&dir.join("traces.csv"), plot::traces_csv(panels).as_bytes())?;

@@ -332,6 +332,41 @@ pub fn mse_csv(report: &crate::report::Report) -> String {
     s
 }
 
+/// Reads back the panels [`traces_csv`] wrote (panels and series in their written order).
+pub fn traces_from_csv(text: &str) -> Result<Vec<TracePanel>, String> {
+    let mut reader = csv::ReaderBuilder::new().from_reader(text.as_bytes());
+    let mut panels: Vec<TracePanel> = Vec::new();
+    for (i, row) in reader.records().enumerate() {
+        let line = i + 2;
+        let row = row.map_err(|e| format!("line {line}: {e}"))?;
+        let field = |j: usize| row.get(j).ok_or(format!("line {line}: expected 4 fields"));
+        let (title, series) = (field(0)?, field(1)?);
+        let number = |j: usize| -> Result<f64, String> {
+            let v = field(j)?;
+            v.parse()
+                .map_err(|_| format!("line {line}: `{v}` is not a number"))
+        };
+        let point = (number(2)?, number(3)?);
+        if panels.last().is_none_or(|p| p.title != title) {
+            panels.push(TracePanel {
+                title: title.to_string(),
+                truth: Vec::new(),
+                models: Vec::new(),
+            });
+        }
+        let panel = panels.last_mut().expect("pushed above");
+        if series == "observed" {
+            panel.truth.push(point);
+        } else {
+            match panel.models.iter_mut().find(|(n, _)| n == series) {
+                Some((_, s)) => s.push(point),
+                None => panel.models.push((series.to_string(), vec![point])),
+            }
+        }
+    }
+    Ok(panels)
+}
+
 /// The trace panels as CSV: `panel,series,t,value` (series `observed` or a model name).
 pub fn traces_csv(panels: &[TracePanel]) -> String {
     let mut s = String::from("panel,series,t,value\n");

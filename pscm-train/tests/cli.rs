@@ -252,6 +252,23 @@ fn same_seed_same_bits_other_seed_other_features() {
     assert_eq!(mse_csv.lines().count(), 1 + 7 * 10);
     let first = v["models"][1]["mse"][0].as_f64().unwrap();
     assert!(mse_csv.contains(&format!("arx,1,{first:?},")), "{mse_csv}");
+    // `plot --dir` redraws the same images from report.json and traces.csv.
+    let before: Vec<Vec<u8>> = ["mse.png", "traces.png"]
+        .iter()
+        .map(|f| std::fs::read(plots.join(f)).unwrap())
+        .collect();
+    for f in ["mse.png", "traces.png"] {
+        std::fs::remove_file(plots.join(f)).unwrap();
+    }
+    let o = run(&["plot", "--dir", plots.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (f, b) in ["mse.png", "traces.png"].iter().zip(&before) {
+        assert_eq!(
+            &std::fs::read(plots.join(f)).unwrap(),
+            b,
+            "{f} redrawn differently"
+        );
+    }
     let traces = std::fs::read_to_string(plots.join("traces.csv")).unwrap();
     // One test trajectory of 80 steps, horizons 1 and 10: truth rows plus the models' forecasts.
     assert!(traces.contains("\"trajectory 3, obs_0, horizon 10\",gru,"));
@@ -274,6 +291,7 @@ fn every_command_has_help() {
         "generate",
         "synth-check",
         "summary",
+        "plot",
     ] {
         let o = run(&[cmd, "--help"]);
         assert!(o.status.success(), "{cmd} --help");
