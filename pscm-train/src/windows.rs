@@ -81,6 +81,17 @@ impl Standardizer {
             f(&t.act, &self.act_mean, &self.act_scale),
         )
     }
+
+    /// Standardised observation rows (time-major, `n·d_o`) back to raw units in place:
+    /// `x = s·scale + mean`.
+    pub fn obs_to_raw(&self, rows: &mut [f64]) {
+        let d_o = self.obs_mean.len().max(1);
+        for row in rows.chunks_exact_mut(d_o) {
+            for ((x, m), s) in row.iter_mut().zip(&self.obs_mean).zip(&self.obs_scale) {
+                *x = *x * s + m;
+            }
+        }
+    }
 }
 
 /// All training windows, one row per (trajectory, t), standardised.

@@ -144,11 +144,7 @@ impl Forecaster for Arx {
         for i in burn_in.max(1)..=len.saturating_sub(k) {
             Self::regressors(&o, &a, d_o, d_a, self.lag, k, i, &mut x);
             crate::linalg::apply_t(self.w.as_ref(), &x, &mut y);
-            for h in 0..k {
-                for c in 0..d_o {
-                    y[h * d_o + c] = y[h * d_o + c] * self.std.obs_scale[c] + self.std.obs_mean[c];
-                }
-            }
+            self.std.obs_to_raw(&mut y);
             visit(i, &y);
         }
         Ok(())
@@ -159,29 +155,19 @@ impl Forecaster for Arx {
 mod tests {
     use super::*;
     use crate::eval::Protocol;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
 
     /// On a noiseless linear system o_t = 0.8·o_{t−1} + 0.5·a_t, ARX is exact at every horizon.
     #[test]
     fn arx_is_exact_on_a_linear_system() {
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let trajs: Vec<Trajectory> = (0..6)
-            .map(|id| {
-                let act: Vec<f64> = (0..80).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let mut o = 0.3;
-                let obs = act.iter().map(|a| {
+        let trajs = crate::baselines::driven(0, 6, 80, 1.0, |_, act| {
+            let mut o = 0.3;
+            act.iter()
+                .map(|a| {
                     o = 0.8 * o + 0.5 * a;
                     o
-                });
-                Trajectory {
-                    id,
-                    obs: obs.collect(),
-                    act,
-                    first_line: 0,
-                }
-            })
-            .collect();
+                })
+                .collect()
+        });
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let arx = Arx::fit(&refs[..4], &refs[4..5], 1, 1, 5, 20).unwrap();
         let p = Protocol::from_training(&refs[..4], 1, 5);

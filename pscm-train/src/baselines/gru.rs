@@ -609,10 +609,9 @@ impl Forecaster for Gru {
         for i in burn_in..=seq.len.saturating_sub(self.k) {
             let (preds, _) = rollout(&p, s, &seq, &chain, i, self.k);
             for (j, pred) in preds.iter().enumerate() {
-                for c in 0..s.o {
-                    out[j * s.o + c] = pred[c] * self.std.obs_scale[c] + self.std.obs_mean[c];
-                }
+                out[j * s.o..(j + 1) * s.o].copy_from_slice(pred);
             }
+            self.std.obs_to_raw(&mut out);
             visit(i, &out);
         }
         Ok(())
@@ -729,26 +728,15 @@ mod tests {
     /// small driven oscillator.
     #[test]
     fn training_learns_a_driven_oscillator() {
-        let mut rng = ChaCha8Rng::seed_from_u64(13);
-        let trajs: Vec<Trajectory> = (0..5)
-            .map(|id| {
-                let act: Vec<f64> = (0..60).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let (mut p, mut v) = (0.0f64, 0.0f64);
-                let obs = act
-                    .iter()
-                    .map(|a| {
-                        (p, v) = (p + 0.2 * v, 0.9 * v - 0.3 * p + 0.4 * a);
-                        p
-                    })
-                    .collect();
-                Trajectory {
-                    id,
-                    obs,
-                    act,
-                    first_line: 0,
-                }
-            })
-            .collect();
+        let trajs = crate::baselines::driven(13, 5, 60, 1.0, |_, act| {
+            let (mut p, mut v) = (0.0f64, 0.0f64);
+            act.iter()
+                .map(|a| {
+                    (p, v) = (p + 0.2 * v, 0.9 * v - 0.3 * p + 0.4 * a);
+                    p
+                })
+                .collect()
+        });
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let untrained = GruConfig {
             hidden: vec![8],

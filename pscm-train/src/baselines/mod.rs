@@ -43,6 +43,32 @@ impl Forecaster for LastObs {
     }
 }
 
+/// Test trajectories of a driven system: `count` trajectories of `len` actions uniform in
+/// (−amp, amp), observations `system(rng, actions)`.
+#[cfg(test)]
+pub(crate) fn driven(
+    seed: u64,
+    count: usize,
+    len: usize,
+    amp: f64,
+    mut system: impl FnMut(&mut rand_chacha::ChaCha8Rng, &[f64]) -> Vec<f64>,
+) -> Vec<Trajectory> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..count as u64)
+        .map(|id| {
+            let act: Vec<f64> = (0..len).map(|_| rng.random_range(-amp..amp)).collect();
+            let obs = system(&mut rng, &act);
+            Trajectory {
+                id,
+                obs,
+                act,
+                first_line: 0,
+            }
+        })
+        .collect()
+}
+
 /// The sets a baseline fits on and chooses its settings on: training and validation when there
 /// are validation trajectories, else the first four fifths of training and its last fifth;
 /// `None` with a single training trajectory and no validation (nothing to choose on).

@@ -373,14 +373,13 @@ impl Forecaster for N4sid {
                     y.iter_mut().for_each(|v| *v = 0.0);
                     mul_add(&self.c, &x, &mut y);
                     mul_add(&self.d, &u, &mut y);
-                    for c in 0..d_o {
-                        out[h * d_o + c] = y[c] * self.std.obs_scale[c] + self.std.obs_mean[c];
-                    }
+                    out[h * d_o..(h + 1) * d_o].copy_from_slice(&y);
                     next.iter_mut().for_each(|v| *v = 0.0);
                     mul_add(&self.a, &x, &mut next);
                     mul_add(&self.b, &u, &mut next);
                     std::mem::swap(&mut x, &mut next);
                 }
+                self.std.obs_to_raw(&mut out);
                 visit(i, &out);
             }
             // Kalman filter update with (a_i, o_i), gain K_i from the prior covariance P_i.
@@ -411,35 +410,23 @@ impl Forecaster for N4sid {
 mod tests {
     use super::*;
     use crate::eval::Protocol;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
+    use rand::Rng;
 
     /// A noiseless damped oscillator driven by its input: order 2 is exact, so the chosen
     /// model forecasts every horizon to numerical precision.
     #[test]
     fn n4sid_identifies_a_second_order_system() {
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let trajs: Vec<Trajectory> = (0..6)
-            .map(|id| {
-                let act: Vec<f64> = (0..150).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let (mut p, mut v) = (rng.random_range(-1.0..1.0), 0.0);
-                let obs = act
-                    .iter()
-                    .map(|a| {
-                        // x_{t+1} = A x_t + B a_t, o_t = p_t + 0.1 a_t
-                        let o = p + 0.1 * a;
-                        (p, v) = (p + 0.1 * v, 0.95 * v - 0.2 * p + 0.3 * a);
-                        o
-                    })
-                    .collect();
-                Trajectory {
-                    id,
-                    obs,
-                    act,
-                    first_line: 0,
-                }
-            })
-            .collect();
+        let trajs = crate::baselines::driven(4, 6, 150, 1.0, |rng, act| {
+            let (mut p, mut v) = (rng.random_range(-1.0..1.0), 0.0);
+            act.iter()
+                .map(|a| {
+                    // x_{t+1} = A x_t + B a_t, o_t = p_t + 0.1 a_t
+                    let o = p + 0.1 * a;
+                    (p, v) = (p + 0.1 * v, 0.95 * v - 0.2 * p + 0.3 * a);
+                    o
+                })
+                .collect()
+        });
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let m = N4sid::fit(&refs[..4], &refs[4..5], 1, 1, 5, 10).unwrap();
         let mut p = Protocol::from_training(&refs[..4], 1, 5);

@@ -213,11 +213,7 @@ impl Forecaster for RffArx {
             Arx::regressors(&o, &a, d_o, d_a, self.lag, k, i, &mut x);
             Self::features(&self.freqs, self.num_freqs, &x, &mut psi);
             apply_t(self.w.as_ref(), &psi, &mut y);
-            for h in 0..k {
-                for c in 0..d_o {
-                    y[h * d_o + c] = y[h * d_o + c] * self.std.obs_scale[c] + self.std.obs_mean[c];
-                }
-            }
+            self.std.obs_to_raw(&mut y);
             visit(i, &y);
         }
         Ok(())
@@ -228,25 +224,13 @@ impl Forecaster for RffArx {
 mod tests {
     use super::*;
     use crate::eval::Protocol;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
 
     /// A static non-linearity o_t = sin(2·a_t) that ARX cannot represent and RFF-ARX can.
     #[test]
     fn rff_arx_fits_a_static_nonlinearity_that_arx_misses() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let trajs: Vec<Trajectory> = (0..6)
-            .map(|id| {
-                let act: Vec<f64> = (0..120).map(|_| rng.random_range(-1.5..1.5)).collect();
-                let obs = act.iter().map(|a| (2.0 * a).sin() + 0.5 * a * a).collect();
-                Trajectory {
-                    id,
-                    obs,
-                    act,
-                    first_line: 0,
-                }
-            })
-            .collect();
+        let trajs = crate::baselines::driven(3, 6, 120, 1.5, |_, act| {
+            act.iter().map(|a| (2.0 * a).sin() + 0.5 * a * a).collect()
+        });
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let (train, val, test) = (&refs[..4], &refs[4..5], &refs[5..]);
         let p = Protocol::from_training(train, 1, 2);
