@@ -1,6 +1,6 @@
 //! Linear ARX: a direct multi-horizon ridge regression on past observations and actions.
 
-use super::{selection_sets, validation_score};
+use super::{selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
 use crate::eval::{EvalError, Forecaster};
 use crate::linalg::ridge;
@@ -68,13 +68,7 @@ impl Arx {
         lag: usize,
         lambda: f64,
     ) -> Result<Arx, crate::linalg::LinalgError> {
-        let std = Standardizer::fit(train, d_o, d_a, true);
-        let data: Vec<(Vec<f64>, Vec<f64>)> = train.iter().map(|t| std.apply(t)).collect();
-        let idx: Vec<(usize, usize)> = data
-            .iter()
-            .enumerate()
-            .flat_map(|(j, (o, _))| (lag..=(o.len() / d_o).saturating_sub(k)).map(move |i| (j, i)))
-            .collect();
+        let (std, data, idx) = standardized_windows(train, d_o, d_a, lag, k);
         let dim = lag * (d_o + d_a) + k * d_a + 1;
         let x = Rows::from_fn(dim, idx.len(), |r, out| {
             let (j, i) = idx[r];

@@ -14,6 +14,7 @@ pub use rff_arx::RffArx;
 
 use crate::data::Trajectory;
 use crate::eval::{EvalError, Forecaster, Protocol};
+use crate::windows::Standardizer;
 
 /// Forecasts every horizon as the last observation seen, o_{i−1}.
 pub struct LastObs {
@@ -67,6 +68,30 @@ pub(crate) fn driven(
             }
         })
         .collect()
+}
+
+/// (standardisation, standardised (observations, actions) per trajectory, windows).
+pub(crate) type StandardizedWindows =
+    (Standardizer, Vec<(Vec<f64>, Vec<f64>)>, Vec<(usize, usize)>);
+
+/// The training data of a regression baseline: the standardisation fitted on `train`, each
+/// trajectory standardised (observations, actions), and every window (trajectory, t) with
+/// `first ≤ t ≤ T − k`.
+pub(crate) fn standardized_windows(
+    train: &[&Trajectory],
+    d_o: usize,
+    d_a: usize,
+    first: usize,
+    k: usize,
+) -> StandardizedWindows {
+    let std = Standardizer::fit(train, d_o, d_a, true);
+    let data: Vec<(Vec<f64>, Vec<f64>)> = train.iter().map(|t| std.apply(t)).collect();
+    let windows = data
+        .iter()
+        .enumerate()
+        .flat_map(|(j, (o, _))| (first..=(o.len() / d_o).saturating_sub(k)).map(move |t| (j, t)))
+        .collect();
+    (std, data, windows)
 }
 
 /// The sets a baseline fits on and chooses its settings on: training and validation when there

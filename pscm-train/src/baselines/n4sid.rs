@@ -21,7 +21,7 @@
 //! x̂_0 = 0 with prior covariance the identified states' covariance (time-varying gain K_t from
 //! the noise covariances of the residuals) up to i, then `ô_{i+h} = C x_{i+h} + D a_{i+h}`, `x_{i+h+1} = A x_{i+h} + B a_{i+h}`.
 
-use super::{selection_sets, validation_score};
+use super::{selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
 use crate::eval::{EvalError, Forecaster};
 use crate::linalg::{LinalgError, ridge, top_eigenvectors};
@@ -78,13 +78,7 @@ impl Subspace {
         past: usize,
         f: usize,
     ) -> Result<Subspace, LinalgError> {
-        let std = Standardizer::fit(train, d_o, d_a, true);
-        let data: Vec<(Vec<f64>, Vec<f64>)> = train.iter().map(|t| std.apply(t)).collect();
-        let windows: Vec<(usize, usize)> = data
-            .iter()
-            .enumerate()
-            .flat_map(|(j, (o, _))| (past..=(o.len() / d_o).saturating_sub(f)).map(move |t| (j, t)))
-            .collect();
+        let (std, data, windows) = standardized_windows(train, d_o, d_a, past, f);
         let dw = past * (d_o + d_a);
         let n_rows = windows.len();
         // x = [w_t ; u_t],  y = y_t

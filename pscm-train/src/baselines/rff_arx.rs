@@ -7,7 +7,7 @@
 //! baseline at least as good as ARX where the system is nearly linear.
 
 use super::arx::Arx;
-use super::{ARX_LAGS, selection_sets, validation_score};
+use super::{ARX_LAGS, selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
 use crate::eval::{EvalError, Forecaster};
 use crate::features::{bandwidth, frequencies};
@@ -74,13 +74,7 @@ impl RffArx {
         num_freqs: usize,
         seed: u64,
     ) -> Normal {
-        let std = Standardizer::fit(train, d_o, d_a, true);
-        let data: Vec<(Vec<f64>, Vec<f64>)> = train.iter().map(|t| std.apply(t)).collect();
-        let idx: Vec<(usize, usize)> = data
-            .iter()
-            .enumerate()
-            .flat_map(|(j, (o, _))| (lag..=(o.len() / d_o).saturating_sub(k)).map(move |i| (j, i)))
-            .collect();
+        let (std, data, idx) = standardized_windows(train, d_o, d_a, lag, k);
         let dim = lag * (d_o + d_a) + k * d_a + 1;
         let regressors = |r: usize, out: &mut [f64]| {
             let (j, i) = idx[r];
