@@ -17,12 +17,33 @@ fn f32_bytes(v: &[f64]) -> Vec<u8> {
     v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect()
 }
 
+/// f32 weights below this fraction of their tensor's largest magnitude are written as 0.
+///
+/// They are the numerically-zero residue of the projections (seen: 71 % of `W_oo` below 1e-10
+/// at p = 30, D = 100, the smallest 2e-32), below the f32 rounding of any sum they enter; kept,
+/// their products underflow to subnormal f32, which x86 handles in microcode (that model's f32
+/// step ran 2.4× slower than its i8 one).
+pub const F32_FLUSH_RELATIVE: f64 = 1.0 / (1u64 << 30) as f64;
+
+/// The f32 value written for weight `x` of a tensor whose largest magnitude is `amax`.
+pub fn f32_weight(x: f64, amax: f64) -> f32 {
+    if x.abs() < amax * F32_FLUSH_RELATIVE {
+        0.0
+    } else {
+        x as f32
+    }
+}
+
 /// Quantises a row-major `rows×cols` matrix.
 fn quantise(w: &[f64], cols: usize, kind: WeightType) -> Quantised {
     let q_max = match kind {
         WeightType::F32 => {
+            let amax = w.iter().fold(0.0f64, |m, x| m.max(x.abs()));
             return Quantised {
-                data: f32_bytes(w),
+                data: w
+                    .iter()
+                    .flat_map(|&x| f32_weight(x, amax).to_le_bytes())
+                    .collect(),
                 scales: Vec::new(),
             };
         }
@@ -206,5 +227,21 @@ mod tests {
         assert_eq!(scale1, 1.0, "an all-zero row keeps a finite scale");
         let q16 = quantise(&w, 3, WeightType::I16);
         assert_eq!(i16::from_le_bytes([q16.data[2], q16.data[3]]), -32767);
+    }
+
+    /// f32 export: the exact cast, except numerically-zero residue (below 2^-30 of the
+    /// tensor's largest magnitude), which becomes 0 and so never makes a subnormal product.
+    #[test]
+    fn f32_export_flushes_only_numerically_zero_weights() {
+        let w = [2.0, -1e-12, 3e-9, -5e-32, 1.0, 0.1];
+        let q = quantise(&w, 3, WeightType::F32);
+        let got: Vec<f32> = q
+            .data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        // 2·2^-30 ≈ 1.86e-9: 3e-9 stays, 1e-12 and 5e-32 go.
+        assert_eq!(got, vec![2.0, 0.0, 3e-9f32, 0.0, 1.0, 0.1f32]);
+        assert!(q.scales.is_empty());
     }
 }

@@ -5,7 +5,7 @@ use proptest::prelude::*;
 use pscm_core::blob::{self, Payload, WeightType};
 use pscm_core::{Error, State, forecast, step};
 use pscm_train::config::Config;
-use pscm_train::export::to_blob;
+use pscm_train::export::{f32_weight, to_blob};
 use pscm_train::learn;
 use pscm_train::model::Model;
 use pscm_train::synth::{SynthConfig, generate};
@@ -80,6 +80,7 @@ fn export_load_gives_the_same_parameters() {
             (&p.w_h, &m.w_h),
         ];
         for (t, w) in tensors {
+            let tensor_max = w.iter().fold(0.0f64, |a, x| a.max(x.abs()));
             for (r, row) in w.chunks(t.cols).enumerate() {
                 let amax = row.iter().fold(0.0f64, |a, x| a.max(x.abs()));
                 let tol = match kind {
@@ -90,7 +91,8 @@ fn export_load_gives_the_same_parameters() {
                 for (c, &x) in row.iter().enumerate() {
                     let got = t.get::<f64>(r * t.cols + c);
                     if kind == WeightType::F32 {
-                        assert_eq!(got, x as f32 as f64);
+                        // The exact cast, numerically-zero residue flushed to 0.
+                        assert_eq!(got, f32_weight(x, tensor_max) as f64);
                     } else {
                         assert!((got - x).abs() <= tol, "{kind:?} {got} vs {x} (tol {tol})");
                     }
