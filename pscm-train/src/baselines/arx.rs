@@ -6,7 +6,7 @@ use crate::eval::{EvalError, Forecaster};
 use crate::linalg::ridge;
 use crate::rows::Rows;
 use crate::windows::Standardizer;
-use faer::Mat;
+use faer::{Mat, MatRef};
 
 /// Linear ARX, direct multi-horizon: one ridge regression from
 /// `[o_{i−lag}..o_{i−1} ; a_{i−lag}..a_{i−1} ; a_i..a_{i+k−1} ; 1]` to `[o_i..o_{i+k−1}]`, in
@@ -27,6 +27,11 @@ pub const ARX_LAGS: [usize; 6] = [1, 2, 3, 5, 10, 20];
 pub const ARX_LAMBDAS: [f64; 9] = [1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0];
 
 impl Arx {
+    /// Length of a regressor row: `lag·(d_o + d_a)` past, `k·d_a` future actions, 1.
+    pub(crate) fn regressor_dim(d_o: usize, d_a: usize, lag: usize, k: usize) -> usize {
+        lag * (d_o + d_a) + k * d_a + 1
+    }
+
     /// The regressor row of window i, written into `out`.
     pub(crate) fn regressors(
         std_o: &[f64],
@@ -69,7 +74,7 @@ impl Arx {
         lambda: f64,
     ) -> Result<Arx, crate::linalg::LinalgError> {
         let (std, data, idx) = standardized_windows(train, d_o, d_a, lag, k);
-        let dim = lag * (d_o + d_a) + k * d_a + 1;
+        let dim = Self::regressor_dim(d_o, d_a, lag, k);
         let x = Rows::from_fn(dim, idx.len(), |r, out| {
             let (j, i) = idx[r];
             Self::regressors(&data[j].0, &data[j].1, d_o, d_a, lag, k, i, out)
@@ -129,20 +134,45 @@ impl Forecaster for Arx {
         burn_in: usize,
         visit: &mut dyn FnMut(usize, &[f64]),
     ) -> Result<(), EvalError> {
-        let (d_o, d_a, k) = (self.std.obs_mean.len(), self.std.act_mean.len(), self.k);
-        let (o, a) = self.std.apply(traj);
-        let len = traj.len(d_o);
-        let dim = self.w.nrows();
-        let mut x = vec![0.0; dim];
-        let mut y = vec![0.0; k * d_o];
-        for i in burn_in.max(1)..=len.saturating_sub(k) {
-            Self::regressors(&o, &a, d_o, d_a, self.lag, k, i, &mut x);
-            crate::linalg::apply_t(self.w.as_ref(), &x, &mut y);
-            self.std.obs_to_raw(&mut y);
-            visit(i, &y);
-        }
-        Ok(())
+        direct_forecasts(
+            &self.std,
+            self.lag,
+            self.k,
+            self.w.as_ref(),
+            traj,
+            burn_in,
+            visit,
+            &|x, out| out.copy_from_slice(x),
+        )
     }
+}
+
+/// The forecast loop of a direct multi-horizon regression on the ARX regressors x_i (lag
+/// `lag`): at every window `ô = Wᵀψ(x_i)` in standardised units, turned back into raw ones.
+/// `features` writes ψ(x) (of length `W.nrows()`); ARX's is the identity.
+pub(crate) fn direct_forecasts(
+    std: &Standardizer,
+    lag: usize,
+    k: usize,
+    w: MatRef<'_, f64>,
+    traj: &Trajectory,
+    burn_in: usize,
+    visit: &mut dyn FnMut(usize, &[f64]),
+    features: &dyn Fn(&[f64], &mut [f64]),
+) -> Result<(), EvalError> {
+    let (d_o, d_a) = (std.obs_mean.len(), std.act_mean.len());
+    let (o, a) = std.apply(traj);
+    let mut x = vec![0.0; Arx::regressor_dim(d_o, d_a, lag, k)];
+    let mut psi = vec![0.0; w.nrows()];
+    let mut y = vec![0.0; k * d_o];
+    for i in burn_in.max(1)..=traj.len(d_o).saturating_sub(k) {
+        Arx::regressors(&o, &a, d_o, d_a, lag, k, i, &mut x);
+        features(&x, &mut psi);
+        crate::linalg::apply_t(w, &psi, &mut y);
+        std.obs_to_raw(&mut y);
+        visit(i, &y);
+    }
+    Ok(())
 }
 
 #[cfg(test)]

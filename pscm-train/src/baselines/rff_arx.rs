@@ -6,12 +6,12 @@
 //! σ by the median trick over training regressors; `ô = Wᵀψ(x)`. The linear part keeps the
 //! baseline at least as good as ARX where the system is nearly linear.
 
-use super::arx::Arx;
+use super::arx::{Arx, direct_forecasts};
 use super::{ARX_LAGS, selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
 use crate::eval::{EvalError, Forecaster};
 use crate::features::{bandwidth, frequencies};
-use crate::linalg::{LinalgError, apply_t, solve_ridge};
+use crate::linalg::{LinalgError, solve_ridge};
 use crate::rows::Rows;
 use crate::windows::Standardizer;
 use faer::Mat;
@@ -59,8 +59,9 @@ impl RffArx {
                 .zip(&x[..d])
                 .map(|(w, v)| w * v)
                 .sum();
-            out[j] = u.cos() * r;
-            out[num_freqs + j] = u.sin() * r;
+            let (sin, cos) = pscm_core::Real::sin_cos(u);
+            out[j] = cos * r;
+            out[num_freqs + j] = sin * r;
         }
         out[2 * num_freqs..].copy_from_slice(x);
     }
@@ -75,7 +76,7 @@ impl RffArx {
         seed: u64,
     ) -> Normal {
         let (std, data, idx) = standardized_windows(train, d_o, d_a, lag, k);
-        let dim = lag * (d_o + d_a) + k * d_a + 1;
+        let dim = Arx::regressor_dim(d_o, d_a, lag, k);
         let regressors = |r: usize, out: &mut [f64]| {
             let (j, i) = idx[r];
             Arx::regressors(&data[j].0, &data[j].1, d_o, d_a, lag, k, i, out)
@@ -196,21 +197,16 @@ impl Forecaster for RffArx {
         burn_in: usize,
         visit: &mut dyn FnMut(usize, &[f64]),
     ) -> Result<(), EvalError> {
-        let (d_o, d_a, k) = (self.std.obs_mean.len(), self.std.act_mean.len(), self.k);
-        let (o, a) = self.std.apply(traj);
-        let len = traj.len(d_o);
-        let dim = self.lag * (d_o + d_a) + k * d_a + 1;
-        let mut x = vec![0.0; dim];
-        let mut psi = vec![0.0; self.w.nrows()];
-        let mut y = vec![0.0; k * d_o];
-        for i in burn_in.max(1)..=len.saturating_sub(k) {
-            Arx::regressors(&o, &a, d_o, d_a, self.lag, k, i, &mut x);
-            Self::features(&self.freqs, self.num_freqs, &x, &mut psi);
-            apply_t(self.w.as_ref(), &psi, &mut y);
-            self.std.obs_to_raw(&mut y);
-            visit(i, &y);
-        }
-        Ok(())
+        direct_forecasts(
+            &self.std,
+            self.lag,
+            self.k,
+            self.w.as_ref(),
+            traj,
+            burn_in,
+            visit,
+            &|x, psi| Self::features(&self.freqs, self.num_freqs, x, psi),
+        )
     }
 }
 
