@@ -155,12 +155,7 @@ pub fn conform(
         let mut sr: Box<HostState> =
             Box::new(HostState::initial(&core).map_err(|e| e.to_string())?);
         let len = t.len(d_o);
-        // The reference filter's input: Δo_t for a model of increments.
-        let fed = if core.parts().increments {
-            t.increments(d_o).obs
-        } else {
-            t.obs.clone()
-        };
+        let fed = t.filter_input(d_o, core.parts().increments);
         let (mut wr, mut wd, mut n) = (vec![0.0; k], vec![0.0; k], 0usize);
         let (mut out_ref, mut out_dev) = (vec![0.0f64; k * d_o], vec![0.0f32; k * d_o]);
         for i in 0..len {
@@ -190,7 +185,7 @@ pub fn conform(
             }
             let a = &t.act[i * d_a..(i + 1) * d_a];
             let o = &t.obs[i * d_o..(i + 1) * d_o];
-            pscm_core::step(&core, &mut *sr, a, &fed[i * d_o..(i + 1) * d_o])
+            pscm_core::step(&core, &mut *sr, a, &fed.obs[i * d_o..(i + 1) * d_o])
                 .map_err(|e| e.to_string())?;
             let (a32, o32): (Vec<f32>, Vec<f32>) = (
                 a.iter().map(|&x| x as f32).collect(),

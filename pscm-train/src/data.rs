@@ -40,8 +40,20 @@ impl Trajectory {
             );
         }
         Trajectory {
+            id: self.id,
             obs,
-            ..self.clone()
+            act: self.act.clone(),
+            first_line: self.first_line,
+        }
+    }
+
+    /// What the filter of a model takes: this trajectory, or (a model of `increments`) its
+    /// increments; borrowed when nothing changes.
+    pub fn filter_input(&self, d_o: usize, increments: bool) -> std::borrow::Cow<'_, Trajectory> {
+        if increments {
+            std::borrow::Cow::Owned(self.increments(d_o))
+        } else {
+            std::borrow::Cow::Borrowed(self)
         }
     }
 }

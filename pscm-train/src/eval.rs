@@ -160,11 +160,8 @@ fn core_forecasts<S: Real, const P: usize, const W: usize>(
     let mut state: Box<State<S, P, W>> = Box::new(State::initial(core).map_err(core_err(0))?);
     let cast = |x: &[f64]| x.iter().map(|&v| S::from_f64(v)).collect::<Vec<S>>();
     let (raw, act) = (cast(&traj.obs), cast(&traj.act));
-    let obs = if increments {
-        cast(&traj.increments(d.d_o).obs)
-    } else {
-        raw.clone()
-    };
+    let fed = increments.then(|| cast(&traj.increments(d.d_o).obs));
+    let obs = fed.as_deref().unwrap_or(&raw);
     let mut out = vec![S::ZERO; d.k * d.d_o];
     let mut out64 = vec![0.0f64; d.k * d.d_o];
     for i in 0..len {
@@ -279,13 +276,8 @@ pub fn state_error(
     let d = r.dims();
     let (mut worst, mut sum, mut n) = (0.0f64, 0.0f64, 0usize);
     for t in trajs {
-        // The filter input: Δo_t for a model of increments.
-        let fed = if r.parts().increments {
-            t.increments(d.d_o)
-        } else {
-            (*t).clone()
-        };
-        let t = &fed;
+        let fed = t.filter_input(d.d_o, r.parts().increments);
+        let t = &*fed;
         let mut sr: Box<HostState> = Box::new(HostState::initial(&r).map_err(err(t.id, 0))?);
         let mut sd: Box<DeviceState> = Box::new(DeviceState::initial(&dv).map_err(err(t.id, 0))?);
         for i in 0..t.len(d.d_o) {

@@ -94,16 +94,11 @@ pub fn fit(
 ) -> Result<Model, LearnError> {
     cfg.check()?;
     // With `increments`, every stage sees Δo_t in place of o_t.
-    let increments: Vec<Trajectory> = if cfg.increments {
-        train.iter().map(|t| t.increments(d_o)).collect()
-    } else {
-        Vec::new()
-    };
-    let train: Vec<&Trajectory> = if cfg.increments {
-        increments.iter().collect()
-    } else {
-        train.to_vec()
-    };
+    let fed: Vec<_> = train
+        .iter()
+        .map(|t| t.filter_input(d_o, cfg.increments))
+        .collect();
+    let train: Vec<&Trajectory> = fed.iter().map(|t| &**t).collect();
     let train = &train[..];
     let (l, k) = (cfg.past, cfg.horizon);
     progress("windows");

@@ -605,13 +605,8 @@ pub fn refine(
     let start = std::time::Instant::now();
     // A model of increments is refined on increments (its targets are Δō).
     let d_o = model.dims.d_o;
-    let view = |t: &&Trajectory| {
-        if model.config.increments {
-            Sequence::new(model, &t.increments(d_o))
-        } else {
-            Sequence::new(model, t)
-        }
-    };
+    let view =
+        |t: &&Trajectory| Sequence::new(model, &t.filter_input(d_o, model.config.increments));
     let train_seqs: Vec<Sequence> = train.iter().map(view).collect();
     let val_seqs: Vec<Sequence> = val.iter().map(view).collect();
     let train_refs: Vec<&Sequence> = train_seqs.iter().collect();
@@ -833,14 +828,10 @@ mod tests {
         // Seed 3 also weighs the horizons (α = 1.5); seed 7 is a model of increments.
         for (seed, power) in [(2, 0.0), (3, 1.5), (6, 0.5)] {
             let (m, trajs) = small(seed);
-            let view = |t: &Trajectory| {
-                if m.config.increments {
-                    t.increments(1)
-                } else {
-                    t.clone()
-                }
-            };
-            let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, &view(t))).collect();
+            let seqs: Vec<Sequence> = trajs
+                .iter()
+                .map(|t| Sequence::new(&m, &t.filter_input(1, m.config.increments)))
+                .collect();
             let refs: Vec<&Sequence> = seqs.iter().collect();
             let cfg = RefineConfig {
                 // From t = 0 on, so that q_0's gradient is large enough to check.
