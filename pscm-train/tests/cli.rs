@@ -37,6 +37,15 @@ fn generated(dir: &Path, n: usize, steps: usize, seed: u64) -> PathBuf {
 /// Fast settings for tests that only exercise plumbing.
 const SMALL: [&str; 6] = ["--num-freqs", "200", "--p", "8", "--past", "10"];
 
+/// `pscm-train train --data DATA --train IDS [extra] --out OUT` at the SMALL settings.
+fn train_small(data: &Path, ids: &str, extra: &[&str], out: &Path) -> Output {
+    let mut args = vec!["train", "--data", data.to_str().unwrap(), "--train", ids];
+    args.extend(extra);
+    args.extend(["--out", out.to_str().unwrap()]);
+    args.extend(SMALL);
+    run(&args)
+}
+
 #[test]
 fn bad_inputs_fail_cleanly_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -83,17 +92,7 @@ fn bad_inputs_fail_cleanly_and_write_nothing() {
         let csv = dir.path().join(format!("{name}.csv"));
         std::fs::write(&csv, text).unwrap();
         let out = dir.path().join(format!("out_{name}"));
-        let mut args = vec![
-            "train",
-            "--data",
-            csv.to_str().unwrap(),
-            "--train",
-            ids,
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend(SMALL);
-        let o = run(&args);
+        let o = train_small(&csv, ids, &[], &out);
         assert!(!o.status.success(), "{name}: should fail");
         let e = stderr(&o);
         assert!(e.contains(want), "{name}: stderr `{e}` lacks `{want}`");
@@ -137,19 +136,7 @@ fn same_seed_same_bits_other_seed_other_features() {
     let plots = dir.path().join("plots");
     let train = |seed: &str, out: &str| {
         let out = dir.path().join(out);
-        let mut args = vec![
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--train",
-            "0-2",
-            "--seed",
-            seed,
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend(SMALL);
-        let o = run(&args);
+        let o = train_small(&data, "0-2", &["--seed", seed], &out);
         assert!(o.status.success(), "{}", stderr(&o));
         std::fs::read(out.join("model.json")).unwrap()
     };
@@ -358,17 +345,7 @@ fn export_and_inspect() {
     let dir = tempfile::tempdir().unwrap();
     let data = generated(dir.path(), 3, 60, 1);
     let model = dir.path().join("m");
-    let mut args = vec![
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--train",
-        "0-1",
-        "--out",
-        model.to_str().unwrap(),
-    ];
-    args.extend(SMALL);
-    assert!(run(&args).status.success());
+    assert!(train_small(&data, "0-1", &[], &model).status.success());
     let blob = dir.path().join("m.pscm");
     let o = run(&[
         "export",
@@ -431,21 +408,7 @@ fn refine_writes_the_learning_curve_and_bench_reports_refined_models() {
     let dir = tempfile::tempdir().unwrap();
     let data = generated(dir.path(), 4, 60, 2);
     let out = dir.path().join("r");
-    let mut args = vec![
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--train",
-        "0-1",
-        "--val",
-        "2",
-        "--refine",
-        "4",
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    args.extend(SMALL);
-    let o = run(&args);
+    let o = train_small(&data, "0-1", &["--val", "2", "--refine", "4"], &out);
     assert!(o.status.success(), "{}", stderr(&o));
     let csv = std::fs::read_to_string(out.join("learning_curve.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
@@ -461,17 +424,7 @@ fn refine_writes_the_learning_curve_and_bench_reports_refined_models() {
     assert_eq!(config["refine"]["iterations"], 4);
     // Without --refine, config.json has no refine entry at all.
     let plain = dir.path().join("p");
-    let mut args = vec![
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--train",
-        "0-1",
-        "--out",
-        plain.to_str().unwrap(),
-    ];
-    args.extend(SMALL);
-    assert!(run(&args).status.success());
+    assert!(train_small(&data, "0-1", &[], &plain).status.success());
     assert!(
         !std::fs::read_to_string(plain.join("config.json"))
             .unwrap()

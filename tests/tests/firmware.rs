@@ -17,6 +17,11 @@ use std::path::Path;
 const KINDS: [WeightType; 3] = [WeightType::F32, WeightType::I16, WeightType::I8];
 
 fn small() -> (Dataset, Model) {
+    small_model(false)
+}
+
+/// A small model (p = 6, D = 60) trained on generated trajectories 0–3; of increments or not.
+fn small_model(increments: bool) -> (Dataset, Model) {
     let ds = generate(&SynthConfig {
         trajectories: 6,
         steps: 80,
@@ -28,6 +33,7 @@ fn small() -> (Dataset, Model) {
         p: 6,
         past: 8,
         horizon: 5,
+        increments,
         ..Config::default()
     };
     let m = learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
@@ -196,21 +202,7 @@ fn counted_arithmetic_is_the_f32_arithmetic_and_counts_are_data_independent() {
 /// the last observation taken, and a skipped tick keeps that level.
 #[test]
 fn increments_firmware_sums_forecasts_onto_the_last_observation() {
-    let ds = generate(&SynthConfig {
-        trajectories: 6,
-        steps: 80,
-        seed: 4,
-        ..Default::default()
-    });
-    let cfg = Config {
-        num_freqs: 60,
-        p: 6,
-        past: 8,
-        horizon: 5,
-        increments: true,
-        ..Config::default()
-    };
-    let m = learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let (ds, m) = small_model(true);
     let blob = to_blob(&m, WeightType::F32, false).unwrap();
     let mut fw: Firmware<'_, f32> = Firmware::boot(&blob, usize::MAX).unwrap();
     let plan = [0.1f32; 5];
