@@ -4,10 +4,9 @@ use crate::baselines::{Arx, Gru, GruConfig, LastObs, N4sid, RffArx};
 use crate::config::{Config, Stage1Method};
 use crate::data::Trajectory;
 use crate::eval::{Forecaster, Protocol, coordinate_variance, test_variance};
-use crate::learn;
 use crate::model::Model;
-use crate::refine;
 use crate::report::{ModelScore, Report};
+use crate::restarts;
 use anyhow::{Context, Result, bail};
 use std::time::Instant;
 
@@ -84,25 +83,43 @@ pub struct BenchRun {
     pub protocol: Protocol,
 }
 
+/// Progress text of a PSCM restart.
+fn describe(name: &str, p: restarts::Progress<'_>) -> String {
+    match p {
+        restarts::Progress::Fit { restart, stage } => format!("{name} [{restart}]: {stage}"),
+        restarts::Progress::Refine {
+            restart,
+            iteration,
+            train,
+            val,
+        } => format!(
+            "{name} [{restart}]: epoch {iteration} train {train:.5}{}",
+            val.map(|v| format!(" val {v:.5}")).unwrap_or_default()
+        ),
+    }
+}
+
 /// Trains each named model on `split.train` (validation where a model chooses settings),
-/// scores it on `split.test`.
+/// scores it on `split.test`. Each PSCM is the best of `restarts` feature seeds on validation.
 pub fn run(
     split: &Split<'_>,
     models: &[String],
     cfg: &Config,
+    restarts: usize,
     gru: &GruConfig,
     progress: &dyn Fn(&str),
 ) -> Result<BenchRun> {
+    restarts::check(restarts, &split.val)?;
     let k = cfg.horizon;
     let protocol = Protocol::from_training(&split.train, split.d_o, k);
     let mut scores = Vec::new();
     let mut trained: Vec<(String, Model)> = Vec::new();
     let mut forecasters: Vec<(String, Box<dyn Forecaster>)> = Vec::new();
-    // Unrefined PSCMs of this run and their fit time, reused as the refinement's start.
-    let mut fitted: Vec<(Stage1Method, Model, f64)> = Vec::new();
+    // Unrefined PSCM fits of this run (one per restart), reused as the refinement's start.
+    let mut fitted: Vec<(Stage1Method, Vec<restarts::Fitted>)> = Vec::new();
     for name in models {
         progress(name);
-        let start = Instant::now();
+        let mut start = Instant::now();
         let mut extra_seconds = 0.0;
         let (forecaster, model): (Box<dyn Forecaster>, Option<Model>) = match name.as_str() {
             "last-obs" => (Box::new(LastObs { d_o: split.d_o, k }), None),
@@ -156,41 +173,46 @@ pub fn run(
                 } else {
                     Stage1Method::Conditional
                 };
-                let base = match fitted.iter().find(|(m, _, _)| *m == method) {
-                    Some((_, m, secs)) => {
-                        extra_seconds = *secs;
-                        m.clone()
-                    }
+                let cached = fitted.iter().position(|(m, _)| *m == method);
+                let idx = match cached {
+                    Some(i) => i,
                     None => {
                         let fit_cfg = Config {
                             method,
-                            refine: None,
                             ..cfg.clone()
                         };
-                        let t0 = Instant::now();
-                        let m = learn::fit(&split.train, split.d_o, split.d_a, &fit_cfg, &|s| {
-                            progress(&format!("{name}: {s}"))
-                        })
+                        let fits = restarts::fit_all(
+                            &split.train,
+                            split.d_o,
+                            split.d_a,
+                            &fit_cfg,
+                            restarts,
+                            &|p| progress(&describe(name, p)),
+                        )
                         .with_context(|| name.clone())?;
-                        fitted.push((method, m.clone(), t0.elapsed().as_secs_f64()));
-                        m
+                        fitted.push((method, fits));
+                        fitted.len() - 1
                     }
                 };
-                let mut m = base;
-                if name.ends_with("-refined") {
-                    let r = cfg
-                        .refine
-                        .as_ref()
-                        .context("refined models need --refine N")?;
-                    m.config.refine = Some(r.clone());
-                    refine::refine(&mut m, &split.train, &split.val, r, &|i, tr, va| {
-                        progress(&format!(
-                            "{name}: epoch {i} train {tr:.5}{}",
-                            va.map(|v| format!(" val {v:.5}")).unwrap_or_default()
-                        ))
-                    })
-                    .with_context(|| name.clone())?;
-                }
+                // The fits are shared between a model and its refined variant: each counts
+                // their time (as if trained alone) plus its own refinement and scoring.
+                let fits = fitted[idx].1.clone();
+                extra_seconds = fits.iter().map(|f| f.fit_seconds).sum::<f64>();
+                start = Instant::now();
+                let refine_cfg = if name.ends_with("-refined") {
+                    Some(
+                        cfg.refine
+                            .as_ref()
+                            .context("refined models need --refine N")?,
+                    )
+                } else {
+                    None
+                };
+                let m = restarts::choose(fits, &split.train, &split.val, refine_cfg, &|p| {
+                    progress(&describe(name, p))
+                })
+                .with_context(|| name.clone())?
+                .model;
                 (Box::new(m.clone()), Some(m))
             }
             other => bail!("unknown model `{other}`"),

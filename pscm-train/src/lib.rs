@@ -17,6 +17,7 @@ pub mod output;
 pub mod plot;
 pub mod refine;
 pub mod report;
+pub mod restarts;
 pub mod rows;
 pub mod stage1;
 pub mod synth;

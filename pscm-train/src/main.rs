@@ -15,7 +15,7 @@ use pscm_train::output::{ensure_dir, write_atomic};
 use pscm_train::refine::{Optimizer, RefineConfig};
 use pscm_train::report::{ModelScore, Report};
 use pscm_train::synth::{self, SynthConfig};
-use pscm_train::{learn, plot, refine};
+use pscm_train::{plot, restarts};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -318,6 +318,10 @@ struct HyperArgs {
     /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
     #[arg(long, default_value_t = 0.0)]
     horizon_weight_power: f64,
+    /// Fit (and refine) this many models from different feature seeds and keep the one of
+    /// lowest mean validation MSE (needs validation trajectories when above 1).
+    #[arg(long, default_value_t = 1)]
+    restarts: usize,
 }
 
 impl HyperArgs {
@@ -392,6 +396,24 @@ fn write_model(dir: &Path, model: &Model) -> Result<()> {
     Ok(())
 }
 
+/// Writes `restarts.csv` (every restart's seed, validation MSE and time; the kept one marked)
+/// next to a model.
+fn write_restarts(dir: &Path, chosen: &restarts::Chosen) -> Result<()> {
+    ensure_dir(dir)?;
+    let mut csv = String::from("restart,seed,val_mse_mean,seconds,kept\n");
+    for (i, c) in chosen.candidates.iter().enumerate() {
+        csv.push_str(&format!(
+            "{},{},{:e},{:.3},{}\n",
+            c.restart,
+            c.seed,
+            c.val_mse,
+            c.seconds,
+            i == chosen.chosen
+        ));
+    }
+    write_atomic(&dir.join("restarts.csv"), csv.as_bytes())
+}
+
 /// Writes `learning_curve.csv` and `learning_curve.svg` next to a model.
 fn write_curve(dir: &Path, rep: &pscm_train::refine::RefineReport) -> Result<()> {
     write_atomic(
@@ -437,6 +459,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
         } => {
             let cfg = hyper.config()?;
+            let restarts = hyper.restarts;
             let ds = load(&data.data)?;
             let train_set = ds.select(&train)?;
             ds.check_min_len(
@@ -445,35 +468,54 @@ fn run(cli: Cli) -> Result<()> {
                 &format!("training with L={}, k={}", cfg.past, cfg.horizon),
             )?;
             let val_set = val.as_deref().map(|v| ds.select(v)).transpose()?;
+            let val_refs = val_set.clone().unwrap_or_default();
+            restarts::check(restarts, &val_refs)?;
             let bar = spinner();
             let start = Instant::now();
-            let mut model = learn::fit(&train_set, ds.d_o, ds.d_a, &cfg, &|s| {
-                bar.set_message(s.to_string())
-            })?;
-            bar.finish_and_clear();
-            let report = match &cfg.refine {
-                Some(r) => {
-                    let bar = ProgressBar::new(r.iterations as u64);
-                    bar.set_style(
-                        ProgressStyle::with_template(
-                            "refine {bar:30} {pos}/{len} [{elapsed}] {msg}",
-                        )
-                        .expect("valid template"),
-                    );
-                    let val_refs = val_set.clone().unwrap_or_default();
-                    let rep =
-                        refine::refine(&mut model, &train_set, &val_refs, r, &|i, tr, va| {
-                            bar.set_position(i as u64);
-                            bar.set_message(format!(
-                                "train {tr:.5}{}",
-                                va.map(|v| format!(" val {v:.5}")).unwrap_or_default()
-                            ));
-                        })?;
-                    bar.finish_and_clear();
-                    Some(rep)
+            let label = |r: usize| {
+                if restarts > 1 {
+                    format!("restart {}/{restarts}: ", r + 1)
+                } else {
+                    String::new()
                 }
-                None => None,
             };
+            let show = |p: restarts::Progress<'_>| match p {
+                restarts::Progress::Fit { restart, stage } => {
+                    bar.set_message(format!("{}{stage}", label(restart)))
+                }
+                restarts::Progress::Refine {
+                    restart,
+                    iteration,
+                    train,
+                    val,
+                } => bar.set_message(format!(
+                    "{}refine epoch {iteration}/{} train {train:.5}{}",
+                    label(restart),
+                    cfg.refine.as_ref().map_or(0, |r| r.iterations),
+                    val.map(|v| format!(" val {v:.5}")).unwrap_or_default()
+                )),
+            };
+            let fits = restarts::fit_all(&train_set, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
+            let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
+            bar.finish_and_clear();
+            if restarts > 1 {
+                write_restarts(&out, &chosen)?;
+                for c in &chosen.candidates {
+                    println!(
+                        "restart {} seed {}: validation MSE (mean over horizons) {:.6} in {:.2} s{}",
+                        c.restart + 1,
+                        c.seed,
+                        c.val_mse,
+                        c.seconds,
+                        if c.restart == chosen.candidates[chosen.chosen].restart {
+                            "  <- kept"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+            }
+            let (model, report) = (chosen.model, chosen.refine);
             let seconds = start.elapsed().as_secs_f64();
             write_model(&out, &model)?;
             if let Some(rep) = &report {
@@ -638,7 +680,7 @@ fn run(cli: Cli) -> Result<()> {
                     seed,
                     ..cfg.clone()
                 };
-                let run = bench::run(&split, &models, &cfg, &gru, &|s| {
+                let run = bench::run(&split, &models, &cfg, hyper.restarts, &gru, &|s| {
                     bar.set_message(format!("seed {seed}: {s}"))
                 })?;
                 if plot_dir.is_some() && panels.is_empty() {
@@ -957,7 +999,7 @@ fn demo(out: &Path, seed: u64) -> Result<()> {
         seed,
         ..GruConfig::default()
     };
-    let run = bench::run(&split, &models, &cfg, &gru, &|s| {
+    let run = bench::run(&split, &models, &cfg, 1, &gru, &|s| {
         bar.set_message(s.to_string())
     })?;
     let (report, trained) = (run.report, run.models);

@@ -471,3 +471,100 @@ fn refine_writes_the_learning_curve_and_bench_reports_refined_models() {
     ]);
     assert!(!o.status.success() && stderr(&o).contains("needs --refine N"));
 }
+
+#[test]
+fn restarts_keep_the_best_seed_on_validation_and_it_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 4, 60, 3);
+    let out = dir.path().join("best");
+    let o = train_small(&data, "0-1", &["--val", "2-3", "--restarts", "3"], &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(out.join("restarts.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    let score = |r: &Vec<&str>| r[2].parse::<f64>().unwrap();
+    let kept: Vec<&Vec<&str>> = rows.iter().filter(|r| r[4] == "true").collect();
+    assert_eq!(kept.len(), 1, "{csv}");
+    assert!(rows.iter().all(|r| score(kept[0]) <= score(r)), "{csv}");
+    assert_eq!(rows[0][1], "0", "restart 0 is the configured seed");
+    // The model records the kept seed, so its frequencies regenerate on export.
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["seed"].to_string(), kept[0][1]);
+    let o = run(&[
+        "export",
+        "--model",
+        out.to_str().unwrap(),
+        "--regenerate-features",
+        "--out",
+        dir.path().join("best.pscm").to_str().unwrap(),
+        "--check-data",
+        data.to_str().unwrap(),
+        "--check-test",
+        "3",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The kept restart scores on validation what restarts.csv says.
+    let o = run(&[
+        "eval",
+        "--model",
+        out.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--test",
+        "2-3",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mse: Vec<f64> = v["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"].as_str().unwrap().starts_with("pscm"))
+        .unwrap()["mse"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let mean = mse.iter().sum::<f64>() / mse.len() as f64;
+    assert!(
+        (mean - score(kept[0])).abs() <= 1e-12 * mean,
+        "{mean} vs {csv}"
+    );
+
+    // Several restarts with nothing to choose on: refused, nothing written.
+    let none = dir.path().join("none");
+    let o = train_small(&data, "0-1", &["--restarts", "2"], &none);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("need validation trajectories"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!none.exists());
+    let mut args = vec![
+        "bench",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-1",
+        "--val",
+        "2",
+        "--test",
+        "3",
+        "--json",
+        "--restarts",
+        "2",
+        "--models",
+        "pscm-joint",
+    ];
+    args.extend(SMALL);
+    let o = run(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
