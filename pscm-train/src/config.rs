@@ -59,6 +59,12 @@ pub struct Config {
     /// when off, so other models keep their bytes.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub increments: bool,
+    /// Add a linear kernel to the history kernel, `k_h(x, y) = exp(−‖x−y‖²/2σ²) + xᵀy/d`
+    /// (standardised histories), so that stage 1 keeps the linear part of the past that the
+    /// top-p projection of Gaussian features loses. Trainer only: the history map never runs
+    /// on a device. Omitted from `config.json` when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub history_linear: bool,
     /// Local refinement by BPTT after the two-stage regression, if any (omitted from
     /// `config.json` when absent, so unrefined models keep their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -83,6 +89,7 @@ impl Default for Config {
             state_norm_clamp: None,
             seed: 0,
             increments: false,
+            history_linear: false,
             refine: None,
         }
     }

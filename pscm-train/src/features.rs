@@ -55,6 +55,11 @@ pub struct FeatureMap {
     /// Frequencies `D×d` row-major (already divided by σ); regenerated from seed, not stored.
     #[serde(skip)]
     pub freqs: Vec<f64>,
+    /// `z` also holds the linear features `s/√d` after the cos and sin blocks (kernel
+    /// Gaussian + linear; `proj` is then `(2D+d)×p`). Only the history map, which the core
+    /// never runs, is fitted so; omitted from JSON when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub linear: bool,
 }
 
 /// Frequencies `ω_{j,i} = n_{j·d+i}/σ`, `n` the core's portable standard normals.
@@ -114,6 +119,20 @@ impl FeatureMap {
         cfg: &FeatureConfig,
         what: &str,
     ) -> Result<(FeatureMap, Mat<f64>), LinalgError> {
+        Self::fit_with(x, offset, inv_scale, stream, cfg, false, what)
+    }
+
+    /// [`FeatureMap::fit`], with the linear features appended to `z` when `linear` is set
+    /// (kernel `exp(−‖s−s'‖²/2σ²) + sᵀs'/d`).
+    pub fn fit_with(
+        x: MatRef<'_, f64>,
+        offset: Vec<f64>,
+        inv_scale: Vec<f64>,
+        stream: u64,
+        cfg: &FeatureConfig,
+        linear: bool,
+        what: &str,
+    ) -> Result<(FeatureMap, Mat<f64>), LinalgError> {
         let d = x.ncols();
         let sigma = bandwidth(
             x,
@@ -132,15 +151,16 @@ impl FeatureMap {
             out_dim: 0,
             proj: Vec::new(),
             freqs,
+            linear,
         };
         // z(x) is recomputed on every pass of the randomised SVD unless it fits the cache.
-        let (n, nf) = (x.nrows(), cfg.num_freqs);
+        let n = x.nrows();
         let (u, phi) = {
             let streamed = map.rff_rows(x);
             let cached;
-            let z = if n * 2 * nf * 8 <= RFF_CACHE_BYTES {
+            let z = if n * map.z_dim() * 8 <= RFF_CACHE_BYTES {
                 cached = streamed.collect_row_major();
-                Rows::of_row_major(&cached, 2 * nf)
+                Rows::of_row_major(&cached, map.z_dim())
             } else {
                 streamed
             };
@@ -157,6 +177,11 @@ impl FeatureMap {
         Ok((map, phi))
     }
 
+    /// Length of `z`: `2D`, plus `d` with the linear features.
+    pub fn z_dim(&self) -> usize {
+        2 * self.num_freqs + if self.linear { self.input_dim() } else { 0 }
+    }
+
     /// Regenerates the frequencies after deserialisation.
     pub fn regenerate(&mut self) {
         self.freqs = frequencies(
@@ -168,21 +193,27 @@ impl FeatureMap {
         );
     }
 
-    /// The unprojected features `z(s)` (`N×2D`) of standardised rows, chunk by chunk.
+    /// The unprojected features `z(s)` (`N×z_dim`) of standardised rows, chunk by chunk:
+    /// `z = [D^{−1/2}cos(Ωs) ; D^{−1/2}sin(Ωs) ; s/√d (linear maps only)]`.
     fn rff_rows<'a>(&'a self, x: MatRef<'a, f64>) -> Rows<'a> {
-        let (d, nf) = (x.ncols(), self.num_freqs);
+        let (d, nf, width) = (x.ncols(), self.num_freqs, self.z_dim());
         let omega = MatRef::from_row_major_slice(&self.freqs, nf, d);
         let r = 1.0 / (nf as f64).sqrt();
-        Rows::from_chunks(2 * nf, x.nrows(), move |start, count, out| {
+        let r_lin = 1.0 / (d.max(1) as f64).sqrt();
+        Rows::from_chunks(width, x.nrows(), move |start, count, out| {
             // u = Ω·Sᵀ (D×count, column i contiguous), then z_i = r·[cos u_i, sin u_i]
             let u = omega * x.subrows(start, count).transpose();
             for i in 0..count {
-                let row = &mut out[i * 2 * nf..(i + 1) * 2 * nf];
-                let (cos_part, sin_part) = row.split_at_mut(nf);
+                let row = &mut out[i * width..(i + 1) * width];
+                let (trig, lin) = row.split_at_mut(2 * nf);
+                let (cos_part, sin_part) = trig.split_at_mut(nf);
                 for j in 0..nf {
                     let (sin, cos) = pscm_core::Real::sin_cos(u[(j, i)]);
                     cos_part[j] = r * cos;
                     sin_part[j] = r * sin;
+                }
+                for (c, l) in lin.iter_mut().enumerate() {
+                    *l = r_lin * x[(start + i, c)];
                 }
             }
         })
@@ -190,18 +221,19 @@ impl FeatureMap {
 
     /// `φ` of standardised rows `x` (`N×d`), as an `N×p` matrix.
     pub fn apply_std(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-        let u = MatRef::from_row_major_slice(&self.proj, 2 * self.num_freqs, self.out_dim);
+        let u = MatRef::from_row_major_slice(&self.proj, self.z_dim(), self.out_dim);
         self.rff_rows(x).times(u)
     }
 
-    /// The core's view of this map.
+    /// The core's view of this map. The core has no linear features: a linear map's view
+    /// has the wrong projection shape and fails [`pscm_core::ModelRef::new`].
     pub fn as_core(&self) -> pscm_core::FeatureMapRef<'_> {
         use pscm_core::Tensor;
         pscm_core::FeatureMapRef {
             offset: Tensor::vector(&self.offset),
             inv_scale: Tensor::vector(&self.inv_scale),
             freqs: Tensor::f64(&self.freqs, self.num_freqs, self.input_dim()),
-            proj: Tensor::f64(&self.proj, 2 * self.num_freqs, self.out_dim),
+            proj: Tensor::f64(&self.proj, self.z_dim(), self.out_dim),
         }
     }
 }
@@ -269,6 +301,36 @@ mod tests {
         let dist2 = (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
         let exact = (-dist2 / (2.0 * sigma * sigma)).exp();
         assert!((approx - exact).abs() < 0.02, "{approx} vs {exact}");
+    }
+
+    #[test]
+    fn linear_features_add_the_linear_kernel() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let x = Mat::<f64>::from_fn(300, 3, |_, _| StandardNormal.sample(&mut rng));
+        let cfg = FeatureConfig {
+            num_freqs: 20_000,
+            ..cfg()
+        };
+        let (map, fitted) =
+            FeatureMap::fit_with(x.as_ref(), vec![0.0; 3], vec![1.0; 3], 1, &cfg, true, "t")
+                .unwrap();
+        assert_eq!(map.proj.len(), (2 * 20_000 + 3) * map.out_dim);
+        assert!((&fitted - &map.apply_std(x.as_ref())).norm_l2() < 1e-10);
+        // z(a)·z(b) ≈ exp(−‖a−b‖²/2σ²) + aᵀb/d
+        let pts = Mat::<f64>::from_fn(2, 3, |i, j| [[0.2, -0.4, 0.7], [1.0, 0.5, -0.3]][i][j]);
+        let z = map.rff_rows(pts.as_ref()).collect_row_major();
+        let w = map.z_dim();
+        let approx: f64 = (0..w).map(|c| z[c] * z[w + c]).sum();
+        let (a, b) = (pts.row(0), pts.row(1));
+        let dist2: f64 = (0..3).map(|c| (a[c] - b[c]).powi(2)).sum();
+        let dot: f64 = (0..3).map(|c| a[c] * b[c]).sum();
+        let exact = (-dist2 / (2.0 * map.sigma * map.sigma)).exp() + dot / 3.0;
+        assert!((approx - exact).abs() < 0.02, "{approx} vs {exact}");
+        // Without the flag, z is the Gaussian part alone and the map serialises as before.
+        let (plain, _) =
+            FeatureMap::fit(x.as_ref(), vec![0.0; 3], vec![1.0; 3], 1, &cfg, "t").unwrap();
+        assert_eq!(plain.z_dim(), 2 * 20_000);
+        assert!(!serde_json::to_string(&plain).unwrap().contains("linear"));
     }
 
     #[test]

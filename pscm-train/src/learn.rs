@@ -133,12 +133,13 @@ pub fn fit(
     // §2 features. History maps see standardised data already (offset 0, scale 1); the maps
     // the filter uses carry the standardisation so they take raw inputs.
     progress("features: history");
-    let (_hist_map, phi_h) = FeatureMap::fit(
+    let (_hist_map, phi_h) = FeatureMap::fit_with(
         w.hist.as_ref(),
         vec![0.0; w.hist.ncols()],
         vec![1.0; w.hist.ncols()],
         streams::HISTORY,
         &fcfg,
+        cfg.history_linear,
         "U_h",
     )?;
     progress("features: observation");
@@ -306,4 +307,54 @@ pub fn fit(
         check_finite(what, t)?;
     }
     Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{SynthConfig, generate};
+
+    #[test]
+    fn linear_history_kernel_changes_stage_1_and_not_the_device_maps() {
+        let ds = generate(&SynthConfig {
+            trajectories: 4,
+            steps: 80,
+            ..SynthConfig::default()
+        });
+        let train: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let plain_cfg = Config {
+            past: 6,
+            horizon: 3,
+            num_freqs: 80,
+            p: 6,
+            ..Config::default()
+        };
+        let cfg = Config {
+            history_linear: true,
+            ..plain_cfg.clone()
+        };
+        let plain = fit(&train, 1, 1, &plain_cfg, &|_| {}).unwrap();
+        let linear = fit(&train, 1, 1, &cfg, &|_| {}).unwrap();
+        // Same seed, same bits.
+        assert_eq!(fit(&train, 1, 1, &cfg, &|_| {}).unwrap(), linear);
+        // The maps the filter runs are the plain model's; the stage-1 results differ.
+        assert_eq!(linear.obs_map, plain.obs_map);
+        assert_eq!(linear.act_map, plain.act_map);
+        assert_eq!(linear.fut_act_map, plain.fut_act_map);
+        assert!(!linear.obs_map.linear && !linear.fut_act_map.linear);
+        assert_ne!(linear.w_ex, plain.w_ex);
+        assert_ne!(linear.q0, plain.q0);
+        linear.as_core().unwrap();
+        // The flag is recorded only when set.
+        assert!(
+            serde_json::to_string(&linear.config)
+                .unwrap()
+                .contains("history_linear")
+        );
+        assert!(
+            !serde_json::to_string(&plain.config)
+                .unwrap()
+                .contains("history_linear")
+        );
+    }
 }

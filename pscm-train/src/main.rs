@@ -318,6 +318,10 @@ struct HyperArgs {
     /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
     #[arg(long, default_value_t = 0.0)]
     horizon_weight_power: f64,
+    /// Add a linear kernel to the history kernel (stage 1 keeps the linear part of the past;
+    /// trainer only, the device is unchanged).
+    #[arg(long)]
+    history_linear: bool,
     /// Fit (and refine) this many models from different feature seeds and keep the one of
     /// lowest mean validation MSE (needs validation trajectories when above 1).
     #[arg(long, default_value_t = 1)]
@@ -342,6 +346,7 @@ impl HyperArgs {
             state_norm_clamp: self.state_norm_clamp,
             seed: self.seed,
             increments: self.increments,
+            history_linear: self.history_linear,
             refine: (self.refine > 0).then_some(RefineConfig {
                 iterations: self.refine,
                 optimizer: self.optimizer,
