@@ -46,6 +46,26 @@ fn train_small(data: &Path, ids: &str, extra: &[&str], out: &Path) -> Output {
     run(&args)
 }
 
+/// `pscm-train bench --data DATA --train 0-1 --val 2 --test 3 --json [extra]` at the SMALL
+/// settings.
+fn bench_small(data: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "bench",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-1",
+        "--val",
+        "2",
+        "--test",
+        "3",
+        "--json",
+    ];
+    args.extend(extra);
+    args.extend(SMALL);
+    run(&args)
+}
+
 #[test]
 fn bad_inputs_fail_cleanly_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -431,24 +451,10 @@ fn refine_writes_the_learning_curve_and_bench_reports_refined_models() {
             .contains("refine")
     );
 
-    let mut args = vec![
-        "bench",
-        "--data",
-        data.to_str().unwrap(),
-        "--train",
-        "0-1",
-        "--val",
-        "2",
-        "--test",
-        "3",
-        "--json",
-        "--refine",
-        "3",
-        "--models",
-        "pscm-joint,pscm-joint-refined",
-    ];
-    args.extend(SMALL);
-    let o = run(&args);
+    let o = bench_small(
+        &data,
+        &["--refine", "3", "--models", "pscm-joint,pscm-joint-refined"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let names: Vec<&str> = v["models"]
@@ -548,23 +554,6 @@ fn restarts_keep_the_best_seed_on_validation_and_it_exports() {
         stderr(&o)
     );
     assert!(!none.exists());
-    let mut args = vec![
-        "bench",
-        "--data",
-        data.to_str().unwrap(),
-        "--train",
-        "0-1",
-        "--val",
-        "2",
-        "--test",
-        "3",
-        "--json",
-        "--restarts",
-        "2",
-        "--models",
-        "pscm-joint",
-    ];
-    args.extend(SMALL);
-    let o = run(&args);
+    let o = bench_small(&data, &["--restarts", "2", "--models", "pscm-joint"]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
