@@ -83,22 +83,6 @@ pub struct BenchRun {
     pub protocol: Protocol,
 }
 
-/// Progress text of a PSCM restart.
-fn describe(name: &str, p: restarts::Progress<'_>) -> String {
-    match p {
-        restarts::Progress::Fit { restart, stage } => format!("{name} [{restart}]: {stage}"),
-        restarts::Progress::Refine {
-            restart,
-            iteration,
-            train,
-            val,
-        } => format!(
-            "{name} [{restart}]: epoch {iteration} train {train:.5}{}",
-            val.map(|v| format!(" val {v:.5}")).unwrap_or_default()
-        ),
-    }
-}
-
 /// Trains each named model on `split.train` (validation where a model chooses settings),
 /// scores it on `split.test`. Each PSCM is the best of `restarts` feature seeds on validation.
 pub fn run(
@@ -187,7 +171,7 @@ pub fn run(
                             split.d_a,
                             &fit_cfg,
                             restarts,
-                            &|p| progress(&describe(name, p)),
+                            &|p| progress(&format!("{name} {p}")),
                         )
                         .with_context(|| name.clone())?;
                         fitted.push((method, fits));
@@ -209,7 +193,7 @@ pub fn run(
                     None
                 };
                 let m = restarts::choose(fits, &split.train, &split.val, refine_cfg, &|p| {
-                    progress(&describe(name, p))
+                    progress(&format!("{name} {p}"))
                 })
                 .with_context(|| name.clone())?
                 .model;

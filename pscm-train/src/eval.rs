@@ -119,6 +119,13 @@ impl Protocol {
         }
         Ok(total.iter().map(|s| s / test.len().max(1) as f64).collect())
     }
+
+    /// MSE of `model` over `test`, averaged over horizons 1..k: the one number settings and
+    /// restarts are chosen by.
+    pub fn mean_mse(&self, model: &dyn Forecaster, test: &[&Trajectory]) -> Result<f64, EvalError> {
+        let mse = self.mse(model, test)?;
+        Ok(mse.iter().sum::<f64>() / self.k.max(1) as f64)
+    }
 }
 
 /// Variance of the test observations, summed over coordinates (the scale of the MSE).

@@ -477,46 +477,20 @@ fn run(cli: Cli) -> Result<()> {
             restarts::check(restarts, &val_refs)?;
             let bar = spinner();
             let start = Instant::now();
-            let label = |r: usize| {
-                if restarts > 1 {
-                    format!("restart {}/{restarts}: ", r + 1)
-                } else {
-                    String::new()
-                }
-            };
-            let show = |p: restarts::Progress<'_>| match p {
-                restarts::Progress::Fit { restart, stage } => {
-                    bar.set_message(format!("{}{stage}", label(restart)))
-                }
-                restarts::Progress::Refine {
-                    restart,
-                    iteration,
-                    train,
-                    val,
-                } => bar.set_message(format!(
-                    "{}refine epoch {iteration}/{} train {train:.5}{}",
-                    label(restart),
-                    cfg.refine.as_ref().map_or(0, |r| r.iterations),
-                    val.map(|v| format!(" val {v:.5}")).unwrap_or_default()
-                )),
-            };
+            let show = |p: restarts::Progress<'_>| bar.set_message(p.to_string());
             let fits = restarts::fit_all(&train_set, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
             let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
             bar.finish_and_clear();
             if restarts > 1 {
                 write_restarts(&out, &chosen)?;
-                for c in &chosen.candidates {
+                for (i, c) in chosen.candidates.iter().enumerate() {
                     println!(
                         "restart {} seed {}: validation MSE (mean over horizons) {:.6} in {:.2} s{}",
                         c.restart + 1,
                         c.seed,
                         c.val_mse,
                         c.seconds,
-                        if c.restart == chosen.candidates[chosen.chosen].restart {
-                            "  <- kept"
-                        } else {
-                            ""
-                        }
+                        if i == chosen.chosen { "  <- kept" } else { "" }
                     );
                 }
             }

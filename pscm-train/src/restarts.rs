@@ -132,6 +132,31 @@ pub enum Progress<'a> {
     },
 }
 
+impl std::fmt::Display for Progress<'_> {
+    /// `restart r: stage`, or `restart r: refine epoch i train … [val …]` (r counted from 1).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Progress::Fit { restart, stage } => write!(f, "restart {}: {stage}", restart + 1),
+            Progress::Refine {
+                restart,
+                iteration,
+                train,
+                val,
+            } => {
+                write!(
+                    f,
+                    "restart {}: refine epoch {iteration} train {train:.5}",
+                    restart + 1
+                )?;
+                match val {
+                    Some(v) => write!(f, " val {v:.5}"),
+                    None => Ok(()),
+                }
+            }
+        }
+    }
+}
+
 /// Checks the restart count against the validation set.
 pub fn check(restarts: usize, val: &[&Trajectory]) -> Result<(), RestartError> {
     match restarts {
@@ -187,6 +212,10 @@ pub fn choose(
     progress: &dyn Fn(Progress<'_>),
 ) -> Result<Chosen, RestartError> {
     check(fits.len(), val)?;
+    // Every restart has the same dimensions, so one protocol (clamp range from `train`).
+    let protocol = fits
+        .first()
+        .map(|f| Protocol::from_training(train, f.model.dims.d_o, f.model.dims.k));
     let mut best: Option<(usize, f64, Model, Option<RefineReport>)> = None;
     let mut candidates = Vec::with_capacity(fits.len());
     for Fitted {
@@ -218,23 +247,23 @@ pub fn choose(
             }
             None => None,
         };
-        let val_mse = if val.is_empty() {
-            0.0
-        } else {
-            let protocol = Protocol::from_training(train, model.dims.d_o, model.dims.k);
-            let mse = protocol
-                .mse(&model, val)
-                .map_err(|source| RestartError::Score {
-                    restart,
-                    seed,
-                    source,
-                })?;
-            let mean = mse.iter().sum::<f64>() / mse.len().max(1) as f64;
-            if mean.is_finite() {
-                mean
-            } else {
-                f64::INFINITY
+        let val_mse = match &protocol {
+            Some(protocol) if !val.is_empty() => {
+                let mean =
+                    protocol
+                        .mean_mse(&model, val)
+                        .map_err(|source| RestartError::Score {
+                            restart,
+                            seed,
+                            source,
+                        })?;
+                if mean.is_finite() {
+                    mean
+                } else {
+                    f64::INFINITY
+                }
             }
+            _ => 0.0,
         };
         candidates.push(Candidate {
             restart,

@@ -34,6 +34,17 @@ fn generated(dir: &Path, n: usize, steps: usize, seed: u64) -> PathBuf {
     path
 }
 
+/// The models `bench` and `demo` train without `--refine`, in report order.
+const UNREFINED_MODELS: [&str; 7] = [
+    "last-obs",
+    "arx",
+    "rff-arx",
+    "n4sid",
+    "gru",
+    "pscm-joint",
+    "pscm-cond",
+];
+
 /// Fast settings for tests that only exercise plumbing.
 const SMALL: [&str; 6] = ["--num-freqs", "200", "--p", "8", "--past", "10"];
 
@@ -230,18 +241,7 @@ fn same_seed_same_bits_other_seed_other_features() {
         .iter()
         .map(|m| m["name"].as_str().unwrap())
         .collect();
-    assert_eq!(
-        names,
-        [
-            "last-obs",
-            "arx",
-            "rff-arx",
-            "n4sid",
-            "gru",
-            "pscm-joint",
-            "pscm-cond"
-        ]
-    );
+    assert_eq!(names, UNREFINED_MODELS);
     assert_eq!(v["horizons"].as_array().unwrap().len(), 10);
     for m in v["models"].as_array().unwrap() {
         assert_eq!(m["mse"].as_array().unwrap().len(), 10);
@@ -324,18 +324,7 @@ fn demo_writes_report_and_models() {
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let models = report["models"].as_array().unwrap();
     let names: Vec<&str> = models.iter().map(|m| m["name"].as_str().unwrap()).collect();
-    assert_eq!(
-        names,
-        [
-            "last-obs",
-            "arx",
-            "rff-arx",
-            "n4sid",
-            "gru",
-            "pscm-joint",
-            "pscm-cond"
-        ]
-    );
+    assert_eq!(names, UNREFINED_MODELS);
     // The joint PSCM beats last-observation from horizon 3 on (the demo's point).
     let mse = |i: usize| -> Vec<f64> {
         models[i]["mse"]

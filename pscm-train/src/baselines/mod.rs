@@ -120,9 +120,8 @@ pub(crate) fn validation_score(
     d_o: usize,
     k: usize,
 ) -> Option<f64> {
-    let mse = Protocol::from_training(fit_set, d_o, k)
-        .mse(model, val_set)
+    let score = Protocol::from_training(fit_set, d_o, k)
+        .mean_mse(model, val_set)
         .ok()?;
-    let score = mse.iter().sum::<f64>() / k as f64;
     score.is_finite().then_some(score)
 }
