@@ -15,6 +15,13 @@ pub const STATE_CAPACITY: usize = pscm_core::filter::HOST_STATE_CAPACITY;
 pub const SCRATCH_CAPACITY: usize = pscm_core::filter::HOST_SCRATCH_CAPACITY;
 /// Identical observations in a row that make a sensor "stuck".
 pub const STUCK_TICKS: usize = 5;
+/// Largest observation or action dimension the firmware's fixed buffers hold.
+pub const MAX_DIM: usize = 32;
+/// Largest `k·d_o` or `k·d_a` (a forecast, a plan) the firmware's fixed buffers hold.
+pub const MAX_FORECAST: usize = 512;
+
+/// A sample-sized buffer: fixed capacity, no heap (firmware authors copy this loop).
+type Sample<T> = heapless::Vec<T, MAX_DIM>;
 
 /// Why a tick was skipped.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -31,6 +38,36 @@ pub enum Fault {
     BadAction,
     /// The core refused the step (the state is unchanged).
     Core(Error),
+}
+
+impl Fault {
+    /// A short name of the kind of fault (counts and CSV status columns).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Fault::Dropped => "dropped",
+            Fault::NonFinite(_) => "non-finite",
+            Fault::OutOfRange(_) => "out-of-range",
+            Fault::Stuck => "stuck",
+            Fault::BadAction => "bad-action",
+            Fault::Core(_) => "core",
+        }
+    }
+}
+
+impl std::fmt::Display for Fault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Fault::Dropped => write!(f, "no observation arrived"),
+            Fault::NonFinite(i) => write!(f, "observation {i} is NaN or infinite"),
+            Fault::OutOfRange(i) => write!(
+                f,
+                "observation {i} leaves the plausible range (the training range widened by half)"
+            ),
+            Fault::Stuck => write!(f, "the observation has not changed for {STUCK_TICKS} ticks"),
+            Fault::BadAction => write!(f, "the action is NaN or infinite"),
+            Fault::Core(e) => write!(f, "the core refused the step: {e}"),
+        }
+    }
 }
 
 /// Why the firmware did not start.
@@ -52,6 +89,15 @@ pub enum BootError {
     },
     /// The blob does not load.
     Blob(Error),
+    /// A dimension exceeds the firmware's fixed buffers.
+    Capacity {
+        /// Which dimension.
+        what: &'static str,
+        /// The model's.
+        needed: usize,
+        /// The firmware's.
+        available: usize,
+    },
 }
 
 impl std::fmt::Display for BootError {
@@ -66,6 +112,14 @@ impl std::fmt::Display for BootError {
                 "model needs {needed} bytes of RAM, the budget is {available}"
             ),
             BootError::Blob(e) => write!(f, "blob refused: {e}"),
+            BootError::Capacity {
+                what,
+                needed,
+                available,
+            } => write!(
+                f,
+                "the model's {what} = {needed} exceeds the firmware's buffers ({available})"
+            ),
         }
     }
 }
@@ -111,22 +165,28 @@ pub fn ram_needed<S>(model: &ModelRef<'_>) -> usize {
 }
 
 /// The controller firmware in precision `S` (`f32` on a device, [`crate::counted::Counted`]
-/// to count operations).
+/// to count operations). Every buffer has a fixed capacity: a tick allocates nothing.
 pub struct Firmware<'a, S: Real> {
     model: ModelRef<'a>,
     state: Box<State<S, STATE_CAPACITY, SCRATCH_CAPACITY>>,
-    lo: Vec<f32>,
-    hi: Vec<f32>,
-    last_obs: Vec<f32>,
+    lo: Sample<f32>,
+    hi: Sample<f32>,
+    last_obs: Sample<f32>,
     /// The last observation the filter took (models of increments feed `o_t − level`).
-    level: Option<Vec<f32>>,
+    level: Option<Sample<f32>>,
     same: usize,
     /// Ticks run.
     pub ticks: u64,
 }
 
+/// `xs` converted into a fixed-capacity buffer (`xs` fits: checked at boot).
+fn convert<T: Copy, U, const N: usize>(xs: &[T], f: impl Fn(T) -> U) -> heapless::Vec<U, N> {
+    xs.iter().take(N).map(|&x| f(x)).collect()
+}
+
 impl<'a, S: Real> Firmware<'a, S> {
-    /// Loads the blob from flash and checks the RAM budget; refuses to start on any error.
+    /// Loads the blob from flash and checks the RAM budget and the buffers; refuses to start
+    /// on any error.
     pub fn boot(flash: &'a [u8], ram_budget: usize) -> Result<Self, BootError> {
         let model = blob::load(flash).map_err(BootError::Blob)?;
         let needed = ram_needed::<S>(&model);
@@ -136,21 +196,38 @@ impl<'a, S: Real> Firmware<'a, S> {
                 available: ram_budget,
             });
         }
+        let d = model.dims();
+        for (what, needed, available) in [
+            ("d_o", d.d_o, MAX_DIM),
+            ("d_a", d.d_a, MAX_DIM),
+            ("k·d_o", d.k * d.d_o, MAX_FORECAST),
+            ("k·d_a", d.k * d.d_a, MAX_FORECAST),
+        ] {
+            if needed > available {
+                return Err(BootError::Capacity {
+                    what,
+                    needed,
+                    available,
+                });
+            }
+        }
         let state = Box::new(State::initial(&model).map_err(BootError::Blob)?);
         let p = model.parts();
-        let d = model.dims();
-        let (mut lo, mut hi) = (vec![0.0f32; d.d_o], vec![0.0f32; d.d_o]);
+        let (mut lo, mut hi) = (Sample::new(), Sample::new());
         for i in 0..d.d_o {
             let (a, b) = (p.obs_min.get::<f32>(i), p.obs_max.get::<f32>(i));
             let margin = 0.5 * (b - a).abs().max(1e-6);
-            (lo[i], hi[i]) = (a - margin, b + margin);
+            // Capacity checked above.
+            let _ = (lo.push(a - margin), hi.push(b + margin));
         }
+        let mut last_obs = Sample::new();
+        last_obs.extend((0..d.d_o).map(|_| f32::NAN));
         Ok(Firmware {
             model,
             state,
             lo,
             hi,
-            last_obs: vec![f32::NAN; d.d_o],
+            last_obs,
             level: None,
             same: 0,
             ticks: 0,
@@ -171,56 +248,74 @@ impl<'a, S: Real> Firmware<'a, S> {
     /// holds the state.
     pub fn tick(&mut self, action: &[f32], obs: Option<&[f32]>) -> Result<(), Fault> {
         self.ticks += 1;
-        if action.iter().any(|a| !a.is_finite()) {
+        let d = self.model.dims();
+        if action.len() != d.d_a || action.iter().any(|a| !a.is_finite()) {
             return Err(Fault::BadAction);
         }
         let Some(obs) = obs else {
             return Err(Fault::Dropped);
         };
+        if obs.len() != d.d_o {
+            return Err(Fault::Core(Error::InputLength {
+                input: "observation",
+                expected: d.d_o,
+                found: obs.len(),
+            }));
+        }
         if let Some(i) = obs.iter().position(|o| !o.is_finite()) {
             return Err(Fault::NonFinite(i));
         }
         // What the filter takes: the observation, or for a model of increments its change
         // since the last observation taken (0 at the first); the range check applies to it.
-        let input: Vec<f32> = match (&self.level, self.model.parts().increments) {
+        let input: Sample<f32> = match (&self.level, self.model.parts().increments) {
             (Some(level), true) => obs.iter().zip(level).map(|(o, l)| o - l).collect(),
-            (None, true) => vec![0.0; obs.len()],
-            (_, false) => obs.to_vec(),
+            (None, true) => obs.iter().map(|_| 0.0).collect(),
+            (_, false) => convert(obs, |x| x),
         };
-        if let Some(i) = (0..input.len().min(self.lo.len()))
-            .find(|&i| input[i] < self.lo[i] || input[i] > self.hi[i])
+        if let Some(i) = (0..input.len()).find(|&i| input[i] < self.lo[i] || input[i] > self.hi[i])
         {
             return Err(Fault::OutOfRange(i));
         }
-        let unchanged = obs.len() == self.last_obs.len()
-            && obs
-                .iter()
-                .zip(&self.last_obs)
-                .all(|(a, b)| a.to_bits() == b.to_bits());
+        let unchanged = obs
+            .iter()
+            .zip(&self.last_obs)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
         self.same = if unchanged { self.same + 1 } else { 0 };
-        self.last_obs.clear();
-        self.last_obs.extend_from_slice(obs);
+        self.last_obs = convert(obs, |x| x);
         if self.same + 1 >= STUCK_TICKS {
             return Err(Fault::Stuck);
         }
-        let a: Vec<S> = action.iter().map(|&x| S::from_f32(x)).collect();
-        let o: Vec<S> = input.iter().map(|&x| S::from_f32(x)).collect();
+        let a: Sample<S> = convert(action, S::from_f32);
+        let o: Sample<S> = convert(&input, S::from_f32);
         step(&self.model, &mut self.state, &a, &o).map_err(Fault::Core)?;
-        self.level = Some(obs.to_vec());
+        self.level = Some(convert(obs, |x| x));
         Ok(())
     }
 
     /// The k-step forecast for the planned actions (`k·d_a`), into `out` (`k·d_o`). A model
     /// of increments sums its forecasts onto the last observation taken (and needs one).
     pub fn forecast(&self, plan: &[f32], out: &mut [f32]) -> Result<(), Error> {
-        let plan: Vec<S> = plan.iter().map(|&x| S::from_f32(x)).collect();
-        let mut o = vec![S::ZERO; out.len()];
+        let d = self.model.dims();
+        for (input, expected, found) in [
+            ("planned actions", d.k * d.d_a, plan.len()),
+            ("forecast output", d.k * d.d_o, out.len()),
+        ] {
+            if found != expected {
+                return Err(Error::InputLength {
+                    input,
+                    expected,
+                    found,
+                });
+            }
+        }
+        let plan: heapless::Vec<S, MAX_FORECAST> = convert(plan, S::from_f32);
+        let mut o: heapless::Vec<S, MAX_FORECAST> = out.iter().map(|_| S::ZERO).collect();
         forecast(&self.model, &self.state, &plan, &mut o)?;
         if self.model.parts().increments {
             let level = self.level.as_ref().ok_or(Error::InvalidParameter {
                 name: "level (a model of increments forecasts after its first observation)",
             })?;
-            let level: Vec<S> = level.iter().map(|&x| S::from_f32(x)).collect();
+            let level: Sample<S> = convert(level, S::from_f32);
             pscm_core::increments::integrate(&level, &mut o);
         }
         for (y, v) in out.iter_mut().zip(&o) {

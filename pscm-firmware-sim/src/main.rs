@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use pscm_firmware_sim::firmware::{Fault, Firmware, Flash};
+use pscm_firmware_sim::firmware::{Firmware, Flash};
 use pscm_firmware_sim::profiles::{self, Profile};
 use pscm_firmware_sim::sim;
 use pscm_train::data::Dataset;
@@ -34,7 +34,7 @@ enum Command {
         #[arg(long)]
         profile_file: Option<PathBuf>,
         /// Control rate in Hz.
-        #[arg(long, default_value_t = 100.0)]
+        #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
         rate: f64,
         /// Count one forecast per tick in the CPU share.
         #[arg(long)]
@@ -78,6 +78,9 @@ enum Command {
         /// Seed of the fault injection.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Exit non-zero when more than this share of ticks fault (or when every tick does).
+        #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+        max_fault_share: f64,
         /// Flash region size in bytes.
         #[arg(long, default_value_t = 8 << 20)]
         flash: usize,
@@ -99,7 +102,21 @@ enum Command {
         /// Seed of the actions.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Exit non-zero when more than this share of ticks fault (clean data: none should).
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        max_fault_share: f64,
+        /// Print no progress bar (it is also off when stderr is not a terminal).
+        #[arg(long)]
+        quiet: bool,
     },
+}
+
+/// `println!` that returns an error instead of panicking when stdout is closed (e.g. piped
+/// into `head`); `main` turns a broken pipe into a quiet exit.
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    };
 }
 
 fn read(path: &Path) -> Result<Vec<u8>> {
@@ -108,8 +125,7 @@ fn read(path: &Path) -> Result<Vec<u8>> {
 
 fn main() {
     if let Err(e) = run(Cli::parse()) {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
+        pscm_train::output::exit_with(&e);
     }
 }
 
@@ -123,6 +139,11 @@ fn run(cli: Cli) -> Result<()> {
             with_forecast,
             json,
         } => {
+            if !(rate > 0.0 && rate.is_finite()) {
+                bail!(
+                    "--rate {rate}: the control rate must be a positive number of ticks per second"
+                );
+            }
             let bytes = read(&blob)?;
             let budget =
                 sim::budget(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", blob.display()))?;
@@ -149,25 +170,31 @@ fn run(cli: Cli) -> Result<()> {
                 .map(|p| budget.on(p, rate, with_forecast))
                 .collect();
             if json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::json!({ "budget": budget, "rate_hz": rate, "profiles": fits })
-                );
+                )?;
                 return Ok(());
             }
             let s = &budget.step;
             let f = &budget.forecast;
-            println!(
+            outln!(
                 "{}: flash {} B, RAM {} B (f32 state + scratch)",
                 blob.display(),
                 budget.flash,
                 budget.ram
-            );
-            println!(
+            )?;
+            outln!(
                 "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
-                "per", "mul-add", "add", "div", "sqrt", "sin/cos", "regen. freq"
-            );
-            println!(
+                "per",
+                "mul-add",
+                "add",
+                "div",
+                "sqrt",
+                "sin/cos",
+                "regen. freq"
+            )?;
+            outln!(
                 "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
                 "step",
                 s.mac(),
@@ -176,8 +203,8 @@ fn run(cli: Cli) -> Result<()> {
                 s.sqrt,
                 s.trig,
                 budget.normals_step
-            );
-            println!(
+            )?;
+            outln!(
                 "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
                 "forecast",
                 f.mac(),
@@ -186,22 +213,27 @@ fn run(cli: Cli) -> Result<()> {
                 f.sqrt,
                 f.trig,
                 budget.normals_forecast
-            );
-            println!(
+            )?;
+            outln!(
                 "at {rate} Hz{}:",
                 if with_forecast {
                     ", one step and one forecast per tick"
                 } else {
                     ", one step per tick"
                 }
-            );
-            println!(
+            )?;
+            outln!(
                 "{:<16}{:>12}{:>14}{:>11}{:>7}{:>7}",
-                "profile", "µs/step", "µs/forecast", "CPU share", "flash", "RAM"
-            );
+                "profile",
+                "µs/step",
+                "µs/forecast",
+                "CPU share",
+                "flash",
+                "RAM"
+            )?;
             for fit in &fits {
                 let yes = |b: bool| if b { "fits" } else { "NO" };
-                println!(
+                outln!(
                     "{:<16}{:>12.1}{:>14.1}{:>10.1}%{:>7}{:>7}",
                     fit.profile,
                     fit.step_us,
@@ -209,7 +241,7 @@ fn run(cli: Cli) -> Result<()> {
                     100.0 * fit.cpu_share,
                     yes(fit.flash_fits),
                     yes(fit.ram_fits)
-                );
+                )?;
             }
             Ok(())
         }
@@ -223,14 +255,24 @@ fn run(cli: Cli) -> Result<()> {
             let bytes = read(&blob)?;
             let reference = Model::load(&model.join("model.json"))?;
             let ds = Dataset::load(&data)?;
+            ds.check_dims(
+                reference.dims.d_o,
+                reference.dims.d_a,
+                &format!("the model {}", model.display()),
+            )?;
             let trajs = ds.select(&test)?;
+            ds.check_min_len(
+                &trajs,
+                pscm_train::eval::BURN_IN + reference.dims.k,
+                "conformance (burn-in 10 + k)",
+            )?;
             let report =
                 sim::conform(&bytes, &reference, &trajs).map_err(|e| anyhow::anyhow!("{e}"))?;
             if json {
-                println!("{}", serde_json::to_string(&report)?);
+                outln!("{}", serde_json::to_string(&report)?)?;
             } else {
                 let row = |label: &str, v: &[f64], pct: bool| {
-                    println!(
+                    outln!(
                         "{label:<22}{}",
                         v.iter()
                             .map(|x| if pct {
@@ -241,33 +283,35 @@ fn run(cli: Cli) -> Result<()> {
                             .collect::<String>()
                     )
                 };
-                println!(
+                outln!(
                     "{} ({} weights) against {} on {} steps",
                     blob.display(),
                     report.weights,
                     model.display(),
                     report.steps
-                );
-                println!(
+                )?;
+                outln!(
                     "{:<22}{}",
                     "horizon",
                     (1..=report.mse_reference.len())
                         .map(|h| format!("{h:>10}"))
                         .collect::<String>()
-                );
-                row("MSE f64 reference", &report.mse_reference, false);
-                row("MSE device", &report.mse_device, false);
-                row("relative change %", &report.mse_relative_change, true);
-                println!(
+                )?;
+                row("MSE f64 reference", &report.mse_reference, false)?;
+                row("MSE device", &report.mse_device, false)?;
+                row("relative change %", &report.mse_relative_change, true)?;
+                outln!(
                     "state error (relative): max {:.3e}, mean {:.3e}; forecast difference max {:.3e}",
-                    report.state_error_max, report.state_error_mean, report.forecast_error_max
-                );
-                println!(
+                    report.state_error_max,
+                    report.state_error_mean,
+                    report.forecast_error_max
+                )?;
+                outln!(
                     "tolerances: MSE change ≤ {} %, mean state error ≤ {:e} → {}",
                     100.0 * report.mse_tolerance,
                     report.state_tolerance,
                     if report.pass { "PASS" } else { "FAIL" }
-                );
+                )?;
             }
             if !report.pass {
                 std::process::exit(1);
@@ -280,9 +324,11 @@ fn run(cli: Cli) -> Result<()> {
             test,
             inject,
             seed,
+            max_fault_share,
             flash,
             ram,
         } => {
+            check_share(max_fault_share)?;
             let bytes = read(&blob)?;
             let flash = Flash::program(flash, &bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
             let ds = Dataset::load(&data)?;
@@ -348,7 +394,7 @@ fn run(cli: Cli) -> Result<()> {
                     }
                     let status = match fw.tick(&a, if drop { None } else { Some(&o) }) {
                         Ok(()) => "ok".to_string(),
-                        Err(f) => fault_name(&f),
+                        Err(f) => f.kind().to_string(),
                     };
                     *counts.entry(status.clone()).or_default() += 1;
                     if i + d.k < len {
@@ -372,46 +418,72 @@ fn run(cli: Cli) -> Result<()> {
                     .collect::<Vec<_>>()
                     .join(", ")
             );
-            Ok(())
+            let ticks: u64 = counts.values().sum();
+            let faults = ticks - counts.get("ok").copied().unwrap_or(0);
+            verdict(sim::fault_verdict(faults, ticks, max_fault_share))
         }
         Command::Soak {
             blob,
             model,
             ticks,
             seed,
+            max_fault_share,
+            quiet,
         } => {
+            check_share(max_fault_share)?;
             let bytes = read(&blob)?;
             let reference = Model::load(&model.join("model.json"))?;
             let start = std::time::Instant::now();
-            let r =
-                sim::soak(&bytes, &reference, ticks, seed).map_err(|e| anyhow::anyhow!("{e}"))?;
-            println!(
-                "{} ticks in {:.1} s: faults {} {:?}, non-finite {}, max ‖q‖ {:.4}, drift against f64: final {:.3e}, mean {:.3e}, max {:.3e} ({} ticks above 1e-3)",
+            let bar = indicatif::ProgressBar::new(ticks);
+            if quiet {
+                bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+            } else {
+                bar.set_style(
+                    indicatif::ProgressStyle::with_template(
+                        "[{elapsed}] {bar:30} {pos}/{len} ticks (about {eta} left)",
+                    )
+                    .expect("a valid template"),
+                );
+            }
+            let r = sim::soak(&bytes, &reference, ticks, seed, &|t| bar.set_position(t))
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            bar.finish_and_clear();
+            outln!(
+                "{} ticks in {:.1} s: faults {} {:?}, plant restarts {}, non-finite {}, max ‖q‖ {:.4}, drift against f64: final {:.3e}, mean {:.3e}, max {:.3e} ({} ticks above 1e-3)",
                 r.ticks,
                 start.elapsed().as_secs_f64(),
                 r.faults,
                 r.fault_kinds,
+                r.plant_restarts,
                 r.non_finite,
                 r.max_state_norm,
                 r.final_drift,
                 r.mean_drift,
                 r.max_drift,
                 r.ticks_above_1e_3
-            );
-            Ok(())
+            )?;
+            verdict(sim::fault_verdict(r.faults, r.ticks, max_fault_share))
         }
     }
 }
 
-fn fault_name(f: &Fault) -> String {
-    match f {
-        Fault::Dropped => "dropped".into(),
-        Fault::NonFinite(_) => "non-finite".into(),
-        Fault::OutOfRange(_) => "out-of-range".into(),
-        Fault::Stuck => "stuck".into(),
-        Fault::BadAction => "bad-action".into(),
-        Fault::Core(e) => format!("core: {e}"),
+/// Prints the summary line of [`sim::fault_verdict`] on stderr; a failed verdict is an error.
+fn verdict(v: std::result::Result<String, String>) -> Result<()> {
+    match v {
+        Ok(line) => {
+            eprintln!("{line}");
+            Ok(())
+        }
+        Err(line) => bail!("{line}"),
     }
+}
+
+/// Checks a `--max-fault-share`.
+fn check_share(share: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&share) {
+        bail!("--max-fault-share {share}: must be a share of ticks in [0, 1]");
+    }
+    Ok(())
 }
 
 /// `nan:0.01,drop:0.02` → [("nan", 0.01), ("drop", 0.02)].

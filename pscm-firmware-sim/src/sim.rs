@@ -6,8 +6,9 @@ use crate::firmware::{BootError, Fault, Firmware};
 use crate::profiles::Profile;
 use pscm_core::{HostState, Storage, blob};
 use pscm_train::data::Trajectory;
-use pscm_train::eval::relative_error;
+use pscm_train::eval::{BURN_IN, EvalError, Forecaster, Protocol, relative_error};
 use pscm_train::model::Model;
+use pscm_train::synth::SynthConfig;
 use serde::Serialize;
 
 /// Operations of one step and one forecast, counted on the device path.
@@ -136,52 +137,97 @@ pub struct Conformance {
     pub steps: usize,
 }
 
-/// Runs the firmware (f32, from the blob) and the f64 reference side by side over `trajs`,
-/// with the paper's protocol for the forecasts (burn-in 10, clamp to the training range).
+/// The firmware as a forecaster of the evaluation protocol: it boots from the blob for each
+/// trajectory, ticks through it and forecasts at every window, exactly as on a device. A
+/// refused tick is an error (conformance runs on clean data).
+pub struct FirmwareForecaster<'a> {
+    /// The blob bytes.
+    pub blob: &'a [u8],
+}
+
+impl Forecaster for FirmwareForecaster<'_> {
+    fn forecasts(
+        &self,
+        traj: &Trajectory,
+        burn_in: usize,
+        visit: &mut dyn FnMut(usize, &[f64]),
+    ) -> Result<(), EvalError> {
+        let refused = |step: usize, why: String| EvalError::Refused {
+            id: traj.id,
+            step,
+            why,
+        };
+        let mut fw: Firmware<'_, f32> =
+            Firmware::boot(self.blob, usize::MAX).map_err(|e| refused(0, e.to_string()))?;
+        let d = fw.model().dims();
+        let (k, d_o, d_a) = (d.k, d.d_o, d.d_a);
+        let len = traj.len(d_o);
+        let (mut out, mut out64) = (vec![0.0f32; k * d_o], vec![0.0f64; k * d_o]);
+        let f32s = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<f32>>();
+        let (obs, act) = (f32s(&traj.obs), f32s(&traj.act));
+        for i in 0..len {
+            if i >= burn_in && i + k <= len {
+                fw.forecast(&act[i * d_a..(i + k) * d_a], &mut out)
+                    .map_err(|e| refused(i, e.to_string()))?;
+                out64.iter_mut().zip(&out).for_each(|(a, &b)| *a = b as f64);
+                visit(i, &out64);
+            }
+            fw.tick(
+                &act[i * d_a..(i + 1) * d_a],
+                Some(&obs[i * d_o..(i + 1) * d_o]),
+            )
+            .map_err(|f| refused(i, f.to_string()))?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs the firmware (f32, from the blob) and the f64 reference side by side over `trajs`:
+/// the k-step MSE of both by the evaluation protocol of the reference model
+/// ([`Protocol::for_model`], the one `eval` uses), and the relative state and forecast
+/// differences step by step.
 pub fn conform(
     blob_bytes: &[u8],
     reference: &Model,
     trajs: &[&Trajectory],
 ) -> Result<Conformance, String> {
     let header = blob::parse_header(blob_bytes).map_err(|e| e.to_string())?;
+    let device = blob::load(blob_bytes).map_err(|e| format!("the blob does not load: {e}"))?;
     let core = reference.as_core().map_err(|e| e.to_string())?;
     let d = core.dims();
+    if device.dims() != d {
+        return Err(format!(
+            "the blob and the model differ: blob {}, model {}",
+            describe(&device.dims()),
+            describe(&d)
+        ));
+    }
     let (k, d_o, d_a) = (d.k, d.d_o, d.d_a);
-    let (mut se_ref, mut se_dev) = (vec![0.0; k], vec![0.0; k]);
+    let protocol = Protocol::for_model(reference);
+    let mse_reference = protocol.mse(reference, trajs).map_err(|e| e.to_string())?;
+    let mse_device = protocol
+        .mse(&FirmwareForecaster { blob: blob_bytes }, trajs)
+        .map_err(|e| e.to_string())?;
     let (mut worst, mut sum, mut steps, mut f_worst) = (0.0f64, 0.0f64, 0usize, 0.0f64);
     for t in trajs {
         let mut fw: Firmware<'_, f32> =
             Firmware::boot(blob_bytes, usize::MAX).map_err(|e| e.to_string())?;
         let mut sr: Box<HostState> =
             Box::new(HostState::initial(&core).map_err(|e| e.to_string())?);
-        let len = t.len(d_o);
         let fed = t.filter_input(d_o, core.parts().increments);
-        let (mut wr, mut wd, mut n) = (vec![0.0; k], vec![0.0; k], 0usize);
         let (mut out_ref, mut out_dev) = (vec![0.0f64; k * d_o], vec![0.0f32; k * d_o]);
-        for i in 0..len {
-            if i >= pscm_train::eval::BURN_IN && i + k <= len {
+        for i in 0..t.len(d_o) {
+            if i >= BURN_IN && i + k <= t.len(d_o) {
                 let plan = &t.act[i * d_a..(i + k) * d_a];
                 pscm_core::forecast(&core, &*sr, plan, &mut out_ref).map_err(|e| e.to_string())?;
                 if core.parts().increments {
-                    let last = &t.obs[(i - 1) * d_o..i * d_o];
-                    pscm_core::increments::integrate(last, &mut out_ref);
+                    pscm_core::increments::integrate(&t.obs[(i - 1) * d_o..i * d_o], &mut out_ref);
                 }
                 let plan32: Vec<f32> = plan.iter().map(|&x| x as f32).collect();
                 fw.forecast(&plan32, &mut out_dev)
                     .map_err(|e| e.to_string())?;
-                let (mut diff, mut norm) = (0.0, 0.0);
-                for h in 0..k {
-                    for c in 0..d_o {
-                        let truth = t.obs[(i + h) * d_o + c];
-                        let (r, dv) = (out_ref[h * d_o + c], out_dev[h * d_o + c] as f64);
-                        wr[h] += (r - truth).powi(2);
-                        wd[h] += (dv - truth).powi(2);
-                        diff += (r - dv).powi(2);
-                        norm += r * r;
-                    }
-                }
-                f_worst = f_worst.max((diff / norm.max(f64::MIN_POSITIVE)).sqrt());
-                n += 1;
+                let dev: Vec<f64> = out_dev.iter().map(|&x| x as f64).collect();
+                f_worst = f_worst.max(relative_error(&out_ref, &dev));
             }
             let a = &t.act[i * d_a..(i + 1) * d_a];
             let o = &t.obs[i * d_o..(i + 1) * d_o];
@@ -191,21 +237,18 @@ pub fn conform(
                 a.iter().map(|&x| x as f32).collect(),
                 o.iter().map(|&x| x as f32).collect(),
             );
-            fw.tick(&a32, Some(&o32))
-                .map_err(|f| format!("trajectory {}, step {i}: {f:?}", t.id))?;
+            fw.tick(&a32, Some(&o32)).map_err(|f| {
+                format!(
+                    "trajectory {}, step {i}: the firmware refused the sample: {f}",
+                    t.id
+                )
+            })?;
             let rel = relative_error(sr.as_slice(), fw.state());
             worst = worst.max(rel);
             sum += rel;
             steps += 1;
         }
-        for h in 0..k {
-            se_ref[h] += wr[h] / n.max(1) as f64;
-            se_dev[h] += wd[h] / n.max(1) as f64;
-        }
     }
-    let m = trajs.len().max(1) as f64;
-    let mse_reference: Vec<f64> = se_ref.iter().map(|x| x / m).collect();
-    let mse_device: Vec<f64> = se_dev.iter().map(|x| x / m).collect();
     let mse_relative_change: Vec<f64> = mse_reference
         .iter()
         .zip(&mse_device)
@@ -230,6 +273,22 @@ pub fn conform(
     })
 }
 
+/// `d_o=…, d_a=…, k=…, p=…` of a model's dimensions.
+fn describe(d: &pscm_core::Dims) -> String {
+    format!(
+        "d_o={}, d_a={}, k={}, p={}, p_o={}, p_a={}, p_fa={}",
+        d.d_o, d.d_a, d.k, d.p, d.p_o, d.p_a, d.p_fa
+    )
+}
+
+/// |x1| above which the synthetic system has left the attractor its data come from. Besides
+/// the small attractor (|x1| < 2.4 over 10^6 steps of U(−0.5, 0.5) actions) the system has a
+/// second, large limit cycle (|x1| ≈ 4.9, |x2| ≈ 240) that no generated trajectory visits
+/// (they are 100 steps long); a long live run falls into it (seed 0: at tick 340,677, the same
+/// tick at 10, 100 and 1000 RK4 sub-steps, so it is the system's, not the integrator's) and
+/// never leaves.
+pub const SYNTH_ESCAPE: f64 = 3.0;
+
 /// What a soak run saw.
 #[derive(Clone, Debug, Serialize)]
 pub struct Soak {
@@ -239,6 +298,8 @@ pub struct Soak {
     pub faults: u64,
     /// The faults by kind.
     pub fault_kinds: std::collections::BTreeMap<String, u64>,
+    /// Times the live system was restarted after leaving its attractor ([`SYNTH_ESCAPE`]).
+    pub plant_restarts: u64,
     /// Largest ‖q‖ of the device state.
     pub max_state_norm: f64,
     /// Relative distance of the device state from the f64 reference at the end.
@@ -253,9 +314,27 @@ pub struct Soak {
     pub non_finite: bool,
 }
 
+/// The synthetic system's start state as the generator draws it: 50 warm-up steps from rest.
+fn synth_start(rng: &mut impl rand::Rng) -> [f64; 2] {
+    let mut x = [0.0, 0.0];
+    for _ in 0..SynthConfig::default().warmup {
+        x = pscm_train::synth::advance(x, rng.random_range(-0.5..0.5), 10);
+    }
+    x
+}
+
 /// Drives the firmware with the synthetic system generated live (actions U(−0.5, 0.5)),
-/// next to the f64 reference, for `ticks` ticks. The model must have d_o = d_a = 1.
-pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Result<Soak, String> {
+/// next to the f64 reference, for `ticks` ticks. The model must have d_o = d_a = 1. When the
+/// system leaves the attractor its data come from (|x1| > [`SYNTH_ESCAPE`]) it is restarted
+/// as the generator starts a trajectory; the firmware and the reference run on unchanged.
+/// `progress(ticks done)` is called every 10,000 ticks.
+pub fn soak(
+    blob_bytes: &[u8],
+    reference: &Model,
+    ticks: u64,
+    seed: u64,
+    progress: &dyn Fn(u64),
+) -> Result<Soak, String> {
     use rand::{Rng, SeedableRng};
     let core = reference.as_core().map_err(|e| e.to_string())?;
     if (core.dims().d_o, core.dims().d_a) != (1, 1) {
@@ -272,6 +351,7 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
         ticks,
         faults: 0,
         fault_kinds: Default::default(),
+        plant_restarts: 0,
         max_state_norm: 0.0,
         final_drift: 0.0,
         max_drift: 0.0,
@@ -279,9 +359,16 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
         ticks_above_1e_3: 0,
         non_finite: false,
     };
-    for _ in 0..ticks {
+    for tick in 0..ticks {
+        if tick % 10_000 == 0 {
+            progress(tick);
+        }
         let u: f64 = rng.random_range(-0.5..0.5);
         x = pscm_train::synth::advance(x, u, 10);
+        if x[0].abs() > SYNTH_ESCAPE {
+            x = synth_start(&mut rng);
+            report.plant_restarts += 1;
+        }
         match fw.tick(&[u as f32], Some(&[x[0] as f32])) {
             // The reference takes the same update; on a refused tick both hold their state.
             Ok(()) => {
@@ -295,7 +382,7 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
             }
             Err(f) => {
                 report.faults += 1;
-                *report.fault_kinds.entry(format!("{f:?}")).or_default() += 1;
+                *report.fault_kinds.entry(f.kind().to_string()).or_default() += 1;
             }
         }
         let q = fw.state();
@@ -309,4 +396,20 @@ pub fn soak(blob_bytes: &[u8], reference: &Model, ticks: u64, seed: u64) -> Resu
         report.final_drift = drift;
     }
     Ok(report)
+}
+
+/// The exit rule of `run` and `soak`: the run fails when more than `max_share` of its ticks
+/// faulted, or when every tick did. `Err` carries the summary line.
+pub fn fault_verdict(faults: u64, ticks: u64, max_share: f64) -> Result<String, String> {
+    let share = faults as f64 / ticks.max(1) as f64;
+    let line = format!(
+        "{faults} of {ticks} ticks faulted ({:.3} %; allowed {:.3} %)",
+        100.0 * share,
+        100.0 * max_share
+    );
+    if (ticks > 0 && faults == ticks) || share > max_share {
+        Err(format!("FAIL: {line}"))
+    } else {
+        Ok(format!("PASS: {line}"))
+    }
 }

@@ -188,6 +188,16 @@ impl Config {
                 );
             }
         }
+        if let (Some(c), Some(_)) = (self.state_norm_clamp, &self.refine) {
+            // The refinement's forward pass and its exact gradient follow the filter without
+            // the clamp; refining a clamped filter would optimise a different model.
+            return fail(
+                "state_norm_clamp",
+                c.to_string(),
+                "cannot be combined with refinement (the BPTT gradient does not model the \
+                 clamp): drop --state-norm-clamp or --refine",
+            );
+        }
         if let Some(c) = self.state_norm_clamp {
             if !(c > 0.0 && c.is_finite()) {
                 return fail(
@@ -203,5 +213,25 @@ impl Config {
     /// Minimum trajectory length for training: one window needs L + k + 1 steps.
     pub fn min_train_len(&self) -> usize {
         self.past + self.horizon + 1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refinement_with_a_state_norm_clamp_is_refused() {
+        let clamped = Config {
+            state_norm_clamp: Some(10.0),
+            ..Config::default()
+        };
+        clamped.check().unwrap();
+        let refined = Config {
+            refine: Some(crate::refine::RefineConfig::default()),
+            ..clamped
+        };
+        let e = refined.check().unwrap_err().to_string();
+        assert!(e.contains("cannot be combined with refinement"), "{e}");
     }
 }

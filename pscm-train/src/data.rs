@@ -9,6 +9,12 @@ use std::collections::BTreeSet;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+/// Largest magnitude a cell may have. Squares of such values (≤ 1e30) and their sums over
+/// up to 10^8 rows stay inside the f32 range the device computes in, and the f64 statistics
+/// (mean, variance, standardisation) keep their digits; larger values are almost always a
+/// unit or logging error, and would train a model that gives NaN on the device.
+pub const MAX_MAGNITUDE: f64 = 1e15;
+
 /// One trajectory: T steps of (a_t, o_t), row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Trajectory {
@@ -192,6 +198,18 @@ pub enum DataError {
         /// Why (e.g. `training with L=20, k=10`).
         purpose: String,
     },
+    /// Two selections of one file that must be disjoint share trajectories.
+    #[error(
+        "{path}: {which} share trajectories {shared}: held-out trajectories must not be trained on or chosen on (pass --allow-overlap to go on, with a warning)"
+    )]
+    Overlap {
+        /// The file.
+        path: String,
+        /// The two selections, e.g. "the training ids `0-9` and the validation ids `5-12`".
+        which: String,
+        /// The shared ids, as ranges.
+        shared: String,
+    },
     /// Two files to be used together differ in dimensions.
     #[error("{what}: dimensions differ: d_o={a_o}, d_a={a_a} versus d_o={b_o}, d_a={b_a}")]
     DimensionMismatch {
@@ -263,15 +281,26 @@ impl Dataset {
         let mut records = reader.records();
         let csv_err = |e: csv::Error| {
             let line = e.position().map(|p| p.line()).unwrap_or(0);
+            let message = e.to_string();
             match e.into_kind() {
                 csv::ErrorKind::Io(source) => DataError::Io {
                     path: path.to_path_buf(),
                     source,
                 },
-                other => DataError::Csv {
+                csv::ErrorKind::Utf8 { pos, err } => DataError::Csv {
+                    path: path.to_path_buf(),
+                    line: pos.map(|p| p.line()).unwrap_or(line),
+                    message: format!(
+                        "column {} is not UTF-8 text (invalid byte after {} valid bytes); \
+                         save the file as UTF-8",
+                        err.field() + 1,
+                        err.valid_up_to()
+                    ),
+                },
+                _ => DataError::Csv {
                     path: path.to_path_buf(),
                     line,
-                    message: format!("{other:?}"),
+                    message,
                 },
             }
         };
@@ -330,6 +359,13 @@ impl Dataset {
                     return Err(cell_err(
                         column,
                         "a finite number (NaN and ±inf are rejected)",
+                    ));
+                }
+                if v.abs() > MAX_MAGNITUDE {
+                    return Err(cell_err(
+                        column,
+                        "a number of magnitude at most 1e15 (larger values overflow the \
+                         statistics and the device's f32 arithmetic; rescale the column)",
                     ));
                 }
                 values.push(v);
@@ -406,6 +442,54 @@ impl Dataset {
             return Err(selection_err("selects no trajectory".into()));
         }
         Ok(chosen)
+    }
+
+    /// Checks that this file has the dimensions `d_o`, `d_a` of `what` (a model, a blob, a
+    /// second file); the error names both.
+    pub fn check_dims(&self, d_o: usize, d_a: usize, what: &str) -> Result<(), DataError> {
+        if (self.d_o, self.d_a) == (d_o, d_a) {
+            return Ok(());
+        }
+        Err(DataError::DimensionMismatch {
+            what: format!("{} and {what}", self.source),
+            a_o: self.d_o,
+            a_a: self.d_a,
+            b_o: d_o,
+            b_a: d_a,
+        })
+    }
+
+    /// Checks that selections of this file are pairwise disjoint: `sets` holds each one's role
+    /// (`training`, `validation`, `test`), its spec and its trajectories. With `allow`, an
+    /// overlap is printed as a warning on stderr instead.
+    pub fn check_disjoint(
+        &self,
+        sets: &[(&'static str, &str, &[&Trajectory])],
+        allow: bool,
+    ) -> Result<(), DataError> {
+        for (i, (a, spec_a, ta)) in sets.iter().enumerate() {
+            for (b, spec_b, tb) in &sets[i + 1..] {
+                let ids: BTreeSet<u64> = ta.iter().map(|t| t.id).collect();
+                let shared: BTreeSet<u64> = tb
+                    .iter()
+                    .map(|t| t.id)
+                    .filter(|id| ids.contains(id))
+                    .collect();
+                if shared.is_empty() {
+                    continue;
+                }
+                let err = DataError::Overlap {
+                    path: self.source.clone(),
+                    which: format!("the {a} ids `{spec_a}` and the {b} ids `{spec_b}`"),
+                    shared: format_id_ranges(&shared),
+                };
+                if !allow {
+                    return Err(err);
+                }
+                eprintln!("WARNING: {err}; the scores are not held-out figures");
+            }
+        }
+        Ok(())
     }
 
     /// Checks that every trajectory in `trajs` has at least `needed` steps.
@@ -651,6 +735,54 @@ mod tests {
             let e = Dataset::load(f.path()).unwrap_err().to_string();
             assert!(e.contains(want), "{text:?}: `{e}` lacks `{want}`");
         }
+    }
+
+    #[test]
+    fn huge_finite_values_and_non_utf8_are_refused_with_line_and_column() {
+        let f = write("traj,obs_0,act_0\n0,1,1\n0,1e300,1\n");
+        let e = Dataset::load(f.path()).unwrap_err().to_string();
+        assert!(
+            e.contains(":3: column 2 (`obs_0`): `1e300` is not a number of magnitude at most 1e15"),
+            "{e}"
+        );
+        let f = write("traj,obs_0,act_0\n0,1,-2e15\n");
+        assert!(
+            Dataset::load(f.path())
+                .unwrap_err()
+                .to_string()
+                .contains("column 3")
+        );
+        // The bound itself is accepted.
+        let f = write("traj,obs_0,act_0\n0,1e15,-1e15\n");
+        Dataset::load(f.path()).unwrap();
+        let mut f = tempfile::NamedTempFile::new().unwrap();
+        f.write_all(b"traj,obs_0,act_0\n0,1,1\n0,\xff\xfe,1\n")
+            .unwrap();
+        let e = Dataset::load(f.path()).unwrap_err().to_string();
+        assert!(
+            e.contains(":3: column 2 is not UTF-8 text") && !e.contains("Utf8"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn overlapping_selections_are_refused_or_warned() {
+        let f = write("traj,obs_0,act_0\n0,1,1\n1,1,1\n2,1,1\n");
+        let d = Dataset::load(f.path()).unwrap();
+        let (a, b, c) = (
+            d.select("0-1").unwrap(),
+            d.select("1-2").unwrap(),
+            d.select("2").unwrap(),
+        );
+        let e = d
+            .check_disjoint(&[("training", "0-1", &a), ("validation", "1-2", &b)], false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("share trajectories 1"), "{e}");
+        d.check_disjoint(&[("training", "0-1", &a), ("test", "2", &c)], false)
+            .unwrap();
+        d.check_disjoint(&[("training", "0-1", &a), ("validation", "1-2", &b)], true)
+            .unwrap();
     }
 
     #[test]

@@ -39,6 +39,44 @@ pub enum EvalError {
         /// The core's error.
         source: pscm_core::Error,
     },
+    /// A device refused a sample (the firmware's fault policy).
+    #[error("trajectory {id}, step {step}: the device refused the sample: {why}")]
+    Refused {
+        /// Trajectory id.
+        id: u64,
+        /// Step index.
+        step: usize,
+        /// The device's reason, in words.
+        why: String,
+    },
+    /// A trajectory's dimensions differ from the model's.
+    #[error(
+        "trajectory {id}: {found_o} observation and {found_a} action values do not make whole steps of the model's d_o = {d_o}, d_a = {d_a} (or the counts disagree)"
+    )]
+    Dimensions {
+        /// Trajectory id.
+        id: u64,
+        /// The model's observation dimension.
+        d_o: usize,
+        /// The model's action dimension.
+        d_a: usize,
+        /// Observation values in the trajectory.
+        found_o: usize,
+        /// Action values in the trajectory.
+        found_a: usize,
+    },
+    /// A forecaster gave a forecast of the wrong length.
+    #[error(
+        "trajectory {id}: a forecast has {found} values, the protocol expects k·d_o = {expected}"
+    )]
+    ForecastLength {
+        /// Trajectory id.
+        id: u64,
+        /// k·d_o.
+        expected: usize,
+        /// What the forecaster gave.
+        found: usize,
+    },
     /// A test trajectory is too short to give one window.
     #[error("trajectory {id} has {len} steps; evaluation needs at least burn-in + k = {needed}")]
     TooShort {
@@ -69,22 +107,28 @@ pub struct Protocol {
 impl Protocol {
     /// The protocol for a training set: clamp range from its observations.
     pub fn from_training(train: &[&Trajectory], d_o: usize, k: usize) -> Self {
-        let mut obs_min = vec![f64::INFINITY; d_o];
-        let mut obs_max = vec![f64::NEG_INFINITY; d_o];
-        for t in train {
-            for row in t.obs.chunks_exact(d_o) {
-                for i in 0..d_o {
-                    obs_min[i] = obs_min[i].min(row[i]);
-                    obs_max[i] = obs_max[i].max(row[i]);
-                }
-            }
-        }
+        let (obs_min, obs_max) = observation_range(train, d_o);
         Protocol {
             d_o,
             k,
             burn_in: BURN_IN,
             obs_min,
             obs_max,
+        }
+    }
+
+    /// The protocol a trained PSCM is scored by: its horizon, and the clamp range of the
+    /// observations it was trained on (for a model of increments, the observations' range,
+    /// not the increments'). Every command that scores a saved model builds it here, so
+    /// `eval`, `train --val`, `export --check-data` and `conform` agree with `bench`.
+    pub fn for_model(model: &Model) -> Self {
+        let (lo, hi) = model.observation_range();
+        Protocol {
+            d_o: model.dims.d_o,
+            k: model.dims.k,
+            burn_in: BURN_IN,
+            obs_min: lo.to_vec(),
+            obs_max: hi.to_vec(),
         }
     }
 
@@ -103,7 +147,12 @@ impl Protocol {
             }
             let mut sum = vec![0.0; k];
             let mut windows = 0usize;
+            let mut bad_length = None;
             model.forecasts(traj, self.burn_in, &mut |i, f| {
+                if f.len() != k * d_o {
+                    bad_length.get_or_insert(f.len());
+                    return;
+                }
                 windows += 1;
                 for h in 0..k {
                     for c in 0..d_o {
@@ -113,6 +162,13 @@ impl Protocol {
                     }
                 }
             })?;
+            if let Some(found) = bad_length {
+                return Err(EvalError::ForecastLength {
+                    id: traj.id,
+                    expected: k * d_o,
+                    found,
+                });
+            }
             for h in 0..k {
                 total[h] += sum[h] / windows.max(1) as f64;
             }
@@ -126,6 +182,21 @@ impl Protocol {
         let mse = self.mse(model, test)?;
         Ok(mse.iter().sum::<f64>() / self.k.max(1) as f64)
     }
+}
+
+/// Per-coordinate `(min, max)` of the observations of `trajs`.
+pub fn observation_range(trajs: &[&Trajectory], d_o: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut lo = vec![f64::INFINITY; d_o];
+    let mut hi = vec![f64::NEG_INFINITY; d_o];
+    for t in trajs {
+        for row in t.obs.chunks_exact(d_o) {
+            for i in 0..d_o {
+                lo[i] = lo[i].min(row[i]);
+                hi[i] = hi[i].max(row[i]);
+            }
+        }
+    }
+    (lo, hi)
 }
 
 /// Variance of the test observations, summed over coordinates (the scale of the MSE).
@@ -163,6 +234,15 @@ fn core_forecasts<S: Real, const P: usize, const W: usize>(
     let d = core.dims();
     let increments = core.parts().increments;
     let len = traj.len(d.d_o);
+    if traj.obs.len() != len * d.d_o || traj.act.len() != len * d.d_a {
+        return Err(EvalError::Dimensions {
+            id: traj.id,
+            d_o: d.d_o,
+            d_a: d.d_a,
+            found_o: traj.obs.len(),
+            found_a: traj.act.len(),
+        });
+    }
     // Boxed: the host capacities make the state about 100 KB.
     let mut state: Box<State<S, P, W>> = Box::new(State::initial(core).map_err(core_err(0))?);
     let cast = |x: &[f64]| x.iter().map(|&v| S::from_f64(v)).collect::<Vec<S>>();

@@ -3,6 +3,7 @@
 
 use crate::config::{Config, ConfigError};
 use crate::data::Trajectory;
+use crate::eval::observation_range;
 use crate::features::{FeatureConfig, FeatureMap};
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors, ridge};
 use crate::model::{DimsRecord, MODEL_FORMAT, Model};
@@ -93,6 +94,7 @@ pub fn fit(
     progress: &dyn Fn(&str),
 ) -> Result<Model, LearnError> {
     cfg.check()?;
+    let raw_train = train;
     // With `increments`, every stage sees Δo_t in place of o_t.
     let fed: Vec<_> = train
         .iter()
@@ -256,16 +258,10 @@ pub fn fit(
     )?;
     let w_h = &w_h1 * &w_dec;
 
-    let obs_range = |pick: fn(f64, f64) -> f64, init: f64| {
-        (0..d_o)
-            .map(|i| {
-                train
-                    .iter()
-                    .flat_map(|t| t.obs.iter().skip(i).step_by(d_o))
-                    .fold(init, |m, &x| pick(m, x))
-            })
-            .collect::<Vec<f64>>()
-    };
+    // The range of what the filter took (Δo for a model of increments): the core's clamp.
+    let (obs_min, obs_max) = observation_range(train, d_o);
+    // The observations' own range: the protocol's clamp of the summed forecasts.
+    let level_range = cfg.increments.then(|| observation_range(raw_train, d_o));
     let model = Model {
         format: MODEL_FORMAT,
         config: cfg.clone(),
@@ -295,8 +291,9 @@ pub fn fit(
         q0,
         obs_mean: std.obs_mean.clone(),
         obs_scale: std.obs_scale.clone(),
-        obs_min: obs_range(f64::min, f64::INFINITY),
-        obs_max: obs_range(f64::max, f64::NEG_INFINITY),
+        obs_min,
+        obs_max,
+        level_range,
     };
     for (what, t) in [
         ("W_ex", &model.w_ex),

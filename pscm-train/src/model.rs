@@ -85,6 +85,12 @@ pub struct Model {
     pub obs_min: Vec<f64>,
     /// Training maximum per observation coordinate (forecast clamp).
     pub obs_max: Vec<f64>,
+    /// Training range of the observations themselves, `(min, max)` per coordinate, for a
+    /// model of increments (whose `obs_min`/`obs_max` describe Δo): the evaluation protocol
+    /// clamps the summed forecasts into it. Absent for other models, where it is
+    /// `obs_min`/`obs_max`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level_range: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 /// Failure to read or use a model file.
@@ -148,6 +154,15 @@ impl Model {
         })
     }
 
+    /// Training range `(min, max)` of the observations per coordinate: the clamp of the
+    /// evaluation protocol (ALGORITHM.md §8), in the units forecasts are scored in.
+    pub fn observation_range(&self) -> (&[f64], &[f64]) {
+        match &self.level_range {
+            Some((lo, hi)) => (lo, hi),
+            None => (&self.obs_min, &self.obs_max),
+        }
+    }
+
     /// JSON text of the model (floats round-trip exactly).
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("a model always serialises")
@@ -172,6 +187,28 @@ impl Model {
         }
         for map in [&mut m.obs_map, &mut m.act_map, &mut m.fut_act_map] {
             map.regenerate();
+        }
+        let d_o = m.dims.d_o;
+        match &m.level_range {
+            None if m.config.increments => {
+                return Err(ModelError::Parse {
+                    path: p,
+                    message: "a model of increments without `level_range` (the observations' \
+                              training range, written since this build): train it again"
+                        .into(),
+                });
+            }
+            Some((lo, hi)) if lo.len() != d_o || hi.len() != d_o => {
+                return Err(ModelError::Parse {
+                    path: p,
+                    message: format!(
+                        "`level_range` has {} and {} values, expected d_o = {d_o} each",
+                        lo.len(),
+                        hi.len()
+                    ),
+                });
+            }
+            _ => {}
         }
         m.as_core()
             .map_err(|source| ModelError::Core { path: p, source })?;

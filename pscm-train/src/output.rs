@@ -36,3 +36,149 @@ pub fn ensure_dir(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir)
         .with_context(|| format!("{}: cannot create the folder", dir.display()))
 }
+
+/// Checks, before any work, that `dir` can become an output folder: it is a folder or does
+/// not exist, and its nearest existing ancestor is a folder.
+pub fn check_out_dir(dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        anyhow::bail!("{}: exists and is not a folder", dir.display());
+    }
+    check_ancestor(dir)
+}
+
+/// Checks, before any work, that `path` can become an output file: it is not a folder, and
+/// its folder exists.
+pub fn check_out_file(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        anyhow::bail!("{}: is a folder, expected a file name", path.display());
+    }
+    let parent = parent_of(path);
+    if !parent.is_dir() {
+        anyhow::bail!(
+            "{}: the folder {} does not exist",
+            path.display(),
+            parent.display()
+        );
+    }
+    Ok(())
+}
+
+fn parent_of(path: &Path) -> &Path {
+    path.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+}
+
+fn check_ancestor(path: &Path) -> Result<()> {
+    let mut up = parent_of(path);
+    loop {
+        if up.exists() {
+            if !up.is_dir() {
+                anyhow::bail!(
+                    "{}: cannot create it, {} is not a folder",
+                    path.display(),
+                    up.display()
+                );
+            }
+            return Ok(());
+        }
+        match up.parent() {
+            Some(p) if !p.as_os_str().is_empty() => up = p,
+            _ => return Ok(()),
+        }
+    }
+}
+
+/// Writes `files` (paths relative to `dir`) so that a failure leaves nothing half-written:
+/// a new folder is assembled under a temporary name beside it and renamed into place; into an
+/// existing folder each file is written atomically.
+pub fn write_dir(dir: &Path, files: &[(std::path::PathBuf, Vec<u8>)]) -> Result<()> {
+    check_out_dir(dir)?;
+    if dir.is_dir() {
+        for (name, bytes) in files {
+            let path = dir.join(name);
+            if let Some(sub) = path.parent() {
+                ensure_dir(sub)?;
+            }
+            write_atomic(&path, bytes)?;
+        }
+        return Ok(());
+    }
+    let parent = parent_of(dir);
+    std::fs::create_dir_all(parent)
+        .with_context(|| format!("{}: cannot create the folder", parent.display()))?;
+    let tmp = tempfile::Builder::new()
+        .prefix(".pscm-out-")
+        .tempdir_in(parent)
+        .with_context(|| format!("{}: cannot create a temporary folder", parent.display()))?;
+    for (name, bytes) in files {
+        let path = tmp.path().join(name);
+        if let Some(sub) = path.parent() {
+            std::fs::create_dir_all(sub)
+                .with_context(|| format!("{}: cannot create the folder", sub.display()))?;
+        }
+        write_atomic(&path, bytes)?;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o755))
+            .with_context(|| format!("{}: cannot set permissions", dir.display()))?;
+    }
+    let staged = tmp.keep();
+    std::fs::rename(&staged, dir).map_err(|e| {
+        let _ = std::fs::remove_dir_all(&staged);
+        anyhow::anyhow!("{}: cannot move the folder into place: {e}", dir.display())
+    })?;
+    Ok(())
+}
+
+/// Ends a command that failed: quietly when its reader closed stdout (`… | head`), with the
+/// status a shell gives a process ended by SIGPIPE (141); otherwise with the error's chain of
+/// causes on stderr and status 1.
+pub fn exit_with(e: &anyhow::Error) -> ! {
+    let broken_pipe = e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    });
+    if broken_pipe {
+        std::process::exit(141);
+    }
+    eprintln!("error: {e:#}");
+    std::process::exit(1);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_new_folder_appears_whole_and_an_existing_file_is_refused_first() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = root.path().join("a/b");
+        let files = vec![
+            ("x.txt".into(), b"x".to_vec()),
+            ("sub/y.txt".into(), b"y".to_vec()),
+        ];
+        write_dir(&dir, &files).unwrap();
+        assert_eq!(std::fs::read(dir.join("sub/y.txt")).unwrap(), b"y");
+        // Into an existing folder: files replaced in place.
+        write_dir(&dir, &[("x.txt".into(), b"z".to_vec())]).unwrap();
+        assert_eq!(std::fs::read(dir.join("x.txt")).unwrap(), b"z");
+        // A regular file where the folder should be.
+        let file = root.path().join("f");
+        std::fs::write(&file, b"").unwrap();
+        assert!(check_out_dir(&file).is_err());
+        assert!(check_out_dir(&file.join("under")).is_err());
+        assert!(write_dir(&file, &files).is_err());
+        assert!(check_out_file(root.path()).is_err());
+        assert!(check_out_file(&root.path().join("missing/out.pscm")).is_err());
+        check_out_file(&root.path().join("out.pscm")).unwrap();
+        // Nothing but what was written: no temporary folders left behind.
+        let names: Vec<_> = std::fs::read_dir(root.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
+}

@@ -602,6 +602,12 @@ pub fn refine(
     cfg: &RefineConfig,
     progress: &dyn Fn(usize, f64, Option<f64>),
 ) -> Result<RefineReport, pscm_core::Error> {
+    if model.config.state_norm_clamp.is_some() {
+        // The exact gradient below follows the filter without the core's state-norm clamp.
+        return Err(pscm_core::Error::InvalidParameter {
+            name: "state_norm_clamp (refinement does not model the clamp of the state norm)",
+        });
+    }
     let start = std::time::Instant::now();
     // A model of increments is refined on increments (its targets are Δō).
     let d_o = model.dims.d_o;

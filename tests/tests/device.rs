@@ -28,11 +28,13 @@ fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str, cfg
     let train = train_ds.select(train_ids).unwrap();
     let test = test_ds.select(test_ids).unwrap();
     let model = learn::fit(&train, train_ds.d_o, train_ds.d_a, cfg, &|_| {}).unwrap();
-    let protocol = Protocol {
-        obs_min: model.obs_min.clone(),
-        obs_max: model.obs_max.clone(),
-        ..Protocol::from_training(&train, train_ds.d_o, 10)
-    };
+    // The protocol of a saved model is the protocol bench scores with on the same split.
+    let protocol = Protocol::for_model(&model);
+    let bench = Protocol::from_training(&train, train_ds.d_o, 10);
+    assert_eq!(
+        (&protocol.obs_min, &protocol.obs_max),
+        (&bench.obs_min, &bench.obs_max)
+    );
     let reference = protocol.mse(&model, &test).unwrap();
     for (kind, mse_tol, state_tol) in tolerances() {
         for regenerate in [false, true] {

@@ -1,0 +1,143 @@
+//! `pscm-train export`: write a device blob of a saved model, print its flash and RAM, and
+//! optionally compare the device path with the f64 reference before anything is written.
+
+use super::{load, outln};
+use anyhow::{Context, Result};
+use clap::Args;
+use pscm_core::blob::WeightType;
+use pscm_train::eval::{BURN_IN, DeviceModel, Protocol, state_error};
+use pscm_train::export::{self, Footprint};
+use pscm_train::model::Model;
+use pscm_train::output::{check_out_file, write_atomic};
+use std::path::PathBuf;
+
+/// Weight storage of an exported blob.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum WeightArg {
+    /// 32-bit floats.
+    F32,
+    /// 16-bit integers, one f32 scale per row.
+    I16,
+    /// 8-bit integers, one f32 scale per row.
+    I8,
+}
+
+impl WeightArg {
+    /// The blob's weight type.
+    pub fn kind(self) -> WeightType {
+        match self {
+            WeightArg::F32 => WeightType::F32,
+            WeightArg::I16 => WeightType::I16,
+            WeightArg::I8 => WeightType::I8,
+        }
+    }
+}
+
+/// Export a trained model as a device blob; print the flash and RAM it needs.
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Model folder written by `train`.
+    #[arg(long)]
+    model: PathBuf,
+    /// Weight storage: f32, or i16/i8 with a symmetric per-row scale.
+    #[arg(long, value_enum, default_value_t = WeightArg::F32)]
+    weights: WeightArg,
+    /// Leave the random frequencies out: the device regenerates them from the seed.
+    #[arg(long)]
+    regenerate_features: bool,
+    /// Output blob file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also run the f32 device path against the f64 reference on these trajectories (before
+    /// the blob is written: a failed check writes nothing).
+    #[arg(long, requires = "check_test")]
+    check_data: Option<PathBuf>,
+    /// Trajectory ids of `--check-data` to compare on.
+    #[arg(long, requires = "check_data")]
+    check_test: Option<String>,
+}
+
+/// Runs `export`.
+pub fn run(a: ExportArgs) -> Result<()> {
+    check_out_file(&a.out)?;
+    let m = Model::load(&a.model.join("model.json"))?;
+    let check = match (&a.check_data, &a.check_test) {
+        (Some(path), Some(ids)) => {
+            let ds = load(path)?;
+            ds.check_dims(
+                m.dims.d_o,
+                m.dims.d_a,
+                &format!("the model {}", a.model.display()),
+            )?;
+            Some((ds, ids.clone()))
+        }
+        _ => None,
+    };
+    let bytes = export::to_blob(&m, a.weights.kind(), a.regenerate_features)
+        .context("encoding the blob")?;
+    let device = DeviceModel { blob: bytes };
+    let loaded = pscm_core::blob::load(&device.blob).context("the exported blob does not load")?;
+    let fp = Footprint::of(device.blob.len(), &loaded);
+    // The comparison runs before the blob is written.
+    let comparison = match &check {
+        Some((ds, ids)) => {
+            let test = ds.select(ids)?;
+            let protocol = Protocol::for_model(&m);
+            ds.check_min_len(
+                &test,
+                BURN_IN + protocol.k,
+                "the device check (burn-in 10 + k)",
+            )?;
+            let reference = protocol.mse(&m, &test)?;
+            let dev = protocol.mse(&device, &test)?;
+            let (worst, mean) = state_error(&m, &device, &test)?;
+            Some((reference, dev, worst, mean))
+        }
+        None => None,
+    };
+    write_atomic(&a.out, &device.blob)?;
+    let freqs = if a.regenerate_features {
+        "regenerated"
+    } else {
+        "stored"
+    };
+    outln!(
+        "wrote {} ({:?} weights, frequencies {freqs})",
+        a.out.display(),
+        a.weights.kind()
+    )?;
+    outln!("flash: {} bytes", fp.flash)?;
+    outln!(
+        "RAM:   {} bytes state q + {} bytes step scratch; State<f32, {}, {}> = {} bytes; stack during a step or forecast ≤ {} bytes",
+        fp.state,
+        fp.scratch,
+        loaded.dims().max_vector(),
+        loaded.dims().step_scratch(),
+        fp.state_struct,
+        fp.stack
+    )?;
+    if let Some((reference, dev, worst, mean)) = comparison {
+        let k = m.dims.k;
+        let row = |label: &str, v: &[f64]| {
+            outln!(
+                "{label:<22}{}",
+                v.iter().map(|x| format!("{x:>10.5}")).collect::<String>()
+            )
+        };
+        outln!(
+            "{:<22}{}",
+            "horizon",
+            (1..=k).map(|h| format!("{h:>10}")).collect::<String>()
+        )?;
+        row("MSE f64 reference", &reference)?;
+        row("MSE f32 device", &dev)?;
+        let change: Vec<f64> = reference
+            .iter()
+            .zip(&dev)
+            .map(|(r, d)| 100.0 * (d - r) / r)
+            .collect();
+        row("relative change %", &change)?;
+        outln!("state error |q_dev - q_ref|/|q_ref|: max {worst:.3e}, mean {mean:.3e}")?;
+    }
+    Ok(())
+}

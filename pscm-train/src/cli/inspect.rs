@@ -1,0 +1,95 @@
+//! `pscm-train inspect`: a blob's header, dimensions, tensor sizes and RAM.
+
+use super::outln;
+use anyhow::{Context, Result};
+use clap::Args;
+use pscm_train::export::Footprint;
+use std::path::PathBuf;
+
+/// Print a blob's header, dimensions and sizes.
+#[derive(Args)]
+pub struct InspectArgs {
+    /// The blob file.
+    blob: PathBuf,
+}
+
+/// Runs `inspect`.
+pub fn run(a: InspectArgs) -> Result<()> {
+    let bytes =
+        std::fs::read(&a.blob).with_context(|| format!("{}: cannot read", a.blob.display()))?;
+    let header =
+        pscm_core::blob::parse_header(&bytes).with_context(|| format!("{}", a.blob.display()))?;
+    let model = pscm_core::blob::load(&bytes).with_context(|| format!("{}", a.blob.display()))?;
+    let d = model.dims();
+    let freqs = if header.regenerated {
+        "regenerated from the seed"
+    } else {
+        "stored"
+    };
+    outln!(
+        "{}: pscm blob, format version {}, {:?} weights, frequencies {freqs}",
+        a.blob.display(),
+        header.version,
+        header.weights
+    )?;
+    outln!(
+        "bytes: {} (header 12, payload {}, CRC 4; CRC-32 {:#010x})",
+        bytes.len(),
+        header.payload_len,
+        header.crc
+    )?;
+    outln!(
+        "dims: d_o={} d_a={} k={} p={} p_o={} p_a={} p_fo={} p_fa={} p_xo={} p_xa={} p_oo={}",
+        d.d_o,
+        d.d_a,
+        d.k,
+        d.p,
+        d.p_o,
+        d.p_a,
+        d.p_fo,
+        d.p_fa,
+        d.p_xo,
+        d.p_xa,
+        d.p_oo
+    )?;
+    let parts = model.parts();
+    let tensors = [
+        ("w_ex", parts.w_ex),
+        ("w_oo", parts.w_oo),
+        ("u_xa", parts.u_xa),
+        ("u_oo", parts.u_oo),
+        ("u_xo", parts.u_xo),
+        ("u_st", parts.u_st),
+        ("w_h", parts.w_h),
+    ];
+    for (name, t) in tensors {
+        outln!(
+            "  {name:<11} {:>5}x{:<5} {:>8} bytes",
+            t.rows,
+            t.cols,
+            t.stored_bytes()
+        )?;
+    }
+    for (name, f) in [
+        ("obs_map", parts.obs_map),
+        ("act_map", parts.act_map),
+        ("fut_act_map", parts.fut_act_map),
+    ] {
+        outln!(
+            "  {name:<11} D={:<5} freqs {:>8} bytes, projection {:>8} bytes",
+            f.num_freqs(),
+            f.freqs.stored_bytes(),
+            f.proj.stored_bytes()
+        )?;
+    }
+    let fp = Footprint::of(bytes.len(), &model);
+    outln!(
+        "RAM: state {} B, step scratch {} B, State<f32, {}, {}> = {} B",
+        fp.state,
+        fp.scratch,
+        d.max_vector(),
+        d.step_scratch(),
+        fp.state_struct
+    )?;
+    Ok(())
+}

@@ -1,0 +1,302 @@
+//! The `pscm-train` commands, one module each, and what they share: argument groups, the
+//! progress display, fallible printing and the model-folder writer.
+
+pub mod bench;
+pub mod demo;
+pub mod eval;
+pub mod export;
+pub mod generate;
+pub mod inspect;
+pub mod plot;
+pub mod summary;
+pub mod synth_check;
+pub mod train;
+
+use anyhow::Result;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use pscm_train::baselines::GruConfig;
+use pscm_train::config::{Config, Stage1Method};
+use pscm_train::data::Dataset;
+use pscm_train::model::Model;
+use pscm_train::refine::{Optimizer, RefineConfig};
+use pscm_train::report::Report;
+use std::path::{Path, PathBuf};
+
+/// `println!` that returns an error instead of panicking when stdout is closed (e.g. piped
+/// into `head`); `main` turns a broken pipe into a quiet exit.
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+/// `print!` counterpart of [`outln!`].
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+pub(crate) use {out, outln};
+
+/// The trajectory file of a command.
+#[derive(Args)]
+pub struct DataArgs {
+    /// Trajectory CSV: header `traj,obs_0..,act_0..`, one row per step.
+    #[arg(long)]
+    pub data: PathBuf,
+}
+
+/// Progress on stderr: on or off for the whole command.
+#[derive(Args, Clone, Copy)]
+pub struct ProgressArgs {
+    /// Print no progress bar (it is also off when stderr is not a terminal).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl ProgressArgs {
+    /// A spinner whose message names the current stage, with the elapsed time; hidden with
+    /// `--quiet` or when stderr is not a terminal.
+    pub fn spinner(self) -> ProgressBar {
+        let bar = ProgressBar::new_spinner();
+        self.style(&bar, "{spinner} [{elapsed}] {msg}");
+        bar
+    }
+
+    /// A bar of `len` units with the elapsed time, an estimate of the time left and a
+    /// message; hidden like [`ProgressArgs::spinner`].
+    pub fn bar(self, len: u64) -> ProgressBar {
+        let bar = ProgressBar::new(len);
+        self.style(
+            &bar,
+            "[{elapsed}] {bar:30} {pos}/{len} (about {eta} left) {msg}",
+        );
+        bar
+    }
+
+    fn style(self, bar: &ProgressBar, template: &str) {
+        if self.quiet {
+            bar.set_draw_target(ProgressDrawTarget::hidden());
+            return;
+        }
+        // indicatif draws nothing when stderr is not a terminal.
+        bar.set_style(ProgressStyle::with_template(template).expect("a valid template"));
+        bar.enable_steady_tick(std::time::Duration::from_millis(120));
+    }
+}
+
+/// Settings of the GRU baseline of `bench`.
+#[derive(Args, Clone)]
+pub struct GruArgs {
+    /// GRU baseline: hidden sizes to choose among on validation.
+    #[arg(long, value_delimiter = ',', default_values_t = [8usize, 16, 32])]
+    pub gru_hidden: Vec<usize>,
+    /// GRU baseline: epochs at most (early stopping on validation ends it sooner).
+    #[arg(long, default_value_t = 400)]
+    pub gru_epochs: usize,
+    /// GRU baseline: initial Adam step size.
+    #[arg(long, default_value_t = 1e-2, allow_negative_numbers = true)]
+    pub gru_learning_rate: f64,
+    /// GRU baseline: epochs without a better validation loss before the step is halved.
+    #[arg(long, default_value_t = 20)]
+    pub gru_patience: usize,
+    /// GRU baseline: forecast the observation itself instead of its change from the
+    /// observation fed to the cell.
+    #[arg(long)]
+    pub gru_direct: bool,
+}
+
+impl GruArgs {
+    /// The baseline's configuration.
+    pub fn config(&self) -> GruConfig {
+        GruConfig {
+            hidden: self.gru_hidden.clone(),
+            max_epochs: self.gru_epochs,
+            learning_rate: self.gru_learning_rate,
+            patience: self.gru_patience,
+            residual: !self.gru_direct,
+            ..GruConfig::default()
+        }
+    }
+}
+
+/// Hyper-parameters; defaults are the paper's. Numbers may be negative on the command line
+/// so that the range checks of [`Config::check`] answer them.
+#[derive(Args, Debug, Clone)]
+pub struct HyperArgs {
+    /// Past window length L.
+    #[arg(long, default_value_t = 20)]
+    pub past: usize,
+    /// Future window length (forecast horizon) k.
+    #[arg(long, default_value_t = 10)]
+    pub horizon: usize,
+    /// Random Fourier frequencies D per feature map.
+    #[arg(long, default_value_t = 1000)]
+    pub num_freqs: usize,
+    /// Projection and state dimension p.
+    #[arg(long, default_value_t = 20)]
+    pub p: usize,
+    /// Ridge regulariser λ.
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
+    pub lambda: f64,
+    /// Regulariser of the filter's kernel-Bayes-rule solve.
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
+    pub lambda_filter: f64,
+    /// Percentile of pairwise squared distances for the kernel bandwidth (50 = median trick).
+    #[arg(long, default_value_t = 50.0, allow_negative_numbers = true)]
+    pub bandwidth_percentile: f64,
+    /// Rows subsampled for the bandwidth.
+    #[arg(long, default_value_t = 2000)]
+    pub bandwidth_rows: usize,
+    /// Randomised-SVD oversampling.
+    #[arg(long, default_value_t = 20)]
+    pub oversample: usize,
+    /// Randomised-SVD power iterations.
+    #[arg(long, default_value_t = 2)]
+    pub power_iters: usize,
+    /// Stage-1 method (train only; bench trains both).
+    #[arg(long, value_enum, default_value_t = Stage1Method::Joint)]
+    pub method: Stage1Method,
+    /// Do not standardise observations and actions before the kernels.
+    #[arg(long)]
+    pub no_standardize: bool,
+    /// Bound on the state norm ‖q‖ in the filter.
+    #[arg(long, allow_negative_numbers = true)]
+    pub state_norm_clamp: Option<f64>,
+    /// Seed of every random choice.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Refine by back-propagation through time for this many epochs (0 = no refinement).
+    #[arg(long, default_value_t = 0)]
+    pub refine: usize,
+    /// Refinement optimiser.
+    #[arg(long, value_enum, default_value_t = Optimizer::Adam)]
+    pub optimizer: Optimizer,
+    /// Refinement initial step size.
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
+    pub learning_rate: f64,
+    /// Refinement global gradient-norm clip (0 = none).
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+    pub clip_norm: f64,
+    /// Refinement mini-batch size in trajectories (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub batch: usize,
+    /// Truncate back-propagation to windows of this many steps (0 = whole trajectories).
+    #[arg(long, default_value_t = 0)]
+    pub bptt: usize,
+    /// Steps at the start of each trajectory without loss during refinement.
+    #[arg(long, default_value_t = 10)]
+    pub refine_burn_in: usize,
+    /// Keep q_0 fixed during refinement.
+    #[arg(long)]
+    pub freeze_q0: bool,
+    /// Stop refining after this many step halvings without improvement.
+    #[arg(long, default_value_t = 6)]
+    pub max_halvings: usize,
+    /// Epochs without a new best validation loss before the step is halved.
+    #[arg(long, default_value_t = 3)]
+    pub patience: usize,
+    /// Decoupled weight decay of the refined weight matrices (AdamW style).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub weight_decay: f64,
+    /// Model the observation increments o_t − o_{t−1} (for drifting observations such as
+    /// positions); forecasts are summed back onto the last observation.
+    #[arg(long)]
+    pub increments: bool,
+    /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub horizon_weight_power: f64,
+    /// Add a linear kernel to the history kernel (stage 1 keeps the linear part of the past;
+    /// trainer only, the device is unchanged).
+    #[arg(long)]
+    pub history_linear: bool,
+    /// Fit (and refine) this many models from different feature seeds and keep the one of
+    /// lowest mean validation MSE (needs validation trajectories when above 1).
+    #[arg(long, default_value_t = 1)]
+    pub restarts: usize,
+}
+
+impl HyperArgs {
+    /// The checked configuration.
+    pub fn config(&self) -> Result<Config> {
+        let cfg = Config {
+            past: self.past,
+            horizon: self.horizon,
+            num_freqs: self.num_freqs,
+            p: self.p,
+            lambda: self.lambda,
+            lambda_filter: self.lambda_filter,
+            bandwidth_percentile: self.bandwidth_percentile,
+            bandwidth_rows: self.bandwidth_rows,
+            oversample: self.oversample,
+            power_iters: self.power_iters,
+            method: self.method,
+            standardize: !self.no_standardize,
+            state_norm_clamp: self.state_norm_clamp,
+            seed: self.seed,
+            increments: self.increments,
+            history_linear: self.history_linear,
+            refine: (self.refine > 0).then_some(RefineConfig {
+                iterations: self.refine,
+                optimizer: self.optimizer,
+                learning_rate: self.learning_rate,
+                clip_norm: self.clip_norm,
+                batch: self.batch,
+                bptt: self.bptt,
+                burn_in: self.refine_burn_in,
+                learn_q0: !self.freeze_q0,
+                max_halvings: self.max_halvings,
+                patience: self.patience,
+                weight_decay: self.weight_decay,
+                horizon_weight_power: self.horizon_weight_power,
+                seed: self.seed,
+            }),
+        };
+        cfg.check()?;
+        Ok(cfg)
+    }
+}
+
+/// Loads a trajectory file.
+pub fn load(path: &Path) -> Result<Dataset> {
+    Ok(Dataset::load(path)?)
+}
+
+/// Prints a report as its table, or as one JSON object.
+pub fn print_or_json(report: &Report, json: bool) -> Result<()> {
+    if json {
+        outln!("{}", serde_json::to_string(report)?)?;
+    } else {
+        out!("{}", report.table())?;
+    }
+    Ok(())
+}
+
+/// The files of a model folder as `train` writes them: `model.json` and `config.json`.
+pub fn model_files(model: &Model) -> Result<Vec<(PathBuf, Vec<u8>)>> {
+    Ok(vec![
+        ("model.json".into(), model.to_json().into_bytes()),
+        (
+            "config.json".into(),
+            serde_json::to_string_pretty(&model.config)?.into_bytes(),
+        ),
+    ])
+}
+
+/// The label of a split in reports: files and selections.
+pub fn split_label(
+    path: &Path,
+    train: &str,
+    val: Option<&str>,
+    test: &str,
+    test_path: &Path,
+) -> String {
+    format!(
+        "{} train {train}{} test {}:{test}",
+        path.display(),
+        val.map(|v| format!(" val {v}")).unwrap_or_default(),
+        test_path.display()
+    )
+}

@@ -1,0 +1,143 @@
+//! `pscm-train train`: fit a PSCM (optionally refined, the best of several feature seeds) and
+//! write its model folder; with `--val`, print its validation table.
+
+use super::{DataArgs, HyperArgs, ProgressArgs, load, model_files, out, outln};
+use anyhow::Result;
+use clap::Args;
+use pscm_train::eval::{Protocol, test_variance};
+use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::report::{ModelScore, Report};
+use pscm_train::{plot, restarts};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Fit a PSCM on trajectories of a CSV and write model.json and config.json.
+#[derive(Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Training trajectory ids, e.g. `0-9`.
+    #[arg(long)]
+    train: String,
+    /// Validation trajectory ids: their MSE table is printed after training.
+    #[arg(long)]
+    val: Option<String>,
+    /// Accept training and validation ids that overlap (a warning is printed).
+    #[arg(long)]
+    allow_overlap: bool,
+    #[command(flatten)]
+    hyper: HyperArgs,
+    /// Output folder for the model.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    progress: ProgressArgs,
+}
+
+/// Runs `train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let cfg = a.hyper.config()?;
+    check_out_dir(&a.out)?;
+    let restarts = a.hyper.restarts;
+    let ds = load(&a.data.data)?;
+    let train_set = ds.select(&a.train)?;
+    ds.check_min_len(
+        &train_set,
+        cfg.min_train_len(),
+        &format!("training with L={}, k={}", cfg.past, cfg.horizon),
+    )?;
+    let val_set = a.val.as_deref().map(|v| ds.select(v)).transpose()?;
+    let val_refs = val_set.clone().unwrap_or_default();
+    if let Some(spec) = &a.val {
+        ds.check_disjoint(
+            &[
+                ("training", &a.train, &train_set),
+                ("validation", spec, &val_refs),
+            ],
+            a.allow_overlap,
+        )?;
+    }
+    restarts::check(restarts, &val_refs)?;
+    let bar = a.progress.spinner();
+    let start = Instant::now();
+    let show = |p: restarts::Progress<'_>| bar.set_message(p.to_string());
+    let fits = restarts::fit_all(&train_set, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
+    let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
+    bar.finish_and_clear();
+    let mut files = model_files(&chosen.model)?;
+    if restarts > 1 {
+        files.push(("restarts.csv".into(), restarts_csv(&chosen).into_bytes()));
+    }
+    if let Some(rep) = &chosen.refine {
+        files.push((
+            "learning_curve.csv".into(),
+            plot::learning_curve_csv(&rep.curve).into_bytes(),
+        ));
+        let svg = plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
+            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        files.push(("learning_curve.svg".into(), svg.into_bytes()));
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    write_dir(&a.out, &files)?;
+    if restarts > 1 {
+        for (i, c) in chosen.candidates.iter().enumerate() {
+            outln!(
+                "restart {} seed {}: validation MSE (mean over horizons) {:.6} in {:.2} s{}",
+                c.restart + 1,
+                c.seed,
+                c.val_mse,
+                c.seconds,
+                if i == chosen.chosen { "  <- kept" } else { "" }
+            )?;
+        }
+    }
+    let model = chosen.model;
+    if let Some(rep) = &chosen.refine {
+        outln!(
+            "refined {} epochs in {:.2} s (best epoch {}); learning curve in {}",
+            rep.curve.len() - 1,
+            rep.seconds,
+            rep.best_iteration,
+            a.out.join("learning_curve.svg").display()
+        )?;
+    }
+    outln!(
+        "trained {} on {} trajectories in {seconds:.2} s; wrote {}",
+        cfg.method.model_name(),
+        train_set.len(),
+        a.out.display()
+    )?;
+    if let (Some(val_set), Some(spec)) = (val_set, &a.val) {
+        let report = Report {
+            dataset: format!("{} validation {spec}", a.data.data.display()),
+            horizons: (1..=cfg.horizon).collect(),
+            test_variance: test_variance(&val_set, ds.d_o),
+            seeds: None,
+            models: vec![ModelScore {
+                name: cfg.method.model_name().into(),
+                mse: Protocol::for_model(&model).mse(&model, &val_set)?,
+                train_seconds: seconds,
+                mse_min: None,
+                mse_max: None,
+            }],
+        };
+        out!("{}", report.table())?;
+    }
+    Ok(())
+}
+
+/// `restarts.csv`: every restart's seed, validation MSE and time; the kept one marked.
+fn restarts_csv(chosen: &restarts::Chosen) -> String {
+    let mut csv = String::from("restart,seed,val_mse_mean,seconds,kept\n");
+    for (i, c) in chosen.candidates.iter().enumerate() {
+        csv.push_str(&format!(
+            "{},{},{:e},{:.3},{}\n",
+            c.restart,
+            c.seed,
+            c.val_mse,
+            c.seconds,
+            i == chosen.chosen
+        ));
+    }
+    csv
+}
