@@ -83,6 +83,23 @@ pub enum Error {
     Payload,
     /// The state update produced NaN or ±infinity (the state was left as it was).
     Diverged,
+    /// A model parameter holds NaN or ±infinity (a corrupt or badly exported blob).
+    NonFiniteParameter {
+        /// Which tensor (e.g. `"w_ex"`, `"obs_map.proj scales"`).
+        tensor: &'static str,
+        /// The first non-finite element.
+        index: usize,
+    },
+    /// A model dimension is 0.
+    ZeroDimension {
+        /// Which dimension (e.g. `"d_o"`).
+        name: &'static str,
+    },
+    /// A size computed from the dimensions overflows `usize`.
+    Overflow {
+        /// Which size.
+        what: &'static str,
+    },
 }
 
 impl fmt::Display for Error {
@@ -146,6 +163,19 @@ impl fmt::Display for Error {
             }
             Error::Payload => write!(f, "blob payload does not decode"),
             Error::Diverged => write!(f, "the state update produced a non-finite value"),
+            Error::NonFiniteParameter { tensor, index } => write!(
+                f,
+                "parameter `{tensor}` is NaN or infinite at element {index}"
+            ),
+            Error::ZeroDimension { name } => {
+                write!(
+                    f,
+                    "dimension `{name}` is 0; every dimension must be at least 1"
+                )
+            }
+            Error::Overflow { what } => {
+                write!(f, "the size of {what} overflows the address space")
+            }
         }
     }
 }

@@ -60,7 +60,10 @@ impl FeatureMapRef<'_> {
         self.offset.expect(name, d, 1)?;
         self.inv_scale.expect(name, d, 1)?;
         self.freqs.expect(name, n_freq, d)?;
-        self.proj.expect(name, n_freq.saturating_mul(2), p)
+        let rows = n_freq
+            .checked_mul(2)
+            .ok_or(Error::Overflow { what: name })?;
+        self.proj.expect(name, rows, p)
     }
 
     /// `out = φ_X(x)` (`out.len() = p`, `x.len() = d`).

@@ -239,7 +239,7 @@ pub fn step<S: Real, const P: usize, const W: usize>(
         v[i] = acc;
     }
     cholesky_in_place(g, n)?;
-    cholesky_solve_in_place(g, n, v);
+    cholesky_solve_in_place(g, n, v)?;
 
     // 5. A[i, m] = Σ_j v_j·U_ξo[(i, j), m] ∈ R^{p_fo×p_ξo}                        [R1]
     let a_op = &mut reg1[..d.p_fo * d.p_xo];

@@ -51,6 +51,15 @@ pub fn forecast<S: Real, const P: usize, const W: usize>(
             m.w_h.axpy_row(s * d.p_fa + j, qs * pa, out);
         }
     }
+    // Extreme planned actions or states can overflow the products: never return such a
+    // forecast as a number.
+    if let Some(index) = out.iter().position(|y| !y.is_finite()) {
+        out.iter_mut().for_each(|x| *x = S::ZERO);
+        return Err(Error::NonFinite {
+            input: "forecast",
+            index,
+        });
+    }
     // Back to original units, clamped to the training range of each coordinate.
     for (idx, y) in out.iter_mut().enumerate() {
         let i = idx % d.d_o;

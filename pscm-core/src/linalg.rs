@@ -1,11 +1,30 @@
 //! Small dense kernels on row-major slices: the Cholesky solve of the kernel Bayes rule and the
-//! conditional operator of stage 1. No allocation: callers pass every buffer.
+//! conditional operator of stage 1. No allocation: callers pass every buffer; a buffer
+//! shorter than its dimensions need is an [`Error::InputLength`], never a panic.
 
 use crate::{Error, Real};
+
+/// `a·b`, or [`Error::Overflow`] naming `what`.
+pub(crate) fn product(a: usize, b: usize, what: &'static str) -> Result<usize, Error> {
+    a.checked_mul(b).ok_or(Error::Overflow { what })
+}
+
+/// Checks that the buffer `input` holds at least `needed` elements.
+fn at_least(input: &'static str, found: usize, needed: usize) -> Result<(), Error> {
+    if found < needed {
+        return Err(Error::InputLength {
+            input,
+            expected: needed,
+            found,
+        });
+    }
+    Ok(())
+}
 
 /// In-place Cholesky factorisation `G = L·Lᵀ` of the symmetric `n×n` matrix in `g`
 /// (row-major; only the lower triangle is read, `L` overwrites it).
 pub fn cholesky_in_place<S: Real>(g: &mut [S], n: usize) -> Result<(), Error> {
+    at_least("cholesky matrix", g.len(), product(n, n, "cholesky n×n")?)?;
     for j in 0..n {
         // L[j,j] = sqrt(G[j,j] − Σ_{k<j} L[j,k]²)
         let mut d = g[j * n + j];
@@ -31,7 +50,9 @@ pub fn cholesky_in_place<S: Real>(g: &mut [S], n: usize) -> Result<(), Error> {
 }
 
 /// Solves `L·Lᵀ·x = b` in place (`x` overwrites `b`), with `L` from [`cholesky_in_place`].
-pub fn cholesky_solve_in_place<S: Real>(l: &[S], n: usize, b: &mut [S]) {
+pub fn cholesky_solve_in_place<S: Real>(l: &[S], n: usize, b: &mut [S]) -> Result<(), Error> {
+    at_least("cholesky factor", l.len(), product(n, n, "cholesky n×n")?)?;
+    at_least("right-hand side", b.len(), n)?;
     // Forward: L·y = b.
     for i in 0..n {
         let mut s = b[i];
@@ -48,12 +69,14 @@ pub fn cholesky_solve_in_place<S: Real>(l: &[S], n: usize, b: &mut [S]) {
         }
         b[i] = s / l[i * n + i];
     }
+    Ok(())
 }
 
 /// `y = Wᵀx` for a row-major `W` of `x.len()` rows and `y.len()` columns.
 #[inline]
-pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) {
+pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) -> Result<(), Error> {
     let m = y.len();
+    at_least("matrix", w.len(), product(x.len(), m, "matrix rows×cols")?)?;
     y.iter_mut().for_each(|v| *v = S::ZERO);
     for (i, &xi) in x.iter().enumerate() {
         let row = &w[i * m..(i + 1) * m];
@@ -61,11 +84,13 @@ pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) {
             *yj += xi * wij;
         }
     }
+    Ok(())
 }
 
-/// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator.
+/// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator
+/// (saturating: an impossible size is refused by the operator's own check).
 pub const fn conditional_operator_scratch(da: usize, db: usize) -> usize {
-    db * db + da * db
+    db.saturating_mul(db).saturating_add(da.saturating_mul(db))
 }
 
 /// The regularised conditional operator of stage 1 (ALGORITHM.md §3):
@@ -83,7 +108,17 @@ pub fn conditional_operator<S: Real>(
     out: &mut [S],
     scratch: &mut [S],
 ) -> Result<(), Error> {
-    let (g, m) = scratch.split_at_mut(db * db);
+    let bb = product(db, db, "Ĉ_BB db×db")?;
+    let ab = product(da, db, "Ĉ_AB da×db")?;
+    at_least("Ĉ_AB", c_ab.len(), ab)?;
+    at_least("Ĉ_BB", c_bb.len(), bb)?;
+    at_least("operator output", out.len(), ab)?;
+    at_least(
+        "scratch",
+        scratch.len(),
+        conditional_operator_scratch(da, db),
+    )?;
+    let (g, m) = scratch.split_at_mut(bb);
     // G = Ĉ_BBᵀĈ_BB + λI
     for i in 0..db {
         for j in 0..=i {
@@ -109,7 +144,7 @@ pub fn conditional_operator<S: Real>(
             }
             mrow[j] = s;
         }
-        cholesky_solve_in_place(g, db, mrow);
+        cholesky_solve_in_place(g, db, mrow)?;
     }
     out[..da * db].copy_from_slice(&m[..da * db]);
     Ok(())
@@ -132,10 +167,39 @@ mod tests {
         }
         let mut g = g0;
         cholesky_in_place(&mut g, 3).unwrap();
-        cholesky_solve_in_place(&g, 3, &mut b);
+        cholesky_solve_in_place(&g, 3, &mut b).unwrap();
         for i in 0..3 {
             assert!((b[i] - x[i]).abs() < 1e-14);
         }
+    }
+
+    #[test]
+    fn short_buffers_are_errors_not_panics() {
+        let mut g = [1.0f64; 3];
+        assert!(matches!(
+            cholesky_in_place(&mut g, 2),
+            Err(Error::InputLength { expected: 4, .. })
+        ));
+        assert!(cholesky_solve_in_place(&[1.0f64; 4], 2, &mut [0.0; 1]).is_err());
+        assert!(cholesky_in_place(&mut g, usize::MAX).is_err());
+        assert!(mat_t_vec(&[1.0f64; 3], &[1.0; 2], &mut [0.0; 2]).is_err());
+        let mut out = [0.0f64; 6];
+        let mut scratch = [0.0f64; 3];
+        assert!(
+            conditional_operator(&[1.0; 6], &[1.0; 4], 3, 2, 0.1, &mut out, &mut scratch).is_err()
+        );
+        assert!(
+            conditional_operator(
+                &[1.0; 6],
+                &[1.0; 4],
+                usize::MAX,
+                2,
+                0.1,
+                &mut out,
+                &mut scratch
+            )
+            .is_err()
+        );
     }
 
     #[test]

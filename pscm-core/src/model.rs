@@ -125,37 +125,44 @@ pub struct ModelRef<'a> {
 }
 
 impl<'a> ModelRef<'a> {
-    /// Checks every shape and storage length, λ > 0 and a positive clamp, once; errors name
-    /// the tensor.
+    /// Checks every shape and storage length (sizes in checked arithmetic), that every stored
+    /// float is finite, λ > 0 and a positive clamp, once; errors name the tensor.
     pub fn new(parts: ModelParts<'a>) -> Result<Self, Error> {
         let d = parts.dims;
         let dims = [
-            d.d_o, d.d_a, d.k, d.p, d.p_o, d.p_a, d.p_fo, d.p_fa, d.p_xo, d.p_xa, d.p_oo,
+            ("d_o", d.d_o),
+            ("d_a", d.d_a),
+            ("k", d.k),
+            ("p", d.p),
+            ("p_o", d.p_o),
+            ("p_a", d.p_a),
+            ("p_fo", d.p_fo),
+            ("p_fa", d.p_fa),
+            ("p_xo", d.p_xo),
+            ("p_xa", d.p_xa),
+            ("p_oo", d.p_oo),
         ];
-        if dims.contains(&0) {
-            return Err(Error::Dimension {
-                tensor: "dims",
-                expected: 1,
-                found: 0,
-            });
+        if let Some(&(name, _)) = dims.iter().find(|(_, v)| *v == 0) {
+            return Err(Error::ZeroDimension { name });
         }
+        let mul = |a: usize, b: usize, what| crate::linalg::product(a, b, what);
         parts.obs_map.validate("obs_map", d.d_o, d.p_o)?;
         parts.act_map.validate("act_map", d.d_a, d.p_a)?;
         parts
             .fut_act_map
-            .validate("fut_act_map", d.k * d.d_a, d.p_fa)?;
+            .validate("fut_act_map", mul(d.k, d.d_a, "k·d_a")?, d.p_fa)?;
         let tensors: [(&'static str, &Tensor<'a>, usize, usize); 12] = [
-            ("w_ex", &parts.w_ex, d.p, d.p_xo.saturating_mul(d.p_xa)),
-            ("w_oo", &parts.w_oo, d.p, d.p_oo.saturating_mul(d.p_a)),
-            ("u_xa", &parts.u_xa, d.p_a.saturating_mul(d.p_fa), d.p_xa),
-            ("u_oo", &parts.u_oo, d.p_o.saturating_mul(d.p_o), d.p_oo),
-            ("u_xo", &parts.u_xo, d.p_fo.saturating_mul(d.p_o), d.p_xo),
-            ("u_st", &parts.u_st, d.p_fo.saturating_mul(d.p_fa), d.p),
+            ("w_ex", &parts.w_ex, d.p, mul(d.p_xo, d.p_xa, "w_ex")?),
+            ("w_oo", &parts.w_oo, d.p, mul(d.p_oo, d.p_a, "w_oo")?),
+            ("u_xa", &parts.u_xa, mul(d.p_a, d.p_fa, "u_xa")?, d.p_xa),
+            ("u_oo", &parts.u_oo, mul(d.p_o, d.p_o, "u_oo")?, d.p_oo),
+            ("u_xo", &parts.u_xo, mul(d.p_fo, d.p_o, "u_xo")?, d.p_xo),
+            ("u_st", &parts.u_st, mul(d.p_fo, d.p_fa, "u_st")?, d.p),
             (
                 "w_h",
                 &parts.w_h,
-                d.p.saturating_mul(d.p_fa),
-                d.k.saturating_mul(d.d_o),
+                mul(d.p, d.p_fa, "w_h")?,
+                mul(d.k, d.d_o, "w_h")?,
             ),
             ("q0", &parts.q0, d.p, 1),
             ("obs_mean", &parts.obs_mean, d.d_o, 1),

@@ -141,6 +141,36 @@ impl<'a> Tensor<'a> {
         }
     }
 
+    /// Checks that every stored float (elements of f64/f32 tensors, the row scales of i16/i8
+    /// ones) is finite; the error names the tensor and the first bad element. Integers are
+    /// always finite, and a regenerated tensor's σ is checked by [`Tensor::validate`].
+    pub fn check_finite(&self, name: &'static str) -> Result<(), Error> {
+        let bad = |index| {
+            Err(Error::NonFiniteParameter {
+                tensor: name,
+                index,
+            })
+        };
+        match self.storage {
+            Storage::F64(d) => match d.iter().position(|x| !x.is_finite()) {
+                Some(i) => bad(i),
+                None => Ok(()),
+            },
+            Storage::F32(d) => match (0..d.len() / 4).position(|i| !f32_at(d, i).is_finite()) {
+                Some(i) => bad(i),
+                None => Ok(()),
+            },
+            Storage::I16 { scales, .. } | Storage::I8 { scales, .. } => {
+                match (0..scales.len() / 4).position(|i| !f32_at(scales, i).is_finite()) {
+                    // A scale multiplies a whole row: report the row's first element.
+                    Some(r) => bad(r.saturating_mul(self.cols)),
+                    None => Ok(()),
+                }
+            }
+            Storage::Normal { .. } => Ok(()),
+        }
+    }
+
     /// Checks the shape against what the model's dimensions require, then the storage.
     pub fn expect(&self, name: &'static str, rows: usize, cols: usize) -> Result<(), Error> {
         if self.rows != rows || self.cols != cols {
@@ -150,7 +180,8 @@ impl<'a> Tensor<'a> {
                 found: self.len(),
             });
         }
-        self.validate(name)
+        self.validate(name)?;
+        self.check_finite(name)
     }
 
     /// Element `i` of the row-major layout.

@@ -132,7 +132,141 @@ fn budget_conform_run_and_soak() {
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     assert!(
-        out.contains("2000 ticks") && out.contains("faults 0 {}, non-finite false"),
+        out.contains("2000 ticks")
+            && out.contains("faults 0 {}, plant restarts 0, non-finite false"),
         "{out}"
     );
+    assert!(err.contains("PASS: 0 of 2000 ticks faulted"), "{err}");
+
+    // Too many faults: a summary line and a non-zero exit, for a share the user names.
+    let o = run(&[
+        "run",
+        "--blob",
+        b,
+        "--data",
+        c,
+        "--test",
+        "5",
+        "--inject",
+        "nan:0.3",
+        "--max-fault-share",
+        "0.1",
+    ]);
+    let err = text(&o).1;
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("FAIL: ") && err.contains("ticks faulted"),
+        "{err}"
+    );
+    // Every tick faulting fails whatever the share allowed.
+    let o = run(&[
+        "run",
+        "--blob",
+        b,
+        "--data",
+        c,
+        "--test",
+        "5",
+        "--inject",
+        "drop:1",
+        "--max-fault-share",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o).1);
+    assert!(text(&o).1.contains("FAIL: 60 of 60 ticks faulted"));
+    for share in ["-0.1", "1.5", "nan"] {
+        let o = run(&["run", "--blob", b, "--data", c, "--max-fault-share", share]);
+        assert_eq!(o.status.code(), Some(1), "{share}");
+        assert!(text(&o).1.contains("must be a share of ticks in [0, 1]"));
+    }
+    for rate in ["0", "-5", "nan"] {
+        let o = run(&["budget", "--blob", b, "--rate", rate]);
+        assert_eq!(o.status.code(), Some(1), "{rate}");
+        assert!(
+            text(&o)
+                .1
+                .contains("must be a positive number of ticks per second"),
+            "{}",
+            text(&o).1
+        );
+    }
+}
+
+/// A data file of other dimensions than the model is an error naming both, before any tick.
+#[test]
+fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = generate(&SynthConfig {
+        trajectories: 40,
+        steps: 60,
+        seed: 7,
+        ..Default::default()
+    });
+    let cfg = Config {
+        num_freqs: 40,
+        p: 4,
+        past: 6,
+        horizon: 3,
+        ..Config::default()
+    };
+    let model = pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let mdir = dir.path().join("m");
+    std::fs::create_dir(&mdir).unwrap();
+    std::fs::write(mdir.join("model.json"), model.to_json()).unwrap();
+    let blob = dir.path().join("m.pscm");
+    std::fs::write(&blob, to_blob(&model, WeightType::F32, false).unwrap()).unwrap();
+    let wide = dir.path().join("wide.csv");
+    let mut csv = String::from("traj,obs_0,obs_1,act_0\n");
+    for t in 0..30 {
+        csv.push_str(&format!("0,{t},1,0.5\n"));
+    }
+    std::fs::write(&wide, csv).unwrap();
+    let (b, m) = (blob.to_str().unwrap(), mdir.to_str().unwrap());
+    let o = run(&[
+        "conform",
+        "--blob",
+        b,
+        "--model",
+        m,
+        "--data",
+        wide.to_str().unwrap(),
+        "--test",
+        "0",
+    ]);
+    let err = text(&o).1;
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("dimensions differ: d_o=2, d_a=1 versus d_o=1, d_a=1")
+            && err.contains("the model"),
+        "{err}"
+    );
+    // `run … | head -1`: the stream stops quietly when its reader goes away.
+    let data = dir.path().join("d.csv");
+    let mut text_csv = String::from("traj,obs_0,act_0\n");
+    for t in &ds.trajectories {
+        for (o, a) in t.obs.iter().zip(&t.act) {
+            text_csv.push_str(&format!("{},{o:?},{a:?}\n", t.id));
+        }
+    }
+    std::fs::write(&data, text_csv).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pscm-firmware-sim"))
+        .args(["run", "--blob", b, "--data", data.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stdout.take().unwrap()),
+        &mut first,
+    )
+    .unwrap();
+    assert!(first.starts_with("traj,t,status"));
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !err.contains("panicked") && !err.contains("Broken pipe"),
+        "{err}"
+    );
+    assert_ne!(o.status.code(), Some(101));
 }

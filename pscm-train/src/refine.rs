@@ -320,7 +320,7 @@ fn forward_step(
         v[i] = (0..n).map(|r| tape.c_oo[r * n + i] * phi_o[r]).sum();
     }
     cholesky_in_place(&mut g, n)?;
-    cholesky_solve_in_place(&g, n, &mut v);
+    cholesky_solve_in_place(&g, n, &mut v)?;
     tape.chol = g;
     tape.v = v;
     // 5. A[i, m] = Σ_j v_j·U_ξo[(i, j), m]
@@ -359,7 +359,7 @@ fn backward_step(
     phi_o: &[f64],
     g_next: &[f64],
     grad: &mut Params,
-) -> Vec<f64> {
+) -> Result<Vec<f64>, pscm_core::Error> {
     let d = f.d;
     let n = d.p_o;
     // 6. gAC[i, j] = U_st[(i, j), :]·g;  gA = gAC·Cᵀ;  gC = Aᵀ·gAC
@@ -392,7 +392,7 @@ fn backward_step(
     // 4. v = G⁻¹r: gr = G⁻¹gv; gG = −gr·vᵀ;  r = C_ooᵀφo: gC_oo += φo·grᵀ;
     //    G = C_ooᵀC_oo + λI: gC_oo += C_oo·(gG + gGᵀ)
     let mut g_r = g_v;
-    cholesky_solve_in_place(&tape.chol, n, &mut g_r);
+    cholesky_solve_in_place(&tape.chol, n, &mut g_r)?;
     let mut g_coo = vec![0.0; n * n];
     for j in 0..n {
         for l in 0..n {
@@ -446,7 +446,7 @@ fn backward_step(
         }
         g_q[s] += acc;
     }
-    g_q
+    Ok(g_q)
 }
 
 /// Loss over `seqs` (mean over all loss windows) and, if `grad` is given, its gradient.
@@ -540,7 +540,7 @@ pub fn loss_and_grad(
             // q_{t+1} = f(q_t): the incoming g_q is ∂L/∂q_{t+1}.
             let phi_a = &s.phi_a[t * d.p_a..(t + 1) * d.p_a];
             let phi_o = &s.phi_o[t * d.p_o..(t + 1) * d.p_o];
-            let mut g_prev = backward_step(&f, p, &tapes[t], phi_a, phi_o, &g_q, g);
+            let mut g_prev = backward_step(&f, p, &tapes[t], phi_a, phi_o, &g_q, g)?;
             // Loss term at t (uses q_t).
             if let Some(gy) = &g_yhat[t] {
                 let q_t = &tapes[t].q;

@@ -546,3 +546,172 @@ fn restarts_keep_the_best_seed_on_validation_and_it_exports() {
     let o = bench_small(&data, &["--restarts", "2", "--models", "pscm-joint"]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// The MSE table of `eval` on a saved model is the one `bench` reports for the same model on
+/// the same split: for a plain model and for a model of increments (whose forecasts are
+/// clamped to the observations' training range, not the increments').
+#[test]
+fn eval_and_bench_agree_for_plain_and_increments_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 6, 60, 3);
+    let d = data.to_str().unwrap();
+    for extra in [&[][..], &["--increments"][..]] {
+        let out = dir.path().join(format!("m{}", extra.len()));
+        let o = train_small(&data, "0-3", extra, &out);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let o = run(&[
+            "eval",
+            "--model",
+            out.to_str().unwrap(),
+            "--data",
+            d,
+            "--test",
+            "4-5",
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let eval: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let mut args = vec![
+            "bench",
+            "--data",
+            d,
+            "--train",
+            "0-3",
+            "--test",
+            "4-5",
+            "--models",
+            "last-obs,pscm-joint",
+            "--json",
+        ];
+        args.extend(extra);
+        args.extend(SMALL);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let bench: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        for i in 0..2 {
+            let (e, b) = (&eval["models"][i], &bench["models"][i]);
+            assert_eq!(e["name"], b["name"]);
+            let (e, b) = (e["mse"].as_array().unwrap(), b["mse"].as_array().unwrap());
+            for (x, y) in e.iter().zip(b) {
+                let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+                assert!(
+                    (x - y).abs() <= 1e-12 * y.abs(),
+                    "{extra:?}: eval {x} bench {y}"
+                );
+            }
+        }
+    }
+}
+
+/// The repros of the "every figure right" issue: each is a clear error (exit 1, never 101),
+/// and nothing is written.
+#[test]
+fn mismatched_overlapping_and_out_of_range_inputs_are_refused_before_any_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 5, 60, 1);
+    let d = data.to_str().unwrap();
+    let model = dir.path().join("m");
+    assert!(train_small(&data, "0-2", &[], &model).status.success());
+    let m = model.to_str().unwrap();
+    // A check file of other dimensions: the error names both, and no blob is written.
+    let wide = dir.path().join("wide.csv");
+    let mut csv = String::from("traj,obs_0,obs_1,act_0\n");
+    for t in 0..40 {
+        csv.push_str(&format!("0,{t},1,0.5\n"));
+    }
+    std::fs::write(&wide, csv).unwrap();
+    let blob = dir.path().join("y.pscm");
+    let b = blob.to_str().unwrap();
+    for cmd in [
+        vec!["export", "--model", m, "--out", b, "--weights", "i16"],
+        vec!["eval", "--model", m, "--test", "0"],
+    ] {
+        let mut args = cmd.clone();
+        if cmd[0] == "export" {
+            args.extend(["--check-data", wide.to_str().unwrap(), "--check-test", "0"]);
+        } else {
+            args.extend(["--data", wide.to_str().unwrap()]);
+        }
+        let o = run(&args);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{cmd:?}: {e}");
+        assert!(
+            e.contains("dimensions differ: d_o=2, d_a=1 versus d_o=1, d_a=1"),
+            "{cmd:?}: {e}"
+        );
+        assert!(!blob.exists(), "{cmd:?} wrote the blob");
+    }
+    // Overlapping ids of one file.
+    let out = dir.path().join("overlap");
+    let o = train_small(&data, "0-2", &["--val", "2-3"], &out);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("share trajectories 2"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
+    let o = train_small(&data, "0-2", &["--val", "2-3", "--allow-overlap"], &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("WARNING"), "{}", stderr(&o));
+    let o = run(&[
+        "bench", "--data", d, "--train", "0-1", "--test", "1", "--models", "last-obs",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("the training ids `0-1` and the test ids `1` share trajectories 1"),
+        "{}",
+        stderr(&o)
+    );
+    // An existing regular file as --out fails before training.
+    let file = dir.path().join("a_file");
+    std::fs::write(&file, b"keep").unwrap();
+    let o = train_small(&data, "0-2", &[], &file);
+    assert!(
+        stderr(&o).contains("exists and is not a folder"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!stderr(&o).contains("trained"));
+    assert_eq!(std::fs::read(&file).unwrap(), b"keep");
+    // Negative numbers reach the range checks.
+    let o = train_small(&data, "0-2", &["--lambda", "-1"], &dir.path().join("neg"));
+    assert!(
+        stderr(&o).contains("invalid setting `lambda` = -1"),
+        "{}",
+        stderr(&o)
+    );
+    // Refinement with a state-norm clamp.
+    let o = train_small(
+        &data,
+        "0-2",
+        &["--refine", "2", "--state-norm-clamp", "5"],
+        &dir.path().join("clamp"),
+    );
+    assert!(stderr(&o).contains("cannot be combined with refinement"));
+    // A finite but huge cell is refused with its line and column.
+    let text = std::fs::read_to_string(&data).unwrap();
+    let huge = dir.path().join("huge.csv");
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    lines[2] = "0,1e300,0.1".into();
+    std::fs::write(&huge, lines.join("\n")).unwrap();
+    let o = run(&["summary", "--data", huge.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o)
+            .contains(":3: column 2 (`obs_0`): `1e300` is not a number of magnitude at most 1e15"),
+        "{}",
+        stderr(&o)
+    );
+    // Output piped into a reader that goes away: a quiet exit, no panic.
+    let mut child = bin()
+        .args(["summary", "--data", d])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert_ne!(o.status.code(), Some(101), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+}

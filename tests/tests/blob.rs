@@ -200,6 +200,104 @@ fn oversized_and_inconsistent_dimensions_are_refused() {
     ));
 }
 
+/// A NaN or infinity anywhere among the floats of a blob with a valid CRC is refused at load,
+/// naming the tensor; a zero dimension is named in words.
+#[test]
+fn non_finite_parameters_and_zero_dimensions_are_refused_by_name() {
+    let good = blob_of(WeightType::I16, false);
+    let payload_bytes = &good[blob::HEADER_LEN..good.len() - blob::TRAILER_LEN];
+    let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
+    let encode = |p: &Payload<'_>| {
+        let mut out = vec![0u8; good.len() + 256];
+        let n = blob::encode(p, WeightType::I16, false, false, &mut out).unwrap();
+        out.truncate(n);
+        out
+    };
+    // Every f32 field of the payload, with its first element replaced.
+    let poison = |bytes: &[u8], bad: f32| {
+        let mut v = bytes.to_vec();
+        v[..4].copy_from_slice(&bad.to_le_bytes());
+        v
+    };
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut checks: Vec<(&str, Vec<u8>)> = Vec::new();
+        let w = poison(payload.weights[0].scales, bad);
+        let mut p = payload;
+        p.weights[0].scales = &w;
+        checks.push(("w_ex", encode(&p)));
+        let v = poison(payload.vectors[0], bad);
+        let mut p = payload;
+        p.vectors[0] = &v;
+        checks.push(("q0", encode(&p)));
+        let v = poison(payload.vectors[4], bad);
+        let mut p = payload;
+        p.vectors[4] = &v;
+        checks.push(("obs_max", encode(&p)));
+        let f = poison(payload.obs_map.freqs, bad);
+        let mut p = payload;
+        p.obs_map.freqs = &f;
+        checks.push(("obs_map", encode(&p)));
+        let o = poison(payload.act_map.offset, bad);
+        let mut p = payload;
+        p.act_map.offset = &o;
+        checks.push(("act_map", encode(&p)));
+        let s = poison(payload.fut_act_map.proj.scales, bad);
+        let mut p = payload;
+        p.fut_act_map.proj.scales = &s;
+        checks.push(("fut_act_map", encode(&p)));
+        for (tensor, bytes) in checks {
+            let e = blob::load(&bytes).unwrap_err();
+            assert!(
+                matches!(e, Error::NonFiniteParameter { tensor: t, index: 0 } if t == tensor),
+                "{tensor}: {e:?}"
+            );
+            assert!(e.to_string().contains(tensor), "{e}");
+        }
+    }
+    let mut p = payload;
+    p.lambda = f64::NAN;
+    assert_eq!(
+        blob::load(&encode(&p)).err(),
+        Some(Error::InvalidParameter { name: "lambda" })
+    );
+    let mut p = payload;
+    p.dims[0] = 0;
+    let e = blob::load(&encode(&p)).unwrap_err();
+    assert_eq!(e, Error::ZeroDimension { name: "d_o" });
+    assert_eq!(
+        e.to_string(),
+        "dimension `d_o` is 0; every dimension must be at least 1"
+    );
+}
+
+/// Planned actions at the edge of f32 make the products overflow: the forecast is an error,
+/// never `Ok` with a non-finite value.
+#[test]
+fn a_forecast_is_finite_or_an_error() {
+    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+        let b = blob_of(kind, false);
+        let m = blob::load(&b).unwrap();
+        let s: DevState = State::initial(&m).unwrap();
+        let d = m.dims();
+        for x in [3e38f32, -3e38, 1e30, 1e20] {
+            let mut out = vec![0.0f32; d.k * d.d_o];
+            match forecast(&m, &s, &vec![x; d.k * d.d_a], &mut out) {
+                Ok(()) => assert!(out.iter().all(|v| v.is_finite()), "{kind:?} {x}: {out:?}"),
+                Err(e) => assert!(
+                    matches!(
+                        e,
+                        Error::NonFinite {
+                            input: "forecast",
+                            ..
+                        }
+                    ),
+                    "{e:?}"
+                ),
+            }
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 4000, .. ProptestConfig::default() })]
 
@@ -216,6 +314,8 @@ proptest! {
         let r = blob::load(&out[..n]);
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);
+        } else if value == 0 {
+            prop_assert!(matches!(r, Err(Error::ZeroDimension { .. })), "{:?}", r);
         } else {
             prop_assert!(matches!(r, Err(Error::Dimension { .. })), "{:?}", r);
         }
