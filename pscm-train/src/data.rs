@@ -274,10 +274,15 @@ impl Dataset {
             path: path.to_path_buf(),
             source,
         })?;
+        Self::parse(path, file)
+    }
+
+    /// Validates trajectory CSV text read from `input`; `path` names it in errors.
+    pub fn parse(path: &Path, input: impl std::io::Read) -> Result<Dataset, DataError> {
         let mut reader = csv::ReaderBuilder::new()
             .has_headers(false)
             .flexible(true)
-            .from_reader(file);
+            .from_reader(input);
         let mut records = reader.records();
         let csv_err = |e: csv::Error| {
             let line = e.position().map(|p| p.line()).unwrap_or(0);

@@ -13,6 +13,7 @@ pub mod features;
 pub mod learn;
 pub mod linalg;
 pub mod model;
+pub mod optim;
 pub mod output;
 pub mod plot;
 pub mod refine;

@@ -19,15 +19,9 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// The optimiser of the refinement.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Optimizer {
-    /// Adam (Kingma and Ba), β1 = 0.9, β2 = 0.999, ε = 1e-8.
-    Adam,
-    /// Plain stochastic gradient descent.
-    Sgd,
-}
+/// The optimiser of the refinement (shared with the GRU baseline).
+pub use crate::optim::Optimizer;
+use crate::optim::{Schedule, Stepper, Verdict, clip_scale, global_norm};
 
 /// Settings of the refinement; written into `config.json` when used.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -636,12 +630,9 @@ pub fn refine(
     }];
     let score = |tr: f64, va: Option<f64>| va.unwrap_or(tr);
     let (mut best, mut best_score, mut best_iteration) = (params.clone(), score(tr0, va0), 0);
-    let mut lr = cfg.learning_rate;
-    let mut halvings = 0;
-    let mut stale = 0;
-    let mut adam_m = params.zeros_like();
-    let mut adam_v = params.zeros_like();
-    let mut adam_t = 0i32;
+    let mut schedule = Schedule::new(cfg.learning_rate, cfg.patience, cfg.max_halvings);
+    let n_params: usize = params.blocks().iter().map(|b| b.len()).sum();
+    let mut stepper = Stepper::new(cfg.optimizer, n_params);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut order: Vec<usize> = (0..train_refs.len()).collect();
     let batch = if cfg.batch == 0 {
@@ -661,44 +652,18 @@ pub fn refine(
             if !cfg.learn_q0 {
                 g.q0.iter_mut().for_each(|x| *x = 0.0);
             }
-            let norm = g
-                .blocks()
-                .iter()
-                .flat_map(|b| b.iter())
-                .map(|x| x * x)
-                .sum::<f64>()
-                .sqrt();
-            let clip = if cfg.clip_norm > 0.0 && norm > cfg.clip_norm {
-                cfg.clip_norm / norm
-            } else {
-                1.0
-            };
-            adam_t += 1;
-            let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
-            let (c1, c2) = (1.0 - b1.powi(adam_t), 1.0 - b2.powi(adam_t));
-            for (b, (((w, gb), mb), vb)) in params
-                .blocks_mut()
-                .into_iter()
-                .zip(g.blocks())
-                .zip(adam_m.blocks_mut())
-                .zip(adam_v.blocks_mut())
-                .enumerate()
-            {
-                // Decay the weight matrices, not the initial state (block 3).
-                let decay = if b < 3 { lr * cfg.weight_decay } else { 0.0 };
-                for i in 0..w.len() {
-                    w[i] -= decay * w[i];
-                    let gi = gb[i] * clip;
-                    match cfg.optimizer {
-                        Optimizer::Sgd => w[i] -= lr * gi,
-                        Optimizer::Adam => {
-                            mb[i] = b1 * mb[i] + (1.0 - b1) * gi;
-                            vb[i] = b2 * vb[i] + (1.0 - b2) * gi * gi;
-                            w[i] -= lr * (mb[i] / c1) / ((vb[i] / c2).sqrt() + eps);
-                        }
-                    }
-                }
-            }
+            let clip = clip_scale(global_norm(g.blocks().map(|b| &b[..])), cfg.clip_norm);
+            // Decay the weight matrices, not the initial state (block 3).
+            let decay = schedule.lr * cfg.weight_decay;
+            let grads = g.blocks().map(|b| &b[..]);
+            let mut blocks = params.blocks_mut().map(|b| &mut b[..]);
+            stepper.step(
+                &mut blocks,
+                &grads,
+                schedule.lr,
+                clip,
+                &[decay, decay, decay, 0.0],
+            );
         }
         let (tr, va) = match eval(&params) {
             Ok(x) => x,
@@ -712,27 +677,23 @@ pub fn refine(
             iteration,
             train_loss: tr,
             val_loss: va,
-            learning_rate: lr,
+            learning_rate: schedule.lr,
         });
         progress(iteration, tr, va);
         let s = score(tr, va);
         if s.is_finite() && s < best_score {
             (best, best_score, best_iteration) = (params.clone(), s, iteration);
-            stale = 0;
-        } else if s.is_finite() && stale + 1 < cfg.patience.max(1) {
-            stale += 1;
-        } else {
-            stale = 0;
-            // Worse than the best: restore the best weights and halve the step.
+            schedule.improved();
+            continue;
+        }
+        let verdict = schedule.stale(!s.is_finite());
+        if verdict != Verdict::Continue {
+            // Worse than the best for too long: restore the best weights (and halve the step).
             params = best.clone();
-            adam_m = params.zeros_like();
-            adam_v = params.zeros_like();
-            adam_t = 0;
-            lr *= 0.5;
-            halvings += 1;
-            if halvings > cfg.max_halvings {
-                break;
-            }
+            stepper.reset();
+        }
+        if verdict == Verdict::Stop {
+            break;
         }
     }
     best.store(model);

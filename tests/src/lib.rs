@@ -1,1 +1,4 @@
-//! Cross-crate tests live in `tests/tests/`; this library is empty on purpose.
+//! Cross-crate tests live in `tests/tests/`. This library holds what they share with the
+//! fuzz targets of `fuzz/`: the harnesses ([`fuzz`]).
+
+pub mod fuzz;

@@ -58,7 +58,7 @@ pub struct BenchArgs {
 /// Runs `bench`.
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = a.hyper.config()?;
-    let gru = a.gru.config();
+    let gru = a.gru.config()?;
     let models = bench::parse_models(a.models.as_deref(), cfg.refine.is_some())?;
     if let Some(dir) = &a.plot {
         check_out_dir(dir)?;

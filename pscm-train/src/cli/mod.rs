@@ -87,38 +87,49 @@ impl ProgressArgs {
     }
 }
 
-/// Settings of the GRU baseline of `bench`.
+/// Settings of the GRU baseline of `bench` (defaults: [`GruConfig::default`]).
 #[derive(Args, Clone)]
 pub struct GruArgs {
     /// GRU baseline: hidden sizes to choose among on validation.
-    #[arg(long, value_delimiter = ',', default_values_t = [8usize, 16, 32])]
+    #[arg(long, value_delimiter = ',', default_values_t = [64usize])]
     pub gru_hidden: Vec<usize>,
     /// GRU baseline: epochs at most (early stopping on validation ends it sooner).
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = 6000)]
     pub gru_epochs: usize,
     /// GRU baseline: initial Adam step size.
-    #[arg(long, default_value_t = 1e-2, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 3e-3, allow_negative_numbers = true)]
     pub gru_learning_rate: f64,
     /// GRU baseline: epochs without a better validation loss before the step is halved.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 400)]
     pub gru_patience: usize,
-    /// GRU baseline: forecast the observation itself instead of its change from the
-    /// observation fed to the cell.
+    /// GRU baseline: forecast the change from the observation fed to the cell instead of
+    /// the observation itself.
     #[arg(long)]
-    pub gru_direct: bool,
+    pub gru_residual: bool,
+    /// GRU baseline: horizon of the training loss (1 = teacher-forced one-step loss, 0 = the
+    /// protocol's k-step rollouts); validation always scores k steps.
+    #[arg(long, default_value_t = 1)]
+    pub gru_train_horizon: usize,
+    /// GRU baseline: trajectories per gradient step.
+    #[arg(long, default_value_t = 2)]
+    pub gru_batch: usize,
 }
 
 impl GruArgs {
-    /// The baseline's configuration.
-    pub fn config(&self) -> GruConfig {
-        GruConfig {
+    /// The baseline's checked configuration.
+    pub fn config(&self) -> Result<GruConfig> {
+        let cfg = GruConfig {
             hidden: self.gru_hidden.clone(),
             max_epochs: self.gru_epochs,
             learning_rate: self.gru_learning_rate,
             patience: self.gru_patience,
-            residual: !self.gru_direct,
+            residual: self.gru_residual,
+            train_horizon: self.gru_train_horizon,
+            batch: self.gru_batch,
             ..GruConfig::default()
-        }
+        };
+        cfg.check().map_err(anyhow::Error::msg)?;
+        Ok(cfg)
     }
 }
 
