@@ -170,7 +170,7 @@ mod tests {
     #[test]
     fn adam_first_step_moves_each_weight_by_the_step_against_its_gradient_sign() {
         let mut w = vec![1.0, -2.0, 0.5];
-        let g = vec![0.3, -4.0, 0.0];
+        let g = [0.3, -4.0, 0.0];
         let mut opt = Stepper::new(Optimizer::Adam, 3);
         let (a, b) = w.split_at_mut(2);
         opt.step(&mut [a, b], &[&g[..2], &g[2..]], 0.1, 1.0, &[0.0]);
@@ -179,7 +179,7 @@ mod tests {
             (w[0] - 0.9).abs() < 1e-6 && (w[1] + 1.9).abs() < 1e-6,
             "{w:?}"
         );
-        let mut w = vec![2.0];
+        let mut w = [2.0];
         let mut sgd = Stepper::new(Optimizer::Sgd, 1);
         sgd.step(&mut [&mut w[..]], &[&[1.0]], 0.5, 0.5, &[0.1]);
         // decay: 2 − 0.1·2 = 1.8; then 1.8 − 0.5·(0.5·1) = 1.55.
