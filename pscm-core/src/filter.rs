@@ -6,12 +6,16 @@ use crate::real::first_non_finite;
 use crate::{Error, ModelRef, Real};
 
 /// State capacity of the host reference: the largest `p` (and feature dimension) it takes.
+/// Host only (feature `host`): firmware names its own capacities in [`State`].
+#[cfg(feature = "host")]
 pub const HOST_STATE_CAPACITY: usize = 64;
 
 /// Scratch capacity of the host reference: enough for every model with dimensions ≤ 64.
+#[cfg(feature = "host")]
 pub const HOST_SCRATCH_CAPACITY: usize = 3 * 64 * 64 + 6 * 64;
 
 /// The filter state on the host: capacities for every model the trainer makes.
+#[cfg(feature = "host")]
 pub type HostState = State<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>;
 
 /// The predictive state `q_t` and the scratch one step needs, in fixed-capacity arrays

@@ -34,7 +34,9 @@ pub mod tensor;
 
 pub use error::Error;
 pub use features::FeatureMapRef;
-pub use filter::{HostState, State, step};
+#[cfg(feature = "host")]
+pub use filter::HostState;
+pub use filter::{State, step};
 pub use forecast::forecast;
 pub use model::{Dims, ModelRef};
 pub use real::Real;

@@ -88,17 +88,21 @@ pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) -> Result<(), Error> {
 }
 
 /// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator
-/// (saturating: an impossible size is refused by the operator's own check).
+/// (saturating: an impossible size is refused by the operator's own check). Trainer only
+/// (feature `host`).
+#[cfg(any(test, feature = "host"))]
 pub const fn conditional_operator_scratch(da: usize, db: usize) -> usize {
     db.saturating_mul(db).saturating_add(da.saturating_mul(db))
 }
 
-/// The regularised conditional operator of stage 1 (ALGORITHM.md §3):
+/// The regularised conditional operator of stage 1 (ALGORITHM.md §3), trainer only (feature
+/// `host`):
 ///
 /// `Q = Ĉ_AB · Ĉ_BB · (Ĉ_BBᵀĈ_BB + λI)⁻¹`, with `Ĉ_AB` `da×db` and `Ĉ_BB` `db×db`, row-major.
 ///
 /// The squared form stays valid when `Ĉ_BB` is not positive definite. Each row `r` of `Q`
 /// solves `(Ĉ_BBᵀĈ_BB + λI)·rᵀ = (Ĉ_AB·Ĉ_BB)[row]ᵀ`, so one Cholesky factor serves all rows.
+#[cfg(any(test, feature = "host"))]
 pub fn conditional_operator<S: Real>(
     c_ab: &[S],
     c_bb: &[S],
