@@ -240,6 +240,39 @@ fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
             && err.contains("the model"),
         "{err}"
     );
+    // A sample the firmware refuses: the error says why in words (no debug dump).
+    let far = dir.path().join("far.csv");
+    let mut csv = String::from("traj,obs_0,act_0\n");
+    for t in 0..30 {
+        csv.push_str(&format!(
+            "0,{},0.1\n",
+            if t == 20 { 1e6 } else { 0.01 * t as f64 }
+        ));
+    }
+    std::fs::write(&far, csv).unwrap();
+    let o = run(&[
+        "conform",
+        "--blob",
+        b,
+        "--model",
+        m,
+        "--data",
+        far.to_str().unwrap(),
+        "--test",
+        "0",
+    ]);
+    let err = text(&o).1;
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(
+            "step 20: the device refused the sample: observation 0 leaves the plausible range"
+        ),
+        "{err}"
+    );
+    assert!(
+        !err.contains("OutOfRange") && !err.contains("Core("),
+        "{err}"
+    );
     // `run … | head -1`: the stream stops quietly when its reader goes away.
     let data = dir.path().join("d.csv");
     let mut text_csv = String::from("traj,obs_0,act_0\n");
