@@ -49,17 +49,8 @@ impl<S: Real, const P: usize, const W: usize> State<S, P, W> {
     /// Errors naming the first dimension of `model` that exceeds the capacities.
     pub fn check_capacity(model: &ModelRef<'_>) -> Result<(), Error> {
         let d = model.dims();
-        let vectors = [
-            ("p", d.p),
-            ("p_o", d.p_o),
-            ("p_a", d.p_a),
-            ("p_fo", d.p_fo),
-            ("p_fa", d.p_fa),
-            ("p_xo", d.p_xo),
-            ("p_xa", d.p_xa),
-            ("p_oo", d.p_oo),
-        ];
-        for (what, needed) in vectors {
+        // The state and feature dimensions (all but d_o, d_a and k) live in P-vectors.
+        for &(what, needed) in &d.named()[3..] {
             if needed > P {
                 return Err(Error::Capacity {
                     what,

@@ -41,6 +41,24 @@ const fn max(a: usize, b: usize) -> usize {
 }
 
 impl Dims {
+    /// Every dimension with its name, in the blob's order
+    /// (`d_o, d_a, k, p, p_o, p_a, p_fo, p_fa, p_ξo, p_ξa, p_oo`).
+    pub const fn named(&self) -> [(&'static str, usize); 11] {
+        [
+            ("d_o", self.d_o),
+            ("d_a", self.d_a),
+            ("k", self.k),
+            ("p", self.p),
+            ("p_o", self.p_o),
+            ("p_a", self.p_a),
+            ("p_fo", self.p_fo),
+            ("p_fa", self.p_fa),
+            ("p_xo", self.p_xo),
+            ("p_xa", self.p_xa),
+            ("p_oo", self.p_oo),
+        ]
+    }
+
     /// The largest of the feature and state dimensions (vectors of this length live in a
     /// [`crate::State`]).
     pub const fn max_vector(&self) -> usize {
@@ -129,20 +147,7 @@ impl<'a> ModelRef<'a> {
     /// float is finite, λ > 0 and a positive clamp, once; errors name the tensor.
     pub fn new(parts: ModelParts<'a>) -> Result<Self, Error> {
         let d = parts.dims;
-        let dims = [
-            ("d_o", d.d_o),
-            ("d_a", d.d_a),
-            ("k", d.k),
-            ("p", d.p),
-            ("p_o", d.p_o),
-            ("p_a", d.p_a),
-            ("p_fo", d.p_fo),
-            ("p_fa", d.p_fa),
-            ("p_xo", d.p_xo),
-            ("p_xa", d.p_xa),
-            ("p_oo", d.p_oo),
-        ];
-        if let Some(&(name, _)) = dims.iter().find(|(_, v)| *v == 0) {
+        if let Some(&(name, _)) = d.named().iter().find(|(_, v)| *v == 0) {
             return Err(Error::ZeroDimension { name });
         }
         let mul = |a: usize, b: usize, what| crate::linalg::product(a, b, what);

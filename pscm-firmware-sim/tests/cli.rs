@@ -20,27 +20,24 @@ fn text(o: &Output) -> (String, String) {
     )
 }
 
-#[test]
-fn budget_conform_run_and_soak() {
-    let dir = tempfile::tempdir().unwrap();
+/// A model trained on trajectories 0-3 of `trajectories` generated ones, written as a model
+/// folder `m/`, an f32 blob `m.pscm` and the data as `d.csv` under `dir`.
+fn fixture(
+    dir: &std::path::Path,
+    trajectories: usize,
+    cfg: &Config,
+) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
     let ds = generate(&SynthConfig {
-        trajectories: 6,
+        trajectories,
         steps: 60,
         seed: 7,
         ..Default::default()
     });
-    let cfg = Config {
-        num_freqs: 80,
-        p: 6,
-        past: 8,
-        horizon: 5,
-        ..Config::default()
-    };
-    let model = pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
-    let mdir = dir.path().join("m");
+    let model = pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, cfg, &|_| {}).unwrap();
+    let mdir = dir.join("m");
     std::fs::create_dir(&mdir).unwrap();
     std::fs::write(mdir.join("model.json"), model.to_json()).unwrap();
-    let csv = dir.path().join("d.csv");
+    let csv = dir.join("d.csv");
     let mut text_csv = String::from("traj,obs_0,act_0\n");
     for t in &ds.trajectories {
         for (o, a) in t.obs.iter().zip(&t.act) {
@@ -48,8 +45,22 @@ fn budget_conform_run_and_soak() {
         }
     }
     std::fs::write(&csv, text_csv).unwrap();
-    let blob = dir.path().join("m.pscm");
+    let blob = dir.join("m.pscm");
     std::fs::write(&blob, to_blob(&model, WeightType::F32, false).unwrap()).unwrap();
+    (mdir, blob, csv)
+}
+
+#[test]
+fn budget_conform_run_and_soak() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config {
+        num_freqs: 80,
+        p: 6,
+        past: 8,
+        horizon: 5,
+        ..Config::default()
+    };
+    let (mdir, blob, csv) = fixture(dir.path(), 6, &cfg);
     let (b, c) = (blob.to_str().unwrap(), csv.to_str().unwrap());
 
     let o = run(&["budget", "--blob", b, "--rate", "1000", "--with-forecast"]);
@@ -196,12 +207,6 @@ fn budget_conform_run_and_soak() {
 #[test]
 fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = generate(&SynthConfig {
-        trajectories: 40,
-        steps: 60,
-        seed: 7,
-        ..Default::default()
-    });
     let cfg = Config {
         num_freqs: 40,
         p: 4,
@@ -209,12 +214,7 @@ fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
         horizon: 3,
         ..Config::default()
     };
-    let model = pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
-    let mdir = dir.path().join("m");
-    std::fs::create_dir(&mdir).unwrap();
-    std::fs::write(mdir.join("model.json"), model.to_json()).unwrap();
-    let blob = dir.path().join("m.pscm");
-    std::fs::write(&blob, to_blob(&model, WeightType::F32, false).unwrap()).unwrap();
+    let (mdir, blob, data) = fixture(dir.path(), 40, &cfg);
     let wide = dir.path().join("wide.csv");
     let mut csv = String::from("traj,obs_0,obs_1,act_0\n");
     for t in 0..30 {
@@ -274,14 +274,6 @@ fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
         "{err}"
     );
     // `run … | head -1`: the stream stops quietly when its reader goes away.
-    let data = dir.path().join("d.csv");
-    let mut text_csv = String::from("traj,obs_0,act_0\n");
-    for t in &ds.trajectories {
-        for (o, a) in t.obs.iter().zip(&t.act) {
-            text_csv.push_str(&format!("{},{o:?},{a:?}\n", t.id));
-        }
-    }
-    std::fs::write(&data, text_csv).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_pscm-firmware-sim"))
         .args(["run", "--blob", b, "--data", data.to_str().unwrap()])
         .stdout(std::process::Stdio::piped())
