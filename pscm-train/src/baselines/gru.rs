@@ -42,9 +42,9 @@ pub struct GruConfig {
     pub max_halvings: usize,
     /// Global gradient-norm clip.
     pub clip_norm: f64,
-    /// Forecast the change from the fed observation (`ô = x_o + V h' + v`) instead of the
-    /// observation itself.
-    pub residual: bool,
+    /// What the readout forecasts: the observation, its change from the fed observation
+    /// (`ô = x_o + V h' + v`), or whichever of the two scores better on validation.
+    pub readout: Readout,
     /// Horizon of the training loss: 1 trains on one-step predictions from the observed
     /// history (teacher forcing), k (or 0) on the protocol's k-step rollouts. Validation (early
     /// stopping, the hidden size) always scores the k-step protocol MSE.
@@ -68,9 +68,32 @@ impl Default for GruConfig {
             patience: 400,
             max_halvings: 4,
             clip_norm: 1.0,
-            residual: false,
+            readout: Readout::Choose,
             train_horizon: 1,
             seed: 0,
+        }
+    }
+}
+
+/// The readout form of the GRU baseline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Readout {
+    /// `ô = V h' + v`: the observation itself.
+    Observation,
+    /// `ô = x_o + V h' + v`: the change from the observation fed to the cell.
+    Change,
+    /// Both trained; the one of lower k-step validation MSE kept (synth, seed 0: the
+    /// observation, h = 10 0.0035 against 0.0418; swimmer: the change, 0.87 against 2.08).
+    Choose,
+}
+
+impl Readout {
+    /// The `residual` flags to train.
+    fn forms(self) -> &'static [bool] {
+        match self {
+            Readout::Observation => &[false],
+            Readout::Change => &[true],
+            Readout::Choose => &[false, true],
         }
     }
 }
@@ -551,6 +574,15 @@ impl Gru {
         self.shape.h
     }
 
+    /// The readout form kept: [`Readout::Change`] or [`Readout::Observation`].
+    pub fn readout(&self) -> Readout {
+        if self.shape.residual {
+            Readout::Change
+        } else {
+            Readout::Observation
+        }
+    }
+
     fn sequences(std: &Standardizer, trajs: &[&Trajectory], d_o: usize) -> Vec<Sequence> {
         trajs
             .iter()
@@ -627,7 +659,7 @@ impl Gru {
         (best.1, best.0, epochs)
     }
 
-    /// Trains every hidden size of `cfg` and keeps the best on validation (the last fifth of
+    /// Trains every hidden size and readout form of `cfg` and keeps the best on validation (the last fifth of
     /// training when there is no validation set).
     pub fn fit(
         train: &[&Trajectory],
@@ -643,23 +675,25 @@ impl Gru {
         let tr = Self::sequences(&std, &fit_set, d_o);
         let va = Self::sequences(&std, &val_set, d_o);
         let mut best: Option<Gru> = None;
-        for &h in &cfg.hidden {
-            let shape = Shape {
-                h: h.max(1),
-                i: d_o + d_a,
-                o: d_o,
-                residual: cfg.residual,
-            };
-            let (params, val_loss, epochs) = Self::train_size(&std, &tr, &va, shape, k, cfg);
-            if best.as_ref().is_none_or(|b| val_loss < b.val_loss) {
-                best = Some(Gru {
-                    std: std.clone(),
-                    k,
-                    shape,
-                    params,
-                    val_loss,
-                    epochs,
-                });
+        for &residual in cfg.readout.forms() {
+            for &h in &cfg.hidden {
+                let shape = Shape {
+                    h: h.max(1),
+                    i: d_o + d_a,
+                    o: d_o,
+                    residual,
+                };
+                let (params, val_loss, epochs) = Self::train_size(&std, &tr, &va, shape, k, cfg);
+                if best.as_ref().is_none_or(|b| val_loss < b.val_loss) {
+                    best = Some(Gru {
+                        std: std.clone(),
+                        k,
+                        shape,
+                        params,
+                        val_loss,
+                        epochs,
+                    });
+                }
             }
         }
         // No hidden size given: a zero network (forecasts the fed observation or the mean).
@@ -668,7 +702,7 @@ impl Gru {
                 h: 1,
                 i: d_o + d_a,
                 o: d_o,
-                residual: cfg.residual,
+                residual: cfg.readout.forms()[0],
             };
             Gru {
                 std: std.clone(),

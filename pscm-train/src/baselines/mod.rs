@@ -8,7 +8,7 @@ mod n4sid;
 mod rff_arx;
 
 pub use arx::{ARX_LAGS, ARX_LAMBDAS, Arx};
-pub use gru::{Gru, GruConfig};
+pub use gru::{Gru, GruConfig, Readout};
 pub use n4sid::N4sid;
 pub use rff_arx::RffArx;
 

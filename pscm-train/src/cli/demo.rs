@@ -5,7 +5,7 @@ use super::plot::bench_plot_files;
 use super::{ProgressArgs, model_files, out, outln};
 use anyhow::Result;
 use clap::Args;
-use pscm_train::baselines::GruConfig;
+use pscm_train::baselines::{GruConfig, Readout};
 use pscm_train::bench::{self, Split};
 use pscm_train::config::Config;
 use pscm_train::output::{check_out_dir, write_dir};
@@ -48,8 +48,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     let models = bench::parse_models(None, false)?;
     let bar = a.progress.bar(models.len() as u64);
+    // The readout `bench` chooses on this system's validation set (the observation; the
+    // change scores 12× worse at h = 10), fixed so that the demo trains one GRU, not two.
     let gru = GruConfig {
         seed,
+        readout: Readout::Observation,
         ..GruConfig::default()
     };
     let run = bench::run(&split, &models, &cfg, 1, &gru, &|s| {

@@ -15,7 +15,7 @@ pub mod train;
 use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use pscm_train::baselines::GruConfig;
+use pscm_train::baselines::{GruConfig, Readout};
 use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::Dataset;
 use pscm_train::model::Model;
@@ -102,10 +102,10 @@ pub struct GruArgs {
     /// GRU baseline: epochs without a better validation loss before the step is halved.
     #[arg(long, default_value_t = 400)]
     pub gru_patience: usize,
-    /// GRU baseline: forecast the change from the observation fed to the cell instead of
-    /// the observation itself.
-    #[arg(long)]
-    pub gru_residual: bool,
+    /// GRU baseline: what the readout forecasts — the observation, its change from the
+    /// observation fed to the cell, or whichever scores better on validation.
+    #[arg(long, value_enum, default_value_t = Readout::Choose)]
+    pub gru_readout: Readout,
     /// GRU baseline: horizon of the training loss (1 = teacher-forced one-step loss, 0 = the
     /// protocol's k-step rollouts); validation always scores k steps.
     #[arg(long, default_value_t = 1)]
@@ -123,7 +123,7 @@ impl GruArgs {
             max_epochs: self.gru_epochs,
             learning_rate: self.gru_learning_rate,
             patience: self.gru_patience,
-            residual: self.gru_residual,
+            readout: self.gru_readout,
             train_horizon: self.gru_train_horizon,
             batch: self.gru_batch,
             ..GruConfig::default()
