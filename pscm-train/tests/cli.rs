@@ -347,6 +347,23 @@ fn demo_writes_report_and_models() {
             .unwrap()
             .contains("MSE at horizon")
     );
+    // The plots, and what the table means and where the files are.
+    for png in ["mse.png", "traces.png"] {
+        let bytes = std::fs::read(out.join(png)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+    }
+    assert!(
+        table.contains("lower is better")
+            && table.contains("mse.png")
+            && table.contains("traces.png"),
+        "{table}"
+    );
+    // An existing regular file as --out fails before any training.
+    let file = dir.path().join("f");
+    std::fs::write(&file, b"").unwrap();
+    let o = run(&["demo", "--out", file.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("exists and is not a folder"));
 }
 
 #[test]
