@@ -222,17 +222,20 @@ fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
     }
     std::fs::write(&wide, csv).unwrap();
     let (b, m) = (blob.to_str().unwrap(), mdir.to_str().unwrap());
-    let o = run(&[
-        "conform",
-        "--blob",
-        b,
-        "--model",
-        m,
-        "--data",
-        wide.to_str().unwrap(),
-        "--test",
-        "0",
-    ]);
+    let conform = |data: &std::path::Path| {
+        run(&[
+            "conform",
+            "--blob",
+            b,
+            "--model",
+            m,
+            "--data",
+            data.to_str().unwrap(),
+            "--test",
+            "0",
+        ])
+    };
+    let o = conform(&wide);
     let err = text(&o).1;
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(
@@ -250,17 +253,7 @@ fn conform_refuses_data_of_other_dimensions_and_a_closed_pipe_is_quiet() {
         ));
     }
     std::fs::write(&far, csv).unwrap();
-    let o = run(&[
-        "conform",
-        "--blob",
-        b,
-        "--model",
-        m,
-        "--data",
-        far.to_str().unwrap(),
-        "--test",
-        "0",
-    ]);
+    let o = conform(&far);
     let err = text(&o).1;
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(
