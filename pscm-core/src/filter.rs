@@ -1,7 +1,7 @@
 //! The PSCM filter, `q_{t+1} = f(q_t, a_t, o_t)`: kernel Bayes rule on the extended state
 //! (ALGORITHM.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
 
-use crate::linalg::{cholesky_in_place, cholesky_solve_in_place};
+use crate::linalg::{cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
 use crate::real::first_non_finite;
 use crate::{Error, ModelRef, Real};
 
@@ -187,16 +187,7 @@ pub fn step<S: Real, const P: usize, const W: usize>(
         }
     }
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
-    for r in 0..d.p_xo {
-        let xi_row = &c_xi[r * d.p_xa..(r + 1) * d.p_xa];
-        for j in 0..d.p_fa {
-            let mut acc = S::ZERO;
-            for (&x, &bb) in xi_row.iter().zip(&b_t[j * d.p_xa..(j + 1) * d.p_xa]) {
-                acc += x * bb;
-            }
-            c[r * d.p_fa + j] = acc;
-        }
-    }
+    mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
 
     // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: c_r = Σ_s q_s·(W_oo[s, (r, :)]·φa)
     zero(c_vec);

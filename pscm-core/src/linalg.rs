@@ -87,6 +87,34 @@ pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) -> Result<(), Error> {
     Ok(())
 }
 
+/// `C = A·B` with `A` row-major `m×n` and `B` given transposed, `B_t` row-major `p×n`:
+/// `C[r, j] = A[r, :]·B_t[j, :]` (`m×p`, row-major), each sum in index order. The filter's
+/// `C = C_ξ·B` (ALGORITHM.md §5 step 2); `pscm-core/benches/nalgebra.rs` measures it against
+/// nalgebra's `gemm` on views of the same buffers.
+pub fn mat_mul_bt<S: Real>(
+    a: &[S],
+    b_t: &[S],
+    c: &mut [S],
+    m: usize,
+    n: usize,
+    p: usize,
+) -> Result<(), Error> {
+    at_least("matrix A", a.len(), product(m, n, "A m×n")?)?;
+    at_least("matrix Bᵀ", b_t.len(), product(p, n, "Bᵀ p×n")?)?;
+    at_least("product C", c.len(), product(m, p, "C m×p")?)?;
+    for r in 0..m {
+        let a_row = &a[r * n..(r + 1) * n];
+        for j in 0..p {
+            let mut acc = S::ZERO;
+            for (&x, &bb) in a_row.iter().zip(&b_t[j * n..(j + 1) * n]) {
+                acc += x * bb;
+            }
+            c[r * p + j] = acc;
+        }
+    }
+    Ok(())
+}
+
 /// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator
 /// (saturating: an impossible size is refused by the operator's own check). Trainer only
 /// (feature `host`).
@@ -187,6 +215,19 @@ mod tests {
         assert!(cholesky_solve_in_place(&[1.0f64; 4], 2, &mut [0.0; 1]).is_err());
         assert!(cholesky_in_place(&mut g, usize::MAX).is_err());
         assert!(mat_t_vec(&[1.0f64; 3], &[1.0; 2], &mut [0.0; 2]).is_err());
+        assert!(mat_mul_bt(&[1.0f64; 5], &[1.0; 6], &mut [0.0; 4], 2, 3, 2).is_err());
+        // [[1,2,3],[4,5,6]]·[[1,0],[0,1],[1,1]] = [[4,5],[10,11]]
+        let mut c = [0.0f64; 4];
+        mat_mul_bt(
+            &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            &[1.0, 0.0, 1.0, 0.0, 1.0, 1.0],
+            &mut c,
+            2,
+            3,
+            2,
+        )
+        .unwrap();
+        assert_eq!(c, [4.0, 5.0, 10.0, 11.0]);
         let mut out = [0.0f64; 6];
         let mut scratch = [0.0f64; 3];
         assert!(
