@@ -1,3 +1,4 @@
+#![allow(missing_docs)] // criterion_group! generates undocumented functions
 //! The core's one plain dense product (`C = C_ξ·B`, [`pscm_core::linalg::mat_mul_bt`]) against
 //! nalgebra's `gemm` on views of the same row-major buffers (no allocation), in f32 at the
 //! square sizes of the step (p_ξo = p_ξa = p_fa = p): µs and the largest difference.
