@@ -58,9 +58,26 @@ pub fn run(a: TrainArgs) -> Result<()> {
         )?;
     }
     restarts::check(restarts, &val_refs)?;
-    let bar = a.progress.spinner();
+    // With refinement, a bar over every restart's epochs at most (early stopping may end a
+    // restart sooner, so the estimate is an upper bound); without, a spinner of the stages.
+    let epochs = cfg.refine.as_ref().map(|r| r.iterations);
+    let bar = match epochs {
+        Some(n) => a.progress.bar((restarts * n) as u64),
+        None => a.progress.spinner(),
+    };
     let start = Instant::now();
-    let show = |p: restarts::Progress<'_>| bar.set_message(p.to_string());
+    let show = |p: restarts::Progress<'_>| {
+        if let (
+            Some(n),
+            restarts::Progress::Refine {
+                restart, iteration, ..
+            },
+        ) = (epochs, &p)
+        {
+            bar.set_position((restart * n + iteration) as u64);
+        }
+        bar.set_message(p.to_string());
+    };
     let fits = restarts::fit_all(&train_set, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
     let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
     bar.finish_and_clear();
