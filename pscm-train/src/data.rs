@@ -268,6 +268,30 @@ fn parse_header(path: &Path, header: &csv::StringRecord) -> Result<(usize, usize
 }
 
 impl Dataset {
+    /// The trajectory CSV text of this dataset, in the format [`Dataset::parse`] reads:
+    /// header `traj,obs_0..,act_0..`, one row per step, floats written so that they read
+    /// back to the same bits.
+    pub fn to_csv(&self) -> String {
+        let mut s = String::from("traj");
+        (0..self.d_o).for_each(|i| s.push_str(&format!(",obs_{i}")));
+        (0..self.d_a).for_each(|i| s.push_str(&format!(",act_{i}")));
+        s.push('\n');
+        for t in &self.trajectories {
+            for (o, a) in t
+                .obs
+                .chunks_exact(self.d_o)
+                .zip(t.act.chunks_exact(self.d_a))
+            {
+                s.push_str(&t.id.to_string());
+                o.iter()
+                    .chain(a)
+                    .for_each(|v| s.push_str(&format!(",{v:?}")));
+                s.push('\n');
+            }
+        }
+        s
+    }
+
     /// Reads and validates a trajectory CSV.
     pub fn load(path: &Path) -> Result<Dataset, DataError> {
         let file = std::fs::File::open(path).map_err(|source| DataError::Io {

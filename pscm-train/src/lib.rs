@@ -1,11 +1,13 @@
 //! `pscm-train`: the host side of pscm. Loads trajectories, learns a predictive state
 //! controlled model by two-stage regression (ALGORITHM.md §1–4), evaluates its k-step
 //! forecasts by the paper's protocol (§8) against reference models, and writes models and
-//! reports. The filter and forecast arithmetic is `pscm-core`'s, instantiated in `f64`.
+//! reports; `control` holds the environments policies act in. The filter and forecast
+//! arithmetic is `pscm-core`'s, instantiated in `f64`.
 
 pub mod baselines;
 pub mod bench;
 pub mod config;
+pub mod control;
 pub mod data;
 pub mod eval;
 pub mod export;

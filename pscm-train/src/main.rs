@@ -38,6 +38,11 @@ enum Command {
     Plot(cli::plot::PlotArgs),
     /// Print summary statistics of a trajectory CSV (or of a selection of it).
     Summary(cli::summary::SummaryArgs),
+    /// Run exploration episodes in an environment (built in, or Gymnasium through the
+    /// adapter) and write them as trajectory CSV.
+    Collect(cli::collect::CollectArgs),
+    /// Measure steps per second of environments and the Gymnasium adapter's overhead.
+    EnvBench(cli::env_bench::EnvBenchArgs),
 }
 
 fn main() {
@@ -52,6 +57,8 @@ fn main() {
         Command::SynthCheck(a) => cli::synth_check::run(a),
         Command::Plot(a) => cli::plot::run(a),
         Command::Summary(a) => cli::summary::run(a),
+        Command::Collect(a) => cli::collect::run(a),
+        Command::EnvBench(a) => cli::env_bench::run(a),
     };
     if let Err(e) = result {
         pscm_train::output::exit_with(&e);

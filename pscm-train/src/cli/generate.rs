@@ -2,7 +2,6 @@
 
 use anyhow::{Result, bail};
 use clap::Args;
-use pscm_train::data::Dataset;
 use pscm_train::output::{check_out_file, write_atomic};
 use pscm_train::synth::{self, SynthConfig};
 use std::path::PathBuf;
@@ -36,7 +35,7 @@ pub fn run(a: GenerateArgs) -> Result<()> {
         seed: a.seed,
         ..Default::default()
     });
-    write_atomic(&a.out, to_csv(&ds).as_bytes())?;
+    write_atomic(&a.out, ds.to_csv().as_bytes())?;
     eprintln!(
         "wrote {} trajectories × {} steps to {}",
         a.trajectories,
@@ -44,22 +43,4 @@ pub fn run(a: GenerateArgs) -> Result<()> {
         a.out.display()
     );
     Ok(())
-}
-
-/// Trajectory CSV text (floats written losslessly).
-fn to_csv(ds: &Dataset) -> String {
-    let mut s = String::from("traj");
-    (0..ds.d_o).for_each(|i| s.push_str(&format!(",obs_{i}")));
-    (0..ds.d_a).for_each(|i| s.push_str(&format!(",act_{i}")));
-    s.push('\n');
-    for t in &ds.trajectories {
-        for (o, a) in t.obs.chunks_exact(ds.d_o).zip(t.act.chunks_exact(ds.d_a)) {
-            s.push_str(&t.id.to_string());
-            o.iter()
-                .chain(a)
-                .for_each(|v| s.push_str(&format!(",{v:?}")));
-            s.push('\n');
-        }
-    }
-    s
 }

@@ -1,0 +1,59 @@
+//! Control (ALGORITHM.md §9): environments that show positions only, so that a policy needs
+//! a filter, and the exploration that collects the trajectories a PSCM is first fitted on.
+//!
+//! - [`mod@env`]: the [`Environment`] trait and the checked view [`Env`] every caller uses;
+//! - [`pendulum`], [`cartpole`]: the built-in systems, written in Rust after Gymnasium's;
+//! - [`gym`]: Gymnasium (MuJoCo) environments through the adapter process;
+//! - [`explore`]: exploration policies and trajectory collection;
+//! - [`speed`]: steps per second, for the benchmark table.
+
+pub mod cartpole;
+pub mod env;
+pub mod explore;
+pub mod gym;
+pub mod pendulum;
+pub mod speed;
+
+pub use env::{Env, EnvError, Environment, Spec, Transition};
+
+/// The built-in environments' names, as `--env` takes them.
+pub const BUILT_IN: [&str; 2] = ["pendulum", "cartpole"];
+
+/// Opens the environment `name` — `pendulum`, `cartpole` or `gym:ID` (a Gymnasium id) —
+/// observing `observe` (indices of its full observation) or its positions-only default.
+pub fn open(
+    name: &str,
+    observe: Option<&[usize]>,
+    adapter: &gym::AdapterOptions,
+) -> Result<Env, EnvError> {
+    let inner: Box<dyn Environment> = match name {
+        "pendulum" => Box::new(pendulum::Pendulum::default()),
+        "cartpole" => Box::new(cartpole::CartPole::default()),
+        _ => match name.strip_prefix("gym:") {
+            Some(id) if !id.is_empty() => Box::new(gym::GymEnv::open(id, adapter)?),
+            _ => return Err(EnvError::Unknown(name.into())),
+        },
+    };
+    Env::new(inner, observe)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_select_environments_and_unknown_ones_list_the_choices() {
+        let opts = gym::AdapterOptions::default();
+        assert_eq!(open("pendulum", None, &opts).unwrap().spec().obs_dim, 2);
+        let cp = open("cartpole", Some(&[0, 1, 2, 3]), &opts).unwrap();
+        assert_eq!(cp.spec().obs_dim, 4);
+        for bad in ["Pendulum", "gym:", "mujoco:Swimmer-v5"] {
+            let e = open(bad, None, &opts).err().unwrap();
+            assert!(
+                e.to_string()
+                    .contains("expected pendulum, cartpole or gym:NAME"),
+                "{e}"
+            );
+        }
+    }
+}
