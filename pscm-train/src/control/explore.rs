@@ -125,8 +125,10 @@ pub fn collect(
             }
         })
         .collect();
-    let mut trajectories = Vec::with_capacity(cfg.trajectories);
-    let mut returns = Vec::with_capacity(cfg.trajectories);
+    // Reserve for what episodes can hold, not for what was asked (which may be huge).
+    let reserve_steps = cfg.steps.min(spec.max_steps.unwrap_or(cfg.steps)).min(100_000);
+    let mut trajectories = Vec::with_capacity(cfg.trajectories.min(100_000));
+    let mut returns = Vec::with_capacity(cfg.trajectories.min(100_000));
     let (mut terminated, mut truncated) = (0, 0);
     let mut done_steps = 0u64;
     let mut first_line = 2;
@@ -144,8 +146,8 @@ pub fn collect(
             .map_err(|e| fail(0, e))?;
         let mut t = Trajectory {
             id: episode as u64,
-            obs: Vec::with_capacity(cfg.steps * d_o),
-            act: Vec::with_capacity(cfg.steps * d_a),
+            obs: Vec::with_capacity(reserve_steps * d_o),
+            act: Vec::with_capacity(reserve_steps * d_a),
             first_line,
         };
         let mut ret = 0.0;
