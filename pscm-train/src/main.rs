@@ -41,6 +41,9 @@ enum Command {
     /// Run exploration episodes in an environment (built in, or Gymnasium through the
     /// adapter) and write them as trajectory CSV.
     Collect(cli::collect::CollectArgs),
+    /// Train reactive policies over predictive states (RPSP) and finite-memory and GRU
+    /// baselines with TRPO in an environment; report returns per iteration over seeds.
+    Control(cli::control::ControlArgs),
     /// Measure steps per second of environments and the Gymnasium adapter's overhead.
     EnvBench(cli::env_bench::EnvBenchArgs),
 }
@@ -58,6 +61,7 @@ fn main() {
         Command::Plot(a) => cli::plot::run(a),
         Command::Summary(a) => cli::summary::run(a),
         Command::Collect(a) => cli::collect::run(a),
+        Command::Control(a) => cli::control::run(a),
         Command::EnvBench(a) => cli::env_bench::run(a),
     };
     if let Err(e) = result {

@@ -1,6 +1,7 @@
 //! Plots people look at: the learning curve of a refinement (SVG), the benchmark's MSE against
-//! horizon and forecast-vs-truth traces (PNG, text in the embedded DejaVu Sans so that no
-//! system font is needed). Loss and MSE axes are log10, labelled in loss units.
+//! horizon, forecast-vs-truth traces and control returns against iteration (PNG, text in the
+//! embedded DejaVu Sans so that no system font is needed). Loss and MSE axes are log10,
+//! labelled in loss units.
 
 use crate::refine::CurvePoint;
 use plotters::prelude::*;
@@ -380,4 +381,106 @@ pub fn traces_csv(panels: &[TracePanel]) -> String {
         }
     }
     s
+}
+
+/// One method's return per iteration with the band of its seeds.
+pub struct ReturnCurve {
+    /// Legend label.
+    pub name: String,
+    /// Mean over seeds (None: no episode ended).
+    pub mean: Vec<Option<f64>>,
+    /// Lowest seed.
+    pub lo: Vec<Option<f64>>,
+    /// Highest seed.
+    pub hi: Vec<Option<f64>>,
+}
+
+/// Return against iteration for each method, the min–max band over seeds shaded, as PNG.
+pub fn returns_png(curves: &[ReturnCurve], title: &str) -> Result<Vec<u8>, String> {
+    ensure_font()?;
+    let size = (960u32, 600u32);
+    let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let values: Vec<f64> = curves
+            .iter()
+            .flat_map(|c| c.lo.iter().chain(&c.hi).chain(&c.mean).flatten())
+            .copied()
+            .filter(|v| v.is_finite())
+            .collect();
+        let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = if lo.is_finite() && hi > lo {
+            (lo, hi)
+        } else {
+            (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0)
+        };
+        let pad = 0.05 * (hi - lo);
+        let n = curves
+            .iter()
+            .map(|c| c.mean.len())
+            .max()
+            .unwrap_or(1)
+            .max(2);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(80)
+            .build_cartesian_2d(0f64..(n - 1) as f64, (lo - pad)..(hi + pad))
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc("iteration")
+            .y_desc("mean return of the episodes finished")
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, c) in curves.iter().enumerate() {
+            let color = palette(i);
+            let band: Vec<(f64, f64, f64)> =
+                c.lo.iter()
+                    .zip(&c.hi)
+                    .enumerate()
+                    .filter_map(|(t, (a, b))| Some((t as f64, (*a)?, (*b)?)))
+                    .collect();
+            if band.len() > 1 {
+                let poly: Vec<(f64, f64)> = band
+                    .iter()
+                    .map(|&(t, a, _)| (t, a))
+                    .chain(band.iter().rev().map(|&(t, _, b)| (t, b)))
+                    .collect();
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        poly,
+                        color.mix(0.18).filled(),
+                    )))
+                    .map_err(|e| e.to_string())?;
+            }
+            let pts: Vec<(f64, f64)> = c
+                .mean
+                .iter()
+                .enumerate()
+                .filter_map(|(t, v)| Some((t as f64, (*v)?)))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                .map_err(|e| e.to_string())?
+                .label(c.name.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font(("sans-serif", 15))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| e.to_string())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    encode_png(&rgb, size)
 }

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod collect;
+pub mod control;
 pub mod demo;
 pub mod env_bench;
 pub mod eval;
@@ -19,7 +20,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pscm_train::baselines::{GruConfig, Readout};
 use pscm_train::config::{Config, Stage1Method};
-use pscm_train::control::{self, Env, gym::AdapterOptions};
+use pscm_train::control::{Env, gym::AdapterOptions};
 use pscm_train::data::Dataset;
 use pscm_train::model::Model;
 use pscm_train::refine::{Optimizer, RefineConfig};
@@ -102,10 +103,14 @@ impl EnvArgs {
                 anyhow::bail!("--observe lists index {i} twice");
             }
         }
-        let env = control::open(&self.env, self.observe.as_deref(), &self.adapter.options()?)?;
+        let env = pscm_train::control::open(
+            &self.env,
+            self.observe.as_deref(),
+            &self.adapter.options()?,
+        )?;
         if self.observe.is_none() {
             if let Some(id) = self.env.strip_prefix("gym:") {
-                if control::gym::positions_only(id).is_none() {
+                if pscm_train::control::gym::positions_only(id).is_none() {
                     eprintln!(
                         "note: {} has no positions-only default; observing all {} values (choose with --observe)",
                         self.env,

@@ -126,7 +126,10 @@ pub fn collect(
         })
         .collect();
     // Reserve for what episodes can hold, not for what was asked (which may be huge).
-    let reserve_steps = cfg.steps.min(spec.max_steps.unwrap_or(cfg.steps)).min(100_000);
+    let reserve_steps = cfg
+        .steps
+        .min(spec.max_steps.unwrap_or(cfg.steps))
+        .min(100_000);
     let mut trajectories = Vec::with_capacity(cfg.trajectories.min(100_000));
     let mut returns = Vec::with_capacity(cfg.trajectories.min(100_000));
     let (mut terminated, mut truncated) = (0, 0);

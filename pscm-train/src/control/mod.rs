@@ -7,12 +7,20 @@
 //! - [`explore`]: exploration policies and trajectory collection;
 //! - [`speed`]: steps per second, for the benchmark table.
 
+pub mod advantage;
 pub mod cartpole;
 pub mod env;
 pub mod explore;
+pub mod gru_policy;
 pub mod gym;
+pub mod observe;
 pub mod pendulum;
+pub mod policy;
+pub mod report;
+pub mod rollout;
+pub mod rpsp;
 pub mod speed;
+pub mod trpo;
 
 pub use env::{Env, EnvError, Environment, Spec, Transition};
 

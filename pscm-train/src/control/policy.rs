@@ -1,0 +1,324 @@
+//! The reactive Gaussian policy of RPSP (ALGORITHM.md §9): one hidden layer of leaky-ReLU
+//! units over a normalised input, a linear output initialised to zero as the mean, and a
+//! state-independent diagonal log-std initialised to 0,
+//!
+//! `z = (x − m) ⊘ s`, `h = lrelu(W₁z + b₁)` (slope 0.01), `μ = W₂h + b₂`, `a ~ N(μ, diag(e^{2ℓ}))`.
+//!
+//! The input normalisation (m, s) is fixed when the policy is made (from the exploration
+//! data), so it is part of the function the device runs, not a training statistic.
+//! Derivatives are written by hand: `mean_jvp` (forward mode, J·v) and `mean_vjp` (reverse,
+//! Jᵀ·u), both checked against finite differences.
+
+use serde::{Deserialize, Serialize};
+
+/// Slope of the leaky ReLU for negative inputs.
+pub const LEAK: f64 = 0.01;
+
+/// Hidden units (ALGORITHM.md §9).
+pub const DEFAULT_HIDDEN: usize = 16;
+
+/// The leaky ReLU and its derivative.
+fn lrelu(x: f64) -> (f64, f64) {
+    if x > 0.0 { (x, 1.0) } else { (LEAK * x, LEAK) }
+}
+
+/// A feed-forward Gaussian policy. Parameters θ are laid out
+/// `[W₁ (hidden×n_in, row-major), b₁, W₂ (n_out×hidden), b₂, ℓ (n_out)]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MlpPolicy {
+    /// Input dimension.
+    pub n_in: usize,
+    /// Hidden units.
+    pub hidden: usize,
+    /// Action dimension.
+    pub n_out: usize,
+    /// Input offset m.
+    pub in_mean: Vec<f64>,
+    /// Input scale s (positive).
+    pub in_scale: Vec<f64>,
+    /// θ, see the type's layout.
+    pub theta: Vec<f64>,
+}
+
+/// What one forward pass keeps for the derivatives.
+struct Pass {
+    z: Vec<f64>,
+    /// lrelu′ at the pre-activation.
+    slope: Vec<f64>,
+    h: Vec<f64>,
+}
+
+impl MlpPolicy {
+    /// A policy with W₁ drawn ~ N(0, 1/n_in)·`draw` (Glorot-like), b₁ = 0, W₂ = 0, b₂ = 0,
+    /// ℓ = 0 — the mean starts at 0 and the spread at 1 (ALGORITHM.md §9).
+    pub fn new(
+        n_in: usize,
+        hidden: usize,
+        n_out: usize,
+        in_mean: Vec<f64>,
+        in_scale: Vec<f64>,
+        mut draw: impl FnMut() -> f64,
+    ) -> MlpPolicy {
+        let mut theta = vec![0.0; hidden * n_in + hidden + n_out * hidden + 2 * n_out];
+        let std = (1.0 / n_in.max(1) as f64).sqrt();
+        for w in &mut theta[..hidden * n_in] {
+            *w = std * draw();
+        }
+        MlpPolicy {
+            n_in,
+            hidden,
+            n_out,
+            in_mean,
+            in_scale,
+            theta,
+        }
+    }
+
+    /// Offsets of W₁, b₁, W₂, b₂, ℓ in θ.
+    fn offsets(&self) -> [usize; 5] {
+        let w1 = 0;
+        let b1 = w1 + self.hidden * self.n_in;
+        let w2 = b1 + self.hidden;
+        let b2 = w2 + self.n_out * self.hidden;
+        let ls = b2 + self.n_out;
+        [w1, b1, w2, b2, ls]
+    }
+
+    /// Where the log-std ℓ sits in θ.
+    pub fn log_std_range(&self) -> std::ops::Range<usize> {
+        let ls = self.offsets()[4];
+        ls..ls + self.n_out
+    }
+
+    /// ℓ.
+    pub fn log_std(&self) -> &[f64] {
+        &self.theta[self.log_std_range()]
+    }
+
+    fn forward(&self, theta: &[f64], x: &[f64], mean: &mut [f64]) -> Pass {
+        let [w1, b1, w2, b2, _] = self.offsets();
+        let z: Vec<f64> = (0..self.n_in)
+            .map(|i| (x[i] - self.in_mean[i]) / self.in_scale[i])
+            .collect();
+        let mut slope = vec![0.0; self.hidden];
+        let mut h = vec![0.0; self.hidden];
+        for j in 0..self.hidden {
+            let row = &theta[w1 + j * self.n_in..w1 + (j + 1) * self.n_in];
+            let pre = theta[b1 + j] + row.iter().zip(&z).map(|(w, z)| w * z).sum::<f64>();
+            (h[j], slope[j]) = lrelu(pre);
+        }
+        for (o, m) in mean.iter_mut().enumerate() {
+            let row = &theta[w2 + o * self.hidden..w2 + (o + 1) * self.hidden];
+            *m = theta[b2 + o] + row.iter().zip(&h).map(|(w, h)| w * h).sum::<f64>();
+        }
+        Pass { z, slope, h }
+    }
+
+    /// μ(x) with the policy's own θ.
+    pub fn mean(&self, x: &[f64], mean: &mut [f64]) {
+        self.forward(&self.theta, x, mean);
+    }
+
+    /// μ(x) with parameters `theta` (same layout) in place of the policy's.
+    pub fn mean_with(&self, theta: &[f64], x: &[f64], mean: &mut [f64]) {
+        self.forward(theta, x, mean);
+    }
+
+    /// J·v: the change of μ(x) along the parameter direction `v` (forward mode; v's ℓ part
+    /// does not move μ).
+    pub fn mean_jvp(&self, x: &[f64], v: &[f64], out: &mut [f64]) {
+        self.mean_jvp_with_input(x, None, v, out);
+    }
+
+    /// J·v with the input moving too: `x_dot` is the tangent of x (for a policy head on a
+    /// recurrent state). `v` covers this policy's θ only.
+    pub fn mean_jvp_with_input(
+        &self,
+        x: &[f64],
+        x_dot: Option<&[f64]>,
+        v: &[f64],
+        out: &mut [f64],
+    ) {
+        let [w1, b1, w2, b2, _] = self.offsets();
+        let mut mean = vec![0.0; self.n_out];
+        let pass = self.forward(&self.theta, x, &mut mean);
+        let z_dot: Vec<f64> = match x_dot {
+            Some(xd) => (0..self.n_in).map(|i| xd[i] / self.in_scale[i]).collect(),
+            None => vec![0.0; self.n_in],
+        };
+        // dh_j = lrelu′·(dW₁_j·z + W₁_j·dz + db₁_j)
+        let dh: Vec<f64> = (0..self.hidden)
+            .map(|j| {
+                let vrow = &v[w1 + j * self.n_in..w1 + (j + 1) * self.n_in];
+                let row = &self.theta[w1 + j * self.n_in..w1 + (j + 1) * self.n_in];
+                let moved: f64 = (0..self.n_in)
+                    .map(|i| vrow[i] * pass.z[i] + row[i] * z_dot[i])
+                    .sum();
+                pass.slope[j] * (v[b1 + j] + moved)
+            })
+            .collect();
+        // dμ_o = dW₂_o·h + W₂_o·dh + db₂_o
+        for (o, out) in out.iter_mut().enumerate() {
+            let (vw, w) = (
+                &v[w2 + o * self.hidden..w2 + (o + 1) * self.hidden],
+                &self.theta[w2 + o * self.hidden..w2 + (o + 1) * self.hidden],
+            );
+            *out = v[b2 + o]
+                + (0..self.hidden)
+                    .map(|j| vw[j] * pass.h[j] + w[j] * dh[j])
+                    .sum::<f64>();
+        }
+    }
+
+    /// grad += Jᵀ·u: the parameter gradient of u·μ(x) (reverse mode; ℓ untouched).
+    pub fn mean_vjp(&self, x: &[f64], u: &[f64], grad: &mut [f64]) {
+        self.mean_vjp_with_input(x, u, grad, None);
+    }
+
+    /// grad += Jᵀ·u, and `grad_x` += ∂(u·μ)/∂x when given.
+    pub fn mean_vjp_with_input(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        grad: &mut [f64],
+        grad_x: Option<&mut [f64]>,
+    ) {
+        let [w1, b1, w2, b2, _] = self.offsets();
+        let mut mean = vec![0.0; self.n_out];
+        let pass = self.forward(&self.theta, x, &mut mean);
+        let mut g_pre = vec![0.0; self.hidden];
+        for (o, &u_o) in u.iter().enumerate() {
+            grad[b2 + o] += u_o;
+            for j in 0..self.hidden {
+                grad[w2 + o * self.hidden + j] += u_o * pass.h[j];
+                g_pre[j] += u_o * self.theta[w2 + o * self.hidden + j];
+            }
+        }
+        for g in g_pre.iter_mut().zip(&pass.slope) {
+            *g.0 *= g.1;
+        }
+        for j in 0..self.hidden {
+            grad[b1 + j] += g_pre[j];
+            for i in 0..self.n_in {
+                grad[w1 + j * self.n_in + i] += g_pre[j] * pass.z[i];
+            }
+        }
+        if let Some(gx) = grad_x {
+            for i in 0..self.n_in {
+                let s: f64 = (0..self.hidden)
+                    .map(|j| g_pre[j] * self.theta[w1 + j * self.n_in + i])
+                    .sum();
+                gx[i] += s / self.in_scale[i];
+            }
+        }
+    }
+}
+
+/// log N(a; μ, diag(e^{2ℓ})) = −Σ_j [ (a_j − μ_j)² e^{−2ℓ_j}/2 + ℓ_j + ½ log 2π ].
+pub fn log_prob(a: &[f64], mean: &[f64], log_std: &[f64]) -> f64 {
+    a.iter()
+        .zip(mean)
+        .zip(log_std)
+        .map(|((a, m), l)| {
+            let d = (a - m) * (-l).exp();
+            -(0.5 * d * d + l + 0.5 * (2.0 * std::f64::consts::PI).ln())
+        })
+        .sum()
+}
+
+/// KL(N(μ₀, e^{2ℓ₀}) ‖ N(μ₁, e^{2ℓ₁})) = Σ_j [ ℓ₁ − ℓ₀ + (e^{2ℓ₀} + (μ₀ − μ₁)²)/(2e^{2ℓ₁}) − ½ ].
+pub fn kl(mean0: &[f64], log_std0: &[f64], mean1: &[f64], log_std1: &[f64]) -> f64 {
+    (0..mean0.len())
+        .map(|j| {
+            let (l0, l1) = (log_std0[j], log_std1[j]);
+            let d = mean0[j] - mean1[j];
+            l1 - l0 + ((2.0 * l0).exp() + d * d) / (2.0 * (2.0 * l1).exp()) - 0.5
+        })
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_policy(seed: u64) -> (MlpPolicy, ChaCha8Rng) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut p = MlpPolicy::new(
+            4,
+            6,
+            2,
+            vec![0.1, -0.2, 0.3, 0.0],
+            vec![1.5, 0.5, 2.0, 1.0],
+            || 1.0,
+        );
+        for t in &mut p.theta {
+            *t = rng.random_range(-1.0..1.0);
+        }
+        (p, rng)
+    }
+
+    #[test]
+    fn a_new_policy_has_mean_zero_and_unit_spread() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let p = MlpPolicy::new(3, 16, 2, vec![0.0; 3], vec![1.0; 3], || {
+            rng.random_range(-1.0..1.0)
+        });
+        let mut m = [1.0; 2];
+        p.mean(&[0.3, -2.0, 5.0], &mut m);
+        assert_eq!(m, [0.0, 0.0]);
+        assert_eq!(p.log_std(), &[0.0, 0.0]);
+        assert_eq!(p.theta.len(), 16 * 3 + 16 + 2 * 16 + 2 + 2);
+    }
+
+    #[test]
+    fn jvp_and_vjp_match_finite_differences() {
+        let (p, mut rng) = random_policy(2);
+        let x: Vec<f64> = (0..4).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let v: Vec<f64> = (0..p.theta.len())
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let eps = 1e-6;
+        let (mut plus, mut minus) = (p.theta.clone(), p.theta.clone());
+        for i in 0..v.len() {
+            plus[i] += eps * v[i];
+            minus[i] -= eps * v[i];
+        }
+        let (mut mp, mut mm, mut jv) = ([0.0; 2], [0.0; 2], [0.0; 2]);
+        p.mean_with(&plus, &x, &mut mp);
+        p.mean_with(&minus, &x, &mut mm);
+        p.mean_jvp(&x, &v, &mut jv);
+        for o in 0..2 {
+            let fd = (mp[o] - mm[o]) / (2.0 * eps);
+            assert!(
+                (fd - jv[o]).abs() < 1e-7 * (1.0 + fd.abs()),
+                "{fd} vs {}",
+                jv[o]
+            );
+        }
+        // uᵀ(J v) = (Jᵀu)ᵀ v: the two modes agree.
+        let u = [0.7, -1.3];
+        let mut g = vec![0.0; p.theta.len()];
+        p.mean_vjp(&x, &u, &mut g);
+        let lhs: f64 = u.iter().zip(&jv).map(|(a, b)| a * b).sum();
+        let rhs: f64 = g.iter().zip(&v).map(|(a, b)| a * b).sum();
+        assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
+        assert!(g[p.log_std_range()].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn log_prob_and_kl_are_the_gaussian_formulas() {
+        // One dimension, σ = e^{0.5}: log N(1; 0, e) = −(1/(2e) + 0.5 + ½ log 2π).
+        let lp = log_prob(&[1.0], &[0.0], &[0.5]);
+        let want = -(0.5 / std::f64::consts::E + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+        assert!((lp - want).abs() < 1e-14);
+        assert_eq!(
+            kl(&[0.3, -1.0], &[0.2, 0.1], &[0.3, -1.0], &[0.2, 0.1]),
+            0.0
+        );
+        // KL(N(0,1) ‖ N(1,1)) = 1/2.
+        assert!((kl(&[0.0], &[0.0], &[1.0], &[0.0]) - 0.5).abs() < 1e-15);
+        assert!(kl(&[0.0], &[0.0], &[0.0], &[0.4]) > 0.0);
+    }
+}

@@ -1,0 +1,514 @@
+//! RPSP and its baselines under one training loop (ALGORITHM.md §9).
+//!
+//! Each iteration samples a batch with the current policy, fits the value baseline, takes
+//! one TRPO step on the policy and — RPSP only — Adam steps on the PSCM's W_ex, W_oo and q_0
+//! on the k-step prediction loss of the new batch by back-propagation through time (the
+//! refinement's gradient, `refine::loss_and_grad`). The next batch is filtered by the
+//! updated PSCM. The policy gradient uses the very states the policy acted on (recorded
+//! while sampling), not states re-filtered after the update.
+//!
+//! Methods: `rpsp` (PSCM state, PSCM updated), `rpsp-frozen` (PSCM fixed after its
+//! initialisation), `fm1`, `fm2`, `fm5` (the last 1, 2, 5 observations), `gru` (a recurrent
+//! policy over observations and previous actions, trained through time).
+
+use super::advantage::{Discount, LinearBaseline, gae, returns_to_go};
+use super::env::Env;
+use super::explore::{self, CollectConfig, CollectError, Exploration};
+use super::gru_policy::GruPolicy;
+use super::observe::{Observer, PscmState, Recent, Window};
+use super::policy::MlpPolicy;
+use super::rollout::{self, Actor, Batch, RolloutError};
+use super::trpo::{self, Differentiable, TrpoConfig};
+use crate::config::Config;
+use crate::data::Trajectory;
+use crate::learn::{self, LearnError};
+use crate::model::Model;
+use crate::optim::{Optimizer, Stepper, clip_scale, global_norm};
+use crate::refine::{self, Params, RefineConfig, Sequence};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// A training method.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Method {
+    /// Reactive policy over the PSCM state; PSCM updated each iteration.
+    Rpsp,
+    /// The same with the PSCM fixed after initialisation.
+    RpspFrozen,
+    /// Finite memory: the last n observations.
+    Fm(usize),
+    /// A GRU policy.
+    Gru,
+}
+
+impl Method {
+    /// Every method `control` knows, by name.
+    pub const ALL: [&'static str; 6] = ["rpsp", "rpsp-frozen", "fm1", "fm2", "fm5", "gru"];
+
+    /// The method called `name`.
+    pub fn parse(name: &str) -> Option<Method> {
+        Some(match name {
+            "rpsp" => Method::Rpsp,
+            "rpsp-frozen" => Method::RpspFrozen,
+            "fm1" => Method::Fm(1),
+            "fm2" => Method::Fm(2),
+            "fm5" => Method::Fm(5),
+            "gru" => Method::Gru,
+            _ => return None,
+        })
+    }
+
+    /// Its name.
+    pub fn name(self) -> String {
+        match self {
+            Method::Rpsp => "rpsp".into(),
+            Method::RpspFrozen => "rpsp-frozen".into(),
+            Method::Fm(n) => format!("fm{n}"),
+            Method::Gru => "gru".into(),
+        }
+    }
+
+    fn uses_pscm(self) -> bool {
+        matches!(self, Method::Rpsp | Method::RpspFrozen)
+    }
+}
+
+/// What the RPSP policy reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyInput {
+    /// q_t only.
+    State,
+    /// q_t and the last 2 observations.
+    StateObs,
+}
+
+/// Settings of a control run.
+#[derive(Clone, Debug)]
+pub struct ControlConfig {
+    /// TRPO iterations.
+    pub iterations: usize,
+    /// Environment steps per iteration.
+    pub samples: usize,
+    /// Seed of everything (exploration, features, policy, actions, starts).
+    pub seed: u64,
+    /// Exploration trajectories that initialise the PSCM and the input normalisation.
+    pub explore_trajectories: usize,
+    /// σ of the exploration's Gaussian actions.
+    pub explore_std: f64,
+    /// Two-stage regression settings of the PSCM (its `refine` refines it after the fit).
+    pub pscm: Config,
+    /// RPSP's policy input.
+    pub policy_input: PolicyInput,
+    /// Hidden units of the policy.
+    pub hidden: usize,
+    /// Hidden units of the GRU policy's cell.
+    pub gru_hidden: usize,
+    /// TRPO settings.
+    pub trpo: TrpoConfig,
+    /// γ and λ.
+    pub discount: Discount,
+    /// Adam step of the PSCM update.
+    pub pscm_learning_rate: f64,
+    /// Adam steps of the PSCM per iteration.
+    pub pscm_steps: usize,
+}
+
+impl ControlConfig {
+    /// Checks the settings.
+    pub fn check(&self) -> Result<(), String> {
+        if self.iterations == 0 || self.samples == 0 {
+            return Err("--iterations and --samples must be at least 1".into());
+        }
+        if self.explore_trajectories == 0 {
+            return Err("--explore must be at least 1".into());
+        }
+        if self.hidden == 0 || self.gru_hidden == 0 {
+            return Err("--hidden and --gru-hidden must be at least 1".into());
+        }
+        let t = &self.trpo;
+        if !(t.max_kl.is_finite() && t.max_kl > 0.0) {
+            return Err(format!(
+                "--max-kl must be a positive number, found {}",
+                t.max_kl
+            ));
+        }
+        let d = self.discount;
+        if !((0.0..=1.0).contains(&d.gamma) && (0.0..=1.0).contains(&d.lambda)) {
+            return Err(format!(
+                "--gamma and --gae-lambda must lie in [0, 1], found {} and {}",
+                d.gamma, d.lambda
+            ));
+        }
+        if !(self.pscm_learning_rate.is_finite() && self.pscm_learning_rate >= 0.0) {
+            return Err(format!(
+                "--pscm-learning-rate must be a number ≥ 0, found {}",
+                self.pscm_learning_rate
+            ));
+        }
+        self.pscm.check().map_err(|e| e.to_string())
+    }
+}
+
+/// One iteration's figures.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct IterationStats {
+    /// Mean undiscounted return of the episodes that ended in this iteration's batch
+    /// (`None` when none did).
+    pub mean_return: Option<f64>,
+    /// Episodes that ended.
+    pub episodes: usize,
+    /// KL̄ of the TRPO step (0 when rejected).
+    pub kl: f64,
+    /// The PSCM's prediction loss on the batch before its update (RPSP only).
+    pub prediction_loss: Option<f64>,
+}
+
+/// The trained policy, as it acts.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub enum TrainedPolicy {
+    /// Feed-forward over the observer's input.
+    Mlp(MlpPolicy),
+    /// Recurrent.
+    Gru(GruPolicy),
+}
+
+/// A trained agent and its learning curve.
+#[derive(Clone, Debug)]
+pub struct Trained {
+    /// The method.
+    pub method: Method,
+    /// Per iteration.
+    pub curve: Vec<IterationStats>,
+    /// Wall-clock seconds of the run (exploration and initialisation included).
+    pub seconds: f64,
+    /// Seconds of the iterations alone.
+    pub iteration_seconds: f64,
+    /// The policy.
+    pub policy: TrainedPolicy,
+    /// The PSCM (RPSP methods).
+    pub model: Option<Model>,
+    /// RPSP's policy input.
+    pub policy_input: PolicyInput,
+}
+
+/// Why a run failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    /// Settings out of range.
+    #[error("{0}")]
+    Config(String),
+    /// Exploration failed.
+    #[error("exploration: {0}")]
+    Explore(#[from] CollectError),
+    /// The PSCM could not be fitted.
+    #[error("fitting the PSCM on the exploration data: {0}")]
+    Learn(#[from] LearnError),
+    /// Sampling failed.
+    #[error("iteration {iteration}: {source}")]
+    Rollout {
+        /// Iteration.
+        iteration: usize,
+        /// The cause.
+        source: RolloutError,
+    },
+    /// The PSCM's filter or update failed.
+    #[error("the PSCM: {0}")]
+    Pscm(#[from] pscm_core::Error),
+}
+
+/// A feed-forward policy over a batch of recorded inputs.
+struct FeedForward<'a> {
+    policy: &'a mut MlpPolicy,
+    inputs: &'a [f64],
+}
+
+impl Differentiable for FeedForward<'_> {
+    fn params(&self) -> &[f64] {
+        &self.policy.theta
+    }
+    fn set_params(&mut self, theta: &[f64]) {
+        self.policy.theta.copy_from_slice(theta);
+    }
+    fn log_std_range(&self) -> std::ops::Range<usize> {
+        self.policy.log_std_range()
+    }
+    fn act_dim(&self) -> usize {
+        self.policy.n_out
+    }
+    fn samples(&self) -> usize {
+        self.inputs.len() / self.policy.n_in
+    }
+    fn batch_means(&self, theta: &[f64], out: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
+            self.policy.mean_with(theta, x, m);
+        }
+    }
+    fn batch_jvp(&self, v: &[f64], out: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
+            self.policy.mean_jvp(x, v, m);
+        }
+    }
+    fn batch_vjp(&self, u: &[f64], grad: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, u) in self.inputs.chunks_exact(n_in).zip(u.chunks_exact(d)) {
+            self.policy.mean_vjp(x, u, grad);
+        }
+    }
+}
+
+impl Actor for MlpPolicy {
+    fn begin(&mut self) {}
+    fn act_mean(&mut self, x: &[f64], mean: &mut [f64]) {
+        self.mean(x, mean);
+    }
+    fn log_std(&self) -> &[f64] {
+        MlpPolicy::log_std(self)
+    }
+}
+
+/// The observer of a method (the PSCM's borrows the model).
+fn observer<'a>(
+    method: Method,
+    model: Option<&'a Model>,
+    input: PolicyInput,
+    d_o: usize,
+    d_a: usize,
+) -> Result<Box<dyn Observer + 'a>, pscm_core::Error> {
+    Ok(match (method, model) {
+        (Method::Fm(n), _) => Box::new(Window::new(d_o, n)),
+        (Method::Gru, _) => Box::new(Recent::new(d_o, d_a)),
+        (_, Some(m)) => Box::new(PscmState::new(m, input == PolicyInput::StateObs)?),
+        (_, None) => unreachable!("RPSP methods fit their model before observing"),
+    })
+}
+
+/// Per-coordinate mean and spread of the observer's inputs over `trajectories` (each
+/// started from its first observation): the policy's fixed input normalisation.
+fn input_statistics(
+    observer: &mut dyn Observer,
+    trajectories: &[Trajectory],
+    d_o: usize,
+    d_a: usize,
+) -> Result<(Vec<f64>, Vec<f64>), pscm_core::Error> {
+    let n = observer.input_dim();
+    let (mut sum, mut sq, mut count) = (vec![0.0; n], vec![0.0; n], 0.0f64);
+    let mut x = vec![0.0; n];
+    for t in trajectories {
+        let len = t.len(d_o);
+        if len == 0 {
+            continue;
+        }
+        observer.begin(&t.obs[..d_o])?;
+        for i in 0..len {
+            observer.input(&mut x);
+            for j in 0..n {
+                sum[j] += x[j];
+                sq[j] += x[j] * x[j];
+            }
+            count += 1.0;
+            observer.update(
+                &t.act[i * d_a..(i + 1) * d_a],
+                &t.obs[i * d_o..(i + 1) * d_o],
+            )?;
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / count.max(1.0)).collect();
+    let scale = sq
+        .iter()
+        .zip(&mean)
+        .map(|(s, m)| {
+            let var = s / count.max(1.0) - m * m;
+            if var > 1e-12 { var.sqrt() } else { 1.0 }
+        })
+        .collect();
+    Ok((mean, scale))
+}
+
+/// One Adam step of the PSCM's W_ex, W_oo and q_0 on the k-step prediction loss of `batch`
+/// (ALGORITHM.md §7's loss and gradient); returns the loss before the step.
+fn update_pscm(
+    model: &mut Model,
+    batch: &[Trajectory],
+    stepper: &mut Stepper,
+    learning_rate: f64,
+    rcfg: &RefineConfig,
+) -> Result<f64, pscm_core::Error> {
+    let d_o = model.dims.d_o;
+    let seqs: Vec<Sequence> = batch
+        .iter()
+        .map(|t| Sequence::new(model, &t.filter_input(d_o, model.config.increments)))
+        .collect();
+    let refs: Vec<&Sequence> = seqs.iter().collect();
+    let mut params = Params::of(model);
+    let mut grad = Params {
+        w_ex: vec![0.0; params.w_ex.len()],
+        w_oo: vec![0.0; params.w_oo.len()],
+        w_h: vec![0.0; params.w_h.len()],
+        q0: vec![0.0; params.q0.len()],
+    };
+    let loss = refine::loss_and_grad(model, &params, &refs, rcfg, Some(&mut grad))?;
+    // W_h (the readout) stays: the update moves the filter, as ALGORITHM.md §9 says.
+    grad.w_h.iter_mut().for_each(|g| *g = 0.0);
+    let scale = clip_scale(
+        global_norm(grad.blocks().iter().map(|b| b.as_slice())),
+        rcfg.clip_norm,
+    );
+    let grads: Vec<&[f64]> = grad.blocks().iter().map(|b| b.as_slice()).collect();
+    let mut blocks = params.blocks_mut();
+    let mut views: Vec<&mut [f64]> = blocks.iter_mut().map(|b| b.as_mut_slice()).collect();
+    stepper.step(&mut views, &grads, learning_rate, scale, &[]);
+    params.store(model);
+    Ok(loss)
+}
+
+/// Trains `method` in `env`; `progress(iteration, stats)` after each iteration.
+pub fn train(
+    env: &mut Env,
+    method: Method,
+    cfg: &ControlConfig,
+    progress: &mut dyn FnMut(usize, &IterationStats),
+) -> Result<Trained, ControlError> {
+    cfg.check().map_err(ControlError::Config)?;
+    let start = Instant::now();
+    let spec = env.spec().clone();
+    let (d_o, d_a) = (spec.obs_dim, spec.act_dim);
+    // Exploration: the same trajectories for every method (they fit RPSP's PSCM and every
+    // method's input normalisation).
+    let explored = explore::collect(
+        env,
+        &CollectConfig {
+            trajectories: cfg.explore_trajectories,
+            steps: spec.max_steps.unwrap_or(1000),
+            policy: Exploration::Gaussian,
+            action_std: cfg.explore_std,
+            seed: cfg.seed,
+        },
+        |_, _| {},
+    )?;
+    let trajectories = &explored.dataset.trajectories;
+    let mut model = if method.uses_pscm() {
+        let refs: Vec<&Trajectory> = trajectories.iter().collect();
+        let mut m = learn::fit(&refs, d_o, d_a, &cfg.pscm, &|_| {})?;
+        if let Some(r) = &cfg.pscm.refine {
+            refine::refine(&mut m, &refs, &[], r, &|_, _, _| {})?;
+        }
+        Some(m)
+    } else {
+        None
+    };
+    let (in_mean, in_scale) = {
+        let mut obs = observer(method, model.as_ref(), cfg.policy_input, d_o, d_a)?;
+        input_statistics(&mut *obs, trajectories, d_o, d_a)?
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_0FC0_470C);
+    let mut draw = || StandardNormal.sample(&mut rng);
+    let mut policy = match method {
+        Method::Gru => TrainedPolicy::Gru(GruPolicy::new(
+            d_o + d_a,
+            cfg.gru_hidden,
+            cfg.hidden,
+            d_a,
+            in_mean,
+            in_scale,
+            &mut draw,
+        )),
+        _ => TrainedPolicy::Mlp(MlpPolicy::new(
+            in_mean.len(),
+            cfg.hidden,
+            d_a,
+            in_mean,
+            in_scale,
+            &mut draw,
+        )),
+    };
+    let rcfg = RefineConfig::default();
+    let n_pscm: usize = model
+        .as_ref()
+        .map_or(0, |m| Params::of(m).blocks().iter().map(|b| b.len()).sum());
+    let mut stepper = Stepper::new(Optimizer::Adam, n_pscm);
+    let mut baseline = LinearBaseline::default();
+    let mut act_rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    act_rng.set_stream(1);
+    // Training episodes start after the exploration's in the seed sequence.
+    let mut episode = cfg.explore_trajectories as u64;
+    let mut curve = Vec::with_capacity(cfg.iterations);
+    let iterations_start = Instant::now();
+    for iteration in 0..cfg.iterations {
+        let batch: Batch = {
+            let mut obs = observer(method, model.as_ref(), cfg.policy_input, d_o, d_a)?;
+            let actor: &mut dyn Actor = match &mut policy {
+                TrainedPolicy::Mlp(p) => p,
+                TrainedPolicy::Gru(p) => p,
+            };
+            rollout::sample(
+                env,
+                &mut *obs,
+                actor,
+                cfg.samples,
+                &mut act_rng,
+                cfg.seed,
+                episode,
+            )
+            .map_err(|source| ControlError::Rollout { iteration, source })?
+        };
+        episode += batch.episodes.len() as u64;
+        let values = baseline.predict(&batch.values, batch.value_dim, &batch.tau);
+        let adv = gae(&batch.rewards, &values, &batch.episodes, cfg.discount);
+        let targets = returns_to_go(&batch.rewards, &batch.episodes, cfg.discount.gamma);
+        baseline.fit(&batch.values, batch.value_dim, &batch.tau, &targets);
+        let report = match &mut policy {
+            TrainedPolicy::Mlp(p) => {
+                let mut ff = FeedForward {
+                    policy: p,
+                    inputs: &batch.inputs,
+                };
+                trpo::step(&mut ff, &batch.actions, &adv, &cfg.trpo)
+            }
+            TrainedPolicy::Gru(p) => {
+                let mut over = p.over_batch(&batch.inputs, &batch.episodes);
+                trpo::step(&mut over, &batch.actions, &adv, &cfg.trpo)
+            }
+        };
+        let prediction_loss = match (&mut model, method) {
+            (Some(m), Method::Rpsp) => {
+                let mut loss = None;
+                for _ in 0..cfg.pscm_steps {
+                    let l = update_pscm(
+                        m,
+                        &batch.trajectories,
+                        &mut stepper,
+                        cfg.pscm_learning_rate,
+                        &rcfg,
+                    )?;
+                    loss.get_or_insert(l);
+                }
+                loss
+            }
+            _ => None,
+        };
+        let n = batch.finished_returns.len();
+        let stats = IterationStats {
+            mean_return: (n > 0).then(|| batch.finished_returns.iter().sum::<f64>() / n as f64),
+            episodes: n,
+            kl: report.kl,
+            prediction_loss,
+        };
+        progress(iteration, &stats);
+        curve.push(stats);
+    }
+    Ok(Trained {
+        method,
+        curve,
+        seconds: start.elapsed().as_secs_f64(),
+        iteration_seconds: iterations_start.elapsed().as_secs_f64(),
+        policy,
+        model,
+        policy_input: cfg.policy_input,
+    })
+}

@@ -1,0 +1,125 @@
+//! `pscm-train control` end to end: a short run of every method on `pendulum` gives valid
+//! JSON with the documented fields, the same returns for the same seeds, agent folders, and
+//! clear errors for bad settings.
+
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pscm-train"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Small, fast settings: 3 iterations of 400 samples, a small PSCM.
+const SHORT: [&str; 13] = [
+    "control",
+    "--env",
+    "pendulum",
+    "--iterations",
+    "3",
+    "--explore",
+    "10",
+    "--num-freqs",
+    "100",
+    "--p",
+    "8",
+    "--past",
+    "10",
+];
+
+#[test]
+fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agents");
+    let plot = dir.path().join("plot");
+    let mut args = SHORT.to_vec();
+    args.extend(["--samples", "400", "--seeds", "0-1", "--json", "--quiet"]);
+    let with_files = [
+        args.clone(),
+        vec![
+            "--out",
+            out.to_str().unwrap(),
+            "--plot",
+            plot.to_str().unwrap(),
+        ],
+    ]
+    .concat();
+    let o = run(&with_files);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
+    assert_eq!(r["env"], "pendulum");
+    assert_eq!(r["iterations"], 3);
+    assert_eq!(r["samples_per_iteration"], 400);
+    assert_eq!(r["seeds"], serde_json::json!([0, 1]));
+    let methods = r["methods"].as_array().unwrap();
+    let names: Vec<&str> = methods
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["rpsp", "rpsp-frozen", "fm1", "fm2", "fm5", "gru"]);
+    for m in methods {
+        let curve = m["mean_return"].as_array().unwrap();
+        assert_eq!(curve.len(), 3);
+        // 400 samples hold two whole 200-step episodes: every iteration has a mean return,
+        // and pendulum returns are negative.
+        assert!(
+            curve.iter().all(|v| v.as_f64().is_some_and(|v| v < 0.0)),
+            "{m}"
+        );
+        let auc = m["auc"].as_f64().unwrap();
+        let mean = curve.iter().map(|v| v.as_f64().unwrap()).sum::<f64>() / 3.0;
+        assert!((auc - mean).abs() < 1e-9 * mean.abs());
+        assert!(m["final_return"].as_f64().is_some());
+        assert_eq!(m["seconds"].as_array().unwrap().len(), 2);
+    }
+    // Agents: the PSCM as `train` writes it for RPSP, and the policy for every method.
+    for name in names {
+        for seed in [0, 1] {
+            let d = out.join(name).join(format!("seed-{seed}"));
+            assert!(d.join("policy.json").is_file(), "{}", d.display());
+            assert_eq!(
+                d.join("model.json").is_file(),
+                name.starts_with("rpsp"),
+                "{name}"
+            );
+        }
+    }
+    let model = pscm_train::model::Model::load(&out.join("rpsp/seed-0/model.json")).unwrap();
+    assert_eq!(model.dims.p, 8);
+    assert!(plot.join("returns.png").is_file() && plot.join("returns.csv").is_file());
+    // The same seeds again: the same returns, to the bit.
+    let again = run(&args);
+    assert!(again.status.success(), "{}", stderr(&again));
+    let r2: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
+    for (a, b) in methods.iter().zip(r2["methods"].as_array().unwrap()) {
+        assert_eq!(a["mean_return"], b["mean_return"], "{}", a["name"]);
+    }
+}
+
+#[test]
+fn bad_settings_are_refused_before_any_work() {
+    let cases: [(&[&str], &str); 5] = [
+        (&["--methods", "rpsp,ppo"], "unknown method `ppo`"),
+        (&["--seed", "3"], "control takes --seeds"),
+        (
+            &["--samples", "0"],
+            "--iterations and --samples must be at least 1",
+        ),
+        (&["--max-kl", "-1"], "--max-kl must be a positive number"),
+        (
+            &["--gamma", "1.5"],
+            "--gamma and --gae-lambda must lie in [0, 1]",
+        ),
+    ];
+    for (extra, expected) in cases {
+        let o = run(&[&SHORT[..], extra].concat());
+        assert!(!o.status.success(), "{extra:?}");
+        assert!(stderr(&o).contains(expected), "{extra:?}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"));
+    }
+}
