@@ -123,3 +123,36 @@ fn bad_settings_are_refused_before_any_work() {
         assert!(!stderr(&o).contains("panicked"));
     }
 }
+
+#[test]
+fn trpo_learns_to_swing_the_pendulum_with_five_observations() {
+    // fm5 sees enough history to infer the angular velocity; 30 TRPO iterations take the
+    // mean return from about −1,450 (the zero-mean start) well up.
+    let o = run(&[
+        "control",
+        "--env",
+        "pendulum",
+        "--methods",
+        "fm5",
+        "--iterations",
+        "30",
+        "--samples",
+        "2000",
+        "--explore",
+        "5",
+        "--seeds",
+        "0",
+        "--json",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let curve: Vec<f64> = r["methods"][0]["mean_return"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let last5 = curve[25..].iter().sum::<f64>() / 5.0;
+    assert!(last5 > curve[0] + 250.0, "{curve:?}");
+}
