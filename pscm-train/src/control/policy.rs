@@ -9,6 +9,7 @@
 //! Derivatives are written by hand: `mean_jvp` (forward mode, J·v) and `mean_vjp` (reverse,
 //! Jᵀ·u), both checked against finite differences.
 
+use super::trpo::Differentiable;
 use serde::{Deserialize, Serialize};
 
 /// Slope of the leaky ReLU for negative inputs.
@@ -114,6 +115,14 @@ impl MlpPolicy {
         Pass { z, slope, h }
     }
 
+    /// This policy over a batch of recorded inputs, for TRPO.
+    pub fn over_inputs<'a>(&'a mut self, inputs: &'a [f64]) -> OverInputs<'a> {
+        OverInputs {
+            policy: self,
+            inputs,
+        }
+    }
+
     /// μ(x) with the policy's own θ.
     pub fn mean(&self, x: &[f64], mean: &mut [f64]) {
         self.forward(&self.theta, x, mean);
@@ -210,6 +219,48 @@ impl MlpPolicy {
                     .sum();
                 gx[i] += s / self.in_scale[i];
             }
+        }
+    }
+}
+
+/// A feed-forward policy over a batch of recorded inputs (row-major `N×n_in`), for TRPO.
+pub struct OverInputs<'a> {
+    policy: &'a mut MlpPolicy,
+    inputs: &'a [f64],
+}
+
+impl Differentiable for OverInputs<'_> {
+    fn params(&self) -> &[f64] {
+        &self.policy.theta
+    }
+    fn set_params(&mut self, theta: &[f64]) {
+        self.policy.theta.copy_from_slice(theta);
+    }
+    fn log_std_range(&self) -> std::ops::Range<usize> {
+        self.policy.log_std_range()
+    }
+    fn act_dim(&self) -> usize {
+        self.policy.n_out
+    }
+    fn samples(&self) -> usize {
+        self.inputs.len() / self.policy.n_in
+    }
+    fn batch_means(&self, theta: &[f64], out: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
+            self.policy.mean_with(theta, x, m);
+        }
+    }
+    fn batch_jvp(&self, v: &[f64], out: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
+            self.policy.mean_jvp(x, v, m);
+        }
+    }
+    fn batch_vjp(&self, u: &[f64], grad: &mut [f64]) {
+        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
+        for (x, u) in self.inputs.chunks_exact(n_in).zip(u.chunks_exact(d)) {
+            self.policy.mean_vjp(x, u, grad);
         }
     }
 }

@@ -18,7 +18,7 @@ use super::gru_policy::GruPolicy;
 use super::observe::{Observer, PscmState, Recent, Window};
 use super::policy::MlpPolicy;
 use super::rollout::{self, Actor, Batch, RolloutError};
-use super::trpo::{self, Differentiable, TrpoConfig};
+use super::trpo::{self, TrpoConfig};
 use crate::config::Config;
 use crate::data::Trajectory;
 use crate::learn::{self, LearnError};
@@ -218,48 +218,6 @@ pub enum ControlError {
     /// The PSCM's filter or update failed.
     #[error("the PSCM: {0}")]
     Pscm(#[from] pscm_core::Error),
-}
-
-/// A feed-forward policy over a batch of recorded inputs.
-struct FeedForward<'a> {
-    policy: &'a mut MlpPolicy,
-    inputs: &'a [f64],
-}
-
-impl Differentiable for FeedForward<'_> {
-    fn params(&self) -> &[f64] {
-        &self.policy.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.policy.theta.copy_from_slice(theta);
-    }
-    fn log_std_range(&self) -> std::ops::Range<usize> {
-        self.policy.log_std_range()
-    }
-    fn act_dim(&self) -> usize {
-        self.policy.n_out
-    }
-    fn samples(&self) -> usize {
-        self.inputs.len() / self.policy.n_in
-    }
-    fn batch_means(&self, theta: &[f64], out: &mut [f64]) {
-        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
-            self.policy.mean_with(theta, x, m);
-        }
-    }
-    fn batch_jvp(&self, v: &[f64], out: &mut [f64]) {
-        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-        for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
-            self.policy.mean_jvp(x, v, m);
-        }
-    }
-    fn batch_vjp(&self, u: &[f64], grad: &mut [f64]) {
-        let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-        for (x, u) in self.inputs.chunks_exact(n_in).zip(u.chunks_exact(d)) {
-            self.policy.mean_vjp(x, u, grad);
-        }
-    }
 }
 
 impl Actor for MlpPolicy {
@@ -464,11 +422,8 @@ pub fn train(
         baseline.fit(&batch.values, batch.value_dim, &batch.tau, &targets);
         let report = match &mut policy {
             TrainedPolicy::Mlp(p) => {
-                let mut ff = FeedForward {
-                    policy: p,
-                    inputs: &batch.inputs,
-                };
-                trpo::step(&mut ff, &batch.actions, &adv, &cfg.trpo)
+                let mut over = p.over_inputs(&batch.inputs);
+                trpo::step(&mut over, &batch.actions, &adv, &cfg.trpo)
             }
             TrainedPolicy::Gru(p) => {
                 let mut over = p.over_batch(&batch.inputs, &batch.episodes);

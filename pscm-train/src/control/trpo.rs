@@ -273,45 +273,15 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// A feed-forward policy over fixed inputs.
+    /// A policy and the inputs of a batch.
     struct Fixed {
         policy: MlpPolicy,
         inputs: Vec<f64>,
     }
 
-    impl Differentiable for Fixed {
-        fn params(&self) -> &[f64] {
-            &self.policy.theta
-        }
-        fn set_params(&mut self, theta: &[f64]) {
-            self.policy.theta.copy_from_slice(theta);
-        }
-        fn log_std_range(&self) -> std::ops::Range<usize> {
-            self.policy.log_std_range()
-        }
-        fn act_dim(&self) -> usize {
-            self.policy.n_out
-        }
-        fn samples(&self) -> usize {
-            self.inputs.len() / self.policy.n_in
-        }
-        fn batch_means(&self, theta: &[f64], out: &mut [f64]) {
-            let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-            for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
-                self.policy.mean_with(theta, x, m);
-            }
-        }
-        fn batch_jvp(&self, v: &[f64], out: &mut [f64]) {
-            let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-            for (x, m) in self.inputs.chunks_exact(n_in).zip(out.chunks_exact_mut(d)) {
-                self.policy.mean_jvp(x, v, m);
-            }
-        }
-        fn batch_vjp(&self, u: &[f64], grad: &mut [f64]) {
-            let (n_in, d) = (self.policy.n_in, self.policy.n_out);
-            for (x, u) in self.inputs.chunks_exact(n_in).zip(u.chunks_exact(d)) {
-                self.policy.mean_vjp(x, u, grad);
-            }
+    impl Fixed {
+        fn over(&mut self) -> crate::control::policy::OverInputs<'_> {
+            self.policy.over_inputs(&self.inputs)
         }
     }
 
@@ -330,7 +300,8 @@ mod tests {
 
     #[test]
     fn the_surrogate_gradient_matches_finite_differences() {
-        let (p, actions, adv) = problem(1);
+        let (mut f, actions, adv) = problem(1);
+        let p = f.over();
         let o = old(&p, &actions);
         let g = surrogate_gradient(&p, &actions, &adv);
         let eps = 1e-6;
@@ -352,7 +323,8 @@ mod tests {
     #[test]
     fn the_fisher_product_is_the_curvature_of_the_kl() {
         // KL̄(θ_old ‖ θ_old + εv) = ½ ε² vᵀFv + O(ε³).
-        let (p, actions, _) = problem(2);
+        let (mut f, actions, _) = problem(2);
+        let p = f.over();
         let o = old(&p, &actions);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         for _ in 0..3 {
@@ -381,7 +353,8 @@ mod tests {
 
     #[test]
     fn a_step_improves_the_surrogate_within_the_trust_region() {
-        let (mut p, actions, adv) = problem(3);
+        let (mut f, actions, adv) = problem(3);
+        let mut p = f.over();
         let o = old(&p, &actions);
         let cfg = TrpoConfig::default();
         let r = step(&mut p, &actions, &adv, &cfg);
@@ -390,13 +363,14 @@ mod tests {
             r.improvement > 0.0 && r.kl <= cfg.max_kl && r.kl > 0.1 * cfg.max_kl,
             "{r:?}"
         );
-        let (sur, kl) = surrogate_and_kl(&p, &o, &p.policy.theta.clone(), &actions, &adv);
+        let theta = p.params().to_vec();
+        let (sur, kl) = surrogate_and_kl(&p, &o, &theta, &actions, &adv);
         let (base, _) = surrogate_and_kl(&p, &o, &o.theta, &actions, &adv);
         assert!((sur - base - r.improvement).abs() < 1e-12 && (kl - r.kl).abs() < 1e-12);
         // Zero advantages give no direction: the policy stays.
-        let (mut q, actions, _) = problem(3);
-        let before = q.policy.theta.clone();
-        assert!(!step(&mut q, &actions, &[0.0; 40], &cfg).accepted);
-        assert_eq!(q.policy.theta, before);
+        let (mut f, actions, _) = problem(3);
+        let before = f.policy.theta.clone();
+        assert!(!step(&mut f.over(), &actions, &[0.0; 40], &cfg).accepted);
+        assert_eq!(f.policy.theta, before);
     }
 }
