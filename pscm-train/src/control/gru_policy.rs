@@ -22,6 +22,7 @@ fn sigmoid(x: f64) -> f64 {
 
 /// A recurrent Gaussian policy.
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(from = "GruRecord")]
 pub struct GruPolicy {
     /// Input dimension.
     pub n_in: usize,
@@ -41,6 +42,34 @@ pub struct GruPolicy {
     /// θ laid end to end (cell, then head), kept in step with `cell` and `head.theta`.
     #[serde(skip)]
     flat: Vec<f64>,
+}
+
+/// The stored fields of a [`GruPolicy`]; loading rebuilds the rest.
+#[derive(Deserialize)]
+struct GruRecord {
+    n_in: usize,
+    hidden: usize,
+    in_mean: Vec<f64>,
+    in_scale: Vec<f64>,
+    cell: Vec<f64>,
+    head: MlpPolicy,
+}
+
+impl From<GruRecord> for GruPolicy {
+    fn from(r: GruRecord) -> GruPolicy {
+        let mut p = GruPolicy {
+            n_in: r.n_in,
+            hidden: r.hidden,
+            in_mean: r.in_mean,
+            in_scale: r.in_scale,
+            cell: r.cell,
+            head: r.head,
+            h: Vec::new(),
+            flat: Vec::new(),
+        };
+        p.sync_flat();
+        p
+    }
 }
 
 /// One step's intermediates.
@@ -419,11 +448,17 @@ mod tests {
         let whole = std::iter::once(0..3).collect::<Vec<_>>();
         p.over_batch(&inputs, &whole)
             .batch_means(&theta, &mut batch);
-        p.begin();
-        for t in 0..3 {
-            let mut m = [0.0];
-            p.act_mean(&inputs[t * 2..t * 2 + 2], &mut m);
-            assert_eq!(m[0], batch[t]);
+        // A stored and reloaded policy acts the same, to the bit.
+        let mut back: GruPolicy =
+            serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+        assert_eq!(back.params(), p.params());
+        for q in [&mut p, &mut back] {
+            q.begin();
+            for t in 0..3 {
+                let mut m = [0.0];
+                q.act_mean(&inputs[t * 2..t * 2 + 2], &mut m);
+                assert_eq!(m[0], batch[t]);
+            }
         }
     }
 }
