@@ -66,7 +66,7 @@ pub enum CollectError {
     #[error("{0}")]
     Config(String),
     /// The environment failed (episode `episode`, step `step`).
-    #[error("episode {episode}, step {step}: {source}")]
+    #[error("episode {episode}, step {step}")]
     Env {
         /// Episode index.
         episode: usize,

@@ -66,7 +66,7 @@ impl AdapterOptions {
 pub enum AdapterError {
     /// The interpreter could not be started.
     #[error(
-        "cannot start the Python interpreter `{python}`: {source}. Install Python 3 (3.8 or newer) \
+        "cannot start the Python interpreter `{python}`: {error}. Install Python 3 (3.8 or newer) \
          and the packages of {REQUIREMENTS}, or name an interpreter with --python or PSCM_PYTHON \
          (scripts/test-tools makes one at target/pyenv/bin/python)"
     )]
@@ -74,7 +74,7 @@ pub enum AdapterError {
         /// The interpreter.
         python: String,
         /// What the OS said.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A Python package is missing.
     #[error(
@@ -270,9 +270,9 @@ impl Adapter {
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .map_err(|source| AdapterError::Spawn {
+            .map_err(|error| AdapterError::Spawn {
                 python: python.clone(),
-                source,
+                error,
             })?;
         let (stdin, stdout, stderr) =
             (child.stdin.take(), child.stdout.take(), child.stderr.take());

@@ -53,7 +53,7 @@ pub enum RolloutError {
     #[error(transparent)]
     Env(#[from] EnvError),
     /// The filter failed (a singular solve, a non-finite state).
-    #[error("the PSCM filter failed: {0}")]
+    #[error("the PSCM filter failed")]
     Filter(#[from] pscm_core::Error),
 }
 

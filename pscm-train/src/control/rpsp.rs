@@ -123,6 +123,12 @@ impl ControlConfig {
         if self.iterations == 0 || self.samples == 0 {
             return Err("--iterations and --samples must be at least 1".into());
         }
+        if !(self.explore_std.is_finite() && self.explore_std > 0.0) {
+            return Err(format!(
+                "--explore-std must be a positive number, found {}",
+                self.explore_std
+            ));
+        }
         if self.explore_trajectories == 0 {
             return Err("--explore must be at least 1".into());
         }
@@ -202,13 +208,13 @@ pub enum ControlError {
     #[error("{0}")]
     Config(String),
     /// Exploration failed.
-    #[error("exploration: {0}")]
+    #[error("exploration")]
     Explore(#[from] CollectError),
     /// The PSCM could not be fitted.
-    #[error("fitting the PSCM on the exploration data: {0}")]
+    #[error("fitting the PSCM on the exploration data")]
     Learn(#[from] LearnError),
     /// Sampling failed.
-    #[error("iteration {iteration}: {source}")]
+    #[error("iteration {iteration}")]
     Rollout {
         /// Iteration.
         iteration: usize,
@@ -216,7 +222,7 @@ pub enum ControlError {
         source: RolloutError,
     },
     /// The PSCM's filter or update failed.
-    #[error("the PSCM: {0}")]
+    #[error("the PSCM")]
     Pscm(#[from] pscm_core::Error),
 }
 
