@@ -4,12 +4,13 @@
 //! ```text
 //! offset  size  field
 //! 0       4     magic "PSCM"
-//! 4       2     format version, u16 LE (FORMAT_VERSION)
+//! 4       2     format version, u16 LE: 1, or 2 when a policy section follows the model
 //! 6       2     flags, u16 LE: bits 0–1 weight type (0 f32, 1 i16, 2 i8),
 //!               bit 2 frequencies regenerated from the seed,
 //!               bit 3 model of observation increments; other bits 0
 //! 8       4     payload length n, u32 LE
-//! 12      n     payload: postcard encoding of [`Payload`]
+//! 12      n     payload: postcard encoding of [`Payload`] (version 2: then of
+//!               `Option<`[`PolicyWire`]`>`)
 //! 12+n    4     CRC-32 (IEEE) of bytes 0..12+n, u32 LE
 //! ```
 //!
@@ -20,14 +21,18 @@
 
 use crate::crc32::crc32;
 use crate::model::ModelParts;
+use crate::policy::{InputLayout, PolicyRef};
 use crate::tensor::Storage;
 use crate::{Dims, Error, FeatureMapRef, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
 
 /// First four bytes of every blob.
 pub const MAGIC: [u8; 4] = *b"PSCM";
-/// The format version this build reads and writes.
-pub const FORMAT_VERSION: u16 = 1;
+/// The newest format version this build reads and writes (it reads every one from 1).
+pub const FORMAT_VERSION: u16 = 2;
+/// The version of a blob without a policy section: [`encode`] writes it so, byte for byte
+/// the blob of format 1, which every reader of format 1 still loads.
+pub const MODEL_ONLY_VERSION: u16 = 1;
 /// Bytes before the payload.
 pub const HEADER_LEN: usize = 12;
 /// Bytes after the payload (the CRC).
@@ -150,6 +155,27 @@ pub struct Payload<'a> {
     pub vectors: [&'a [u8]; 5],
 }
 
+/// The policy section of a format-2 blob (`pscm-core/BLOB.md`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyWire<'a> {
+    /// What the policy reads besides the state.
+    pub input: InputLayout,
+    /// Hidden units.
+    pub hidden: u32,
+    /// Slope of the leaky ReLU below 0.
+    pub leak: f64,
+    /// W₁ (`n_in × hidden`), in the blob's weight type.
+    #[serde(borrow)]
+    pub w1: WeightWire<'a>,
+    /// W₂ (`hidden × d_a`), in the blob's weight type.
+    #[serde(borrow)]
+    pub w2: WeightWire<'a>,
+    /// Input offset (`n_in`), input inverse scale (`n_in`), b₁ (`hidden`), b₂, log-std,
+    /// lower and upper action bounds (`d_a` each): f32 LE vectors.
+    #[serde(borrow)]
+    pub vectors: [&'a [u8]; 7],
+}
+
 fn u16_at(b: &[u8], at: usize) -> u16 {
     u16::from_le_bytes([b[at], b[at + 1]])
 }
@@ -170,7 +196,7 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         return Err(Error::BadMagic);
     }
     let version = u16_at(blob, 4);
-    if version != FORMAT_VERSION {
+    if !(MODEL_ONLY_VERSION..=FORMAT_VERSION).contains(&version) {
         return Err(Error::UnsupportedVersion {
             found: version,
             supported: FORMAT_VERSION,
@@ -219,14 +245,24 @@ pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
     let payload_bytes = &blob[HEADER_LEN..HEADER_LEN + header.payload_len];
     let (payload, rest): (Payload<'_>, &[u8]) =
         postcard::take_from_bytes(payload_bytes).map_err(|_| Error::Payload)?;
+    let (policy, rest): (Option<PolicyWire<'_>>, &[u8]) = if header.version >= 2 {
+        postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
+    } else {
+        (None, rest)
+    };
     if !rest.is_empty() {
         return Err(Error::Payload);
     }
-    model_from_payload(&header, &payload)
+    model_from_payload(&header, &payload, policy.as_ref())
 }
 
-/// The [`ModelRef`] a payload describes (shapes checked by [`ModelRef::new`]).
-pub fn model_from_payload<'a>(header: &Header, p: &Payload<'a>) -> Result<ModelRef<'a>, Error> {
+/// The [`ModelRef`] a payload (and policy section, if any) describes (shapes checked by
+/// [`ModelRef::new`]).
+pub fn model_from_payload<'a>(
+    header: &Header,
+    p: &Payload<'a>,
+    policy: Option<&PolicyWire<'a>>,
+) -> Result<ModelRef<'a>, Error> {
     if let Some(&big) = p.dims.iter().find(|&&x| x > MAX_DIM) {
         return Err(Error::Capacity {
             what: "blob dimension",
@@ -314,6 +350,34 @@ pub fn model_from_payload<'a>(header: &Header, p: &Payload<'a>) -> Result<ModelR
             proj: weight(&m.proj, 2 * nf, out)?,
         })
     };
+    let policy = match policy {
+        None => None,
+        Some(pw) => {
+            let hidden = pw.hidden as usize;
+            if hidden > crate::policy::MAX_HIDDEN {
+                return Err(Error::Capacity {
+                    what: "policy hidden units",
+                    needed: hidden,
+                    available: crate::policy::MAX_HIDDEN,
+                });
+            }
+            let n_in = pp.saturating_add(pw.input.recent_observations().saturating_mul(d_o));
+            let v = &pw.vectors;
+            Some(PolicyRef {
+                input: pw.input,
+                leak: pw.leak,
+                in_offset: vector(v[0], n_in),
+                in_inv_scale: vector(v[1], n_in),
+                w1: weight(&pw.w1, n_in, hidden)?,
+                b1: vector(v[2], hidden),
+                w2: weight(&pw.w2, hidden, d_a)?,
+                b2: vector(v[3], d_a),
+                log_std: vector(v[4], d_a),
+                act_low: vector(v[5], d_a),
+                act_high: vector(v[6], d_a),
+            })
+        }
+    };
     let w = &p.weights;
     let v = &p.vectors;
     ModelRef::new(ModelParts {
@@ -336,12 +400,16 @@ pub fn model_from_payload<'a>(header: &Header, p: &Payload<'a>) -> Result<ModelR
         obs_scale: vector(v[2], d_o),
         obs_min: vector(v[3], d_o),
         obs_max: vector(v[4], d_o),
+        policy,
     })
 }
 
-/// Writes a blob (header, postcard payload, CRC) into `out`; returns its length.
+/// Writes a blob (header, postcard payload, CRC) into `out`; returns its length. Without a
+/// policy it is a format-1 blob ([`MODEL_ONLY_VERSION`]); with one, format 2 with the policy
+/// section after the model.
 pub fn encode(
     payload: &Payload<'_>,
+    policy: Option<&PolicyWire<'_>>,
     weights: WeightType,
     regenerated: bool,
     increments: bool,
@@ -356,15 +424,24 @@ pub fn encode(
     }
     let available = out.len();
     let (head, body) = out.split_at_mut(HEADER_LEN);
-    let n = postcard::to_slice(payload, &mut body[..available - HEADER_LEN - TRAILER_LEN])
-        .map_err(|_| Error::Capacity {
-            what: "blob buffer",
-            needed: available + 1,
-            available,
-        })?
-        .len();
+    let full = || Error::Capacity {
+        what: "blob buffer",
+        needed: available + 1,
+        available,
+    };
+    let body = &mut body[..available - HEADER_LEN - TRAILER_LEN];
+    let mut n = postcard::to_slice(payload, body).map_err(|_| full())?.len();
+    let version = match policy {
+        None => MODEL_ONLY_VERSION,
+        Some(pw) => {
+            n += postcard::to_slice(&Some(*pw), &mut body[n..])
+                .map_err(|_| full())?
+                .len();
+            FORMAT_VERSION
+        }
+    };
     head[0..4].copy_from_slice(&MAGIC);
-    head[4..6].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
+    head[4..6].copy_from_slice(&version.to_le_bytes());
     head[6..8].copy_from_slice(&Header::flags(weights, regenerated, increments).to_le_bytes());
     head[8..12].copy_from_slice(&(n as u32).to_le_bytes());
     let end = HEADER_LEN + n;
@@ -441,7 +518,15 @@ mod tests {
     #[test]
     fn golden_blob_bytes() {
         let mut out = [0u8; 512];
-        let n = encode(&tiny_payload(), WeightType::F32, false, false, &mut out).unwrap();
+        let n = encode(
+            &tiny_payload(),
+            None,
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
         assert_eq!(&out[..n], &GOLDEN[..]);
         assert_eq!(
             crc32(&GOLDEN[..n - 4]),
@@ -472,7 +557,7 @@ mod tests {
             m.freqs = &[];
         }
         let mut buf = [0u8; 512];
-        let n = encode(&p, WeightType::F32, true, false, &mut buf).unwrap();
+        let n = encode(&p, None, WeightType::F32, true, false, &mut buf).unwrap();
         assert_eq!(n, GOLDEN.len() - 3 * 4);
         let regen = load(&buf[..n]).unwrap();
         let f = regen.parts().obs_map.freqs;
@@ -485,14 +570,16 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        b[4] = 2;
-        assert_eq!(
-            parse_header(&b),
-            Err(Error::UnsupportedVersion {
-                found: 2,
-                supported: 1
-            })
-        );
+        for v in [0, 3] {
+            b[4] = v;
+            assert_eq!(
+                parse_header(&b),
+                Err(Error::UnsupportedVersion {
+                    found: v as u16,
+                    supported: 2
+                })
+            );
+        }
         let mut b = GOLDEN;
         b[6] = 3;
         assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 3 }));
@@ -513,5 +600,223 @@ mod tests {
                 found: 3
             })
         );
+    }
+
+    const QUARTER: [u8; 4] = 0.25f32.to_le_bytes();
+    const M_QUARTER: [u8; 4] = (-0.25f32).to_le_bytes();
+
+    /// A policy over the tiny model: x = q, one hidden unit, μ = 0.5·lrelu(q), |a| ≤ 0.25.
+    fn tiny_policy() -> PolicyWire<'static> {
+        PolicyWire {
+            input: InputLayout::State,
+            hidden: 1,
+            leak: 0.01,
+            w1: WeightWire {
+                data: &ONE,
+                scales: &[],
+            },
+            w2: WeightWire {
+                data: &HALF,
+                scales: &[],
+            },
+            vectors: [&ZERO, &ONE, &ZERO, &ZERO, &ZERO, &M_QUARTER, &QUARTER],
+        }
+    }
+
+    /// The policy section of the tiny agent, exactly: format 2 is the format-1 payload with
+    /// this appended (and the version, length and CRC that follow from it). `Some`, layout
+    /// `State`, hidden 1, leak 0.01 (f64), W₁ = [1], W₂ = [0.5] (no scales), then m, s⁻¹, b₁,
+    /// b₂, ℓ, a_lo, a_hi.
+    #[rustfmt::skip]
+    const GOLDEN_AGENT_TAIL: [u8; 58] = [
+        0x01, 0x00, 0x01, 0x7b, 0x14, 0xae, 0x47, 0xe1, 0x7a, 0x84, 0x3f, 0x04, 0x00, 0x00, 0x80, 0x3f,
+        0x00, 0x04, 0x00, 0x00, 0x00, 0x3f, 0x00, 0x04, 0x00, 0x00, 0x00, 0x00, 0x04, 0x00, 0x00, 0x80,
+        0x3f, 0x04, 0x00, 0x00, 0x00, 0x00, 0x04, 0x00, 0x00, 0x00, 0x00, 0x04, 0x00, 0x00, 0x00, 0x00,
+        0x04, 0x00, 0x00, 0x80, 0xbe, 0x04, 0x00, 0x00, 0x80, 0x3e,
+    ];
+
+    fn tiny_agent() -> ([u8; 512], usize) {
+        let mut out = [0u8; 512];
+        let n = encode(
+            &tiny_payload(),
+            Some(&tiny_policy()),
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
+        (out, n)
+    }
+
+    #[test]
+    fn golden_agent_bytes_are_the_model_then_the_policy() {
+        let (out, n) = tiny_agent();
+        assert_eq!(u16_at(&out, 4), 2, "a blob with a policy is format 2");
+        let model_end = GOLDEN.len() - TRAILER_LEN;
+        assert_eq!(&out[..4], &GOLDEN[..4]);
+        assert_eq!(&out[12..model_end], &GOLDEN[12..model_end]);
+        assert_eq!(&out[model_end..n - TRAILER_LEN], &GOLDEN_AGENT_TAIL[..]);
+        assert_eq!(n, GOLDEN.len() + GOLDEN_AGENT_TAIL.len());
+        assert_eq!(parse_header(&out[..n]).unwrap().version, 2);
+    }
+
+    #[test]
+    fn a_format_1_blob_loads_and_acting_on_it_is_a_clear_error() {
+        let model = load(&GOLDEN).unwrap();
+        assert_eq!(parse_header(&GOLDEN).unwrap().version, 1);
+        assert!(model.parts().policy.is_none());
+        let state: State<f32, 4, 64> = State::initial(&model).unwrap();
+        let mut a = [7.0f32];
+        assert_eq!(
+            crate::act(&model, &state, &[], &mut a),
+            Err(Error::NoPolicy)
+        );
+        assert_eq!(a, [7.0], "the action is left as it was");
+        extern crate std;
+        let msg = std::format!("{}", Error::NoPolicy);
+        assert!(
+            msg.contains("has no policy") && msg.contains("control --out"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn the_tiny_agent_acts_by_its_equation() {
+        let (out, n) = tiny_agent();
+        let model = load(&out[..n]).unwrap();
+        let mut state: State<f64, 4, 64> = State::initial(&model).unwrap();
+        // q = 1: h = 1, μ = 0.5, clipped to 0.25.
+        let mut a = [0.0f64];
+        crate::act(&model, &state, &[], &mut a).unwrap();
+        assert_eq!(a, [0.25]);
+        // q = −2: h = 0.01·(−2), μ = −0.01, inside the bounds.
+        state.set(&[-2.0]).unwrap();
+        crate::act(&model, &state, &[], &mut a).unwrap();
+        assert!((a[0] + 0.01).abs() < 1e-9, "{a:?}");
+        // Sampled: μ + e^0·n = −0.01 + 0.1.
+        crate::act_sampled(&model, &state, &[], &[0.1], &mut a).unwrap();
+        assert!((a[0] - 0.09).abs() < 1e-9, "{a:?}");
+        crate::act_sampled(&model, &state, &[], &[-5.0], &mut a).unwrap();
+        assert_eq!(a, [-0.25]);
+    }
+
+    #[test]
+    fn acting_refuses_bad_inputs_and_leaves_the_action() {
+        let (out, n) = tiny_agent();
+        let model = load(&out[..n]).unwrap();
+        let state: State<f32, 4, 64> = State::initial(&model).unwrap();
+        // μ = 0.5·3e38: finite, but e^0·f32::MAX on top of it is not.
+        let mut huge = state;
+        huge.set(&[3e38]).unwrap();
+        let mut a = [3.0f32];
+        let cases = [
+            (
+                crate::act(&model, &state, &[1.0], &mut a),
+                Error::InputLength {
+                    input: "recent observations",
+                    expected: 0,
+                    found: 1,
+                },
+            ),
+            (
+                crate::act(&model, &state, &[], &mut [0.0f32; 2]),
+                Error::InputLength {
+                    input: "action output",
+                    expected: 1,
+                    found: 2,
+                },
+            ),
+            (
+                crate::act_sampled(&model, &state, &[], &[f32::NAN], &mut a),
+                Error::NonFinite {
+                    input: "normals",
+                    index: 0,
+                },
+            ),
+            (
+                crate::act_sampled(&model, &huge, &[], &[f32::MAX], &mut a),
+                Error::NonFinite {
+                    input: "sampled action",
+                    index: 0,
+                },
+            ),
+        ];
+        for (got, want) in cases {
+            assert_eq!(got, Err(want));
+        }
+        assert_eq!(a, [3.0]);
+        // A state made for another model (p = 2) is refused too.
+        let mut p2 = tiny_payload();
+        p2.dims[3] = 2;
+        assert!(matches!(
+            model_from_payload(&parse_header(&GOLDEN).unwrap(), &p2, None),
+            Err(Error::Dimension { .. })
+        ));
+    }
+
+    #[test]
+    fn a_bad_policy_section_is_refused_at_load() {
+        let header = Header {
+            version: 2,
+            ..parse_header(&GOLDEN).unwrap()
+        };
+        let p = tiny_payload();
+        let load_with = |pw: PolicyWire<'_>| model_from_payload(&header, &p, Some(&pw)).err();
+        let big = PolicyWire {
+            hidden: 65,
+            ..tiny_policy()
+        };
+        assert!(matches!(load_with(big), Some(Error::Capacity { .. })));
+        let short = PolicyWire {
+            hidden: 2,
+            ..tiny_policy()
+        };
+        assert!(matches!(
+            load_with(short),
+            Some(Error::Dimension {
+                tensor: "policy.w1",
+                ..
+            })
+        ));
+        let leaky = PolicyWire {
+            leak: 2.0,
+            ..tiny_policy()
+        };
+        assert!(matches!(
+            load_with(leaky),
+            Some(Error::InvalidParameter { .. })
+        ));
+        let mut crossed = tiny_policy();
+        crossed.vectors.swap(5, 6);
+        assert!(matches!(
+            load_with(crossed),
+            Some(Error::InvalidParameter { .. })
+        ));
+        let mut negative = tiny_policy();
+        negative.vectors[1] = &M_QUARTER;
+        assert!(matches!(
+            load_with(negative),
+            Some(Error::InvalidParameter { .. })
+        ));
+        const NAN: [u8; 4] = f32::NAN.to_le_bytes();
+        let mut nan = tiny_policy();
+        nan.vectors[4] = &NAN;
+        assert!(matches!(
+            load_with(nan),
+            Some(Error::NonFiniteParameter {
+                tensor: "policy.log_std",
+                ..
+            })
+        ));
+        // A format-2 blob whose policy section is cut short does not decode.
+        let (out, n) = tiny_agent();
+        let mut cut = [0u8; 512];
+        let body = n - TRAILER_LEN - 3;
+        cut[..body].copy_from_slice(&out[..body]);
+        cut[8..12].copy_from_slice(&((body - HEADER_LEN) as u32).to_le_bytes());
+        let crc = crc32(&cut[..body]);
+        cut[body..body + 4].copy_from_slice(&crc.to_le_bytes());
+        assert_eq!(load(&cut[..body + 4]).err(), Some(Error::Payload));
     }
 }

@@ -53,11 +53,11 @@ pub enum Error {
     },
     /// A blob does not start with the magic `PSCM`.
     BadMagic,
-    /// A blob's format version is not the one this build reads.
+    /// A blob's format version is not one this build reads.
     UnsupportedVersion {
         /// The blob's version.
         found: u16,
-        /// The version this build reads.
+        /// The newest version this build reads (it reads every one from 1).
         supported: u16,
     },
     /// A blob's flags name an unknown weight type or set reserved bits.
@@ -100,6 +100,8 @@ pub enum Error {
         /// Which size.
         what: &'static str,
     },
+    /// The model has no policy section, so it cannot act (a forecasting model).
+    NoPolicy,
 }
 
 impl fmt::Display for Error {
@@ -145,7 +147,7 @@ impl fmt::Display for Error {
             Error::UnsupportedVersion { found, supported } => {
                 write!(
                     f,
-                    "blob format version {found}, this build reads version {supported}"
+                    "blob format version {found}, this build reads versions 1 to {supported}"
                 )
             }
             Error::BadFlags { found } => write!(
@@ -176,6 +178,10 @@ impl fmt::Display for Error {
             Error::Overflow { what } => {
                 write!(f, "the size of {what} overflows the address space")
             }
+            Error::NoPolicy => write!(
+                f,
+                "the model has no policy (a forecasting model): export an agent that `pscm-train control --out` wrote to act"
+            ),
         }
     }
 }

@@ -15,7 +15,8 @@
 //! - [`model`]: [`ModelRef`], a checked view of every parameter tensor;
 //! - [`filter`]: `q_{t+1} = f(q_t, a_t, o_t)`, the kernel-Bayes-rule state update (§5);
 //! - [`mod@forecast`]: the k-step forecast given the planned actions (§6);
-//! - [`increments`]: models of observation increments for drifting observations.
+//! - [`increments`]: models of observation increments for drifting observations;
+//! - [`policy`]: the reactive policy over the state, `a_{t+1} = clip(μ(q_t, o_t, o_{t−1}))` (§9).
 #![no_std]
 #![forbid(unsafe_code)]
 
@@ -28,6 +29,7 @@ pub mod forecast;
 pub mod increments;
 pub mod linalg;
 pub mod model;
+pub mod policy;
 pub mod real;
 pub mod rng;
 pub mod tensor;
@@ -39,5 +41,6 @@ pub use filter::HostState;
 pub use filter::{State, step};
 pub use forecast::forecast;
 pub use model::{Dims, ModelRef};
+pub use policy::{PolicyRef, act, act_sampled};
 pub use real::Real;
 pub use tensor::{Storage, Tensor};

@@ -3,6 +3,7 @@
 //! Parameters are [`Tensor`]s, so the host points them at `f64` memory and a device at the
 //! bytes of a blob in flash. [`ModelRef::new`] checks every shape once; the filter trusts them.
 
+use crate::policy::PolicyRef;
 use crate::{Error, FeatureMapRef, Tensor};
 
 /// The dimensions of a model. All matrices are row-major, shaped `input × output`.
@@ -134,6 +135,9 @@ pub struct ModelParts<'a> {
     pub obs_min: Tensor<'a>,
     /// Upper clamp of forecasts, per coordinate (`d_o×1`; training maximum).
     pub obs_max: Tensor<'a>,
+    /// The reactive policy over the state, for an agent (ALGORITHM.md §9); `None` for a
+    /// forecasting model.
+    pub policy: Option<PolicyRef<'a>>,
 }
 
 /// A validated model: every tensor has the shape and storage its dimensions need.
@@ -187,6 +191,9 @@ impl<'a> ModelRef<'a> {
                 name: "state_norm_clamp",
             });
         }
+        if let Some(policy) = &parts.policy {
+            policy.validate(&d)?;
+        }
         Ok(ModelRef { parts })
     }
 
@@ -200,7 +207,8 @@ impl<'a> ModelRef<'a> {
         &self.parts
     }
 
-    /// Bytes of every stored tensor (flash on a device; 0 for regenerated frequencies).
+    /// Bytes of every stored tensor (flash on a device; 0 for regenerated frequencies), the
+    /// policy's included.
     pub fn stored_bytes(&self) -> usize {
         let m = &self.parts;
         let maps = [&m.obs_map, &m.act_map, &m.fut_act_map];
@@ -231,5 +239,6 @@ impl<'a> ModelRef<'a> {
             .iter()
             .map(|t| t.stored_bytes())
             .sum::<usize>()
+            + m.policy.as_ref().map_or(0, PolicyRef::stored_bytes)
     }
 }

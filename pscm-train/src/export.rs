@@ -2,9 +2,10 @@
 //! per-row scale (`scale_r = max_c |W[r, c]| / q_max`, `q = round(W/scale_r)`), frequencies
 //! stored as f32 or regenerated on the device from the seed.
 
+use crate::control::agent::DevicePolicy;
 use crate::features::FeatureMap;
 use crate::model::Model;
-use pscm_core::blob::{self, MapWire, Payload, WeightType, WeightWire};
+use pscm_core::blob::{self, MapWire, Payload, PolicyWire, WeightType, WeightWire};
 use pscm_core::{Error, ModelRef};
 
 /// Owned bytes of one quantised tensor.
@@ -113,8 +114,73 @@ fn map_wire<'a>(m: &FeatureMap, b: &'a MapBytes) -> MapWire<'a> {
 }
 
 /// The blob of `model` with the given weight type; `regenerate` leaves the frequencies out
-/// (the device regenerates them from the seed).
+/// (the device regenerates them from the seed). A format-1 blob (no policy).
 pub fn to_blob(model: &Model, kind: WeightType, regenerate: bool) -> Result<Vec<u8>, Error> {
+    encode_blob(model, None, kind, regenerate)
+}
+
+/// The blob of an agent: `model` with `policy` in its policy section (format 2), the policy's
+/// two matrices in the same weight type as the model's, its vectors in f32.
+pub fn to_agent_blob(
+    model: &Model,
+    policy: &DevicePolicy,
+    kind: WeightType,
+    regenerate: bool,
+) -> Result<Vec<u8>, Error> {
+    encode_blob(model, Some(policy), kind, regenerate)
+}
+
+/// Owned bytes of a policy section.
+struct PolicyBytes {
+    w1: Quantised,
+    w2: Quantised,
+    vectors: [Vec<u8>; 7],
+}
+
+impl PolicyBytes {
+    fn of(p: &DevicePolicy, kind: WeightType) -> PolicyBytes {
+        PolicyBytes {
+            w1: quantise(&p.w1, p.hidden, kind),
+            w2: quantise(&p.w2, p.b2.len(), kind),
+            vectors: [
+                &p.in_offset,
+                &p.in_inv_scale,
+                &p.b1,
+                &p.b2,
+                &p.log_std,
+                &p.act_low,
+                &p.act_high,
+            ]
+            .map(|v| f32_bytes(v)),
+        }
+    }
+
+    fn len(&self) -> usize {
+        [&self.w1, &self.w2]
+            .iter()
+            .map(|w| w.data.len() + w.scales.len())
+            .sum::<usize>()
+            + self.vectors.iter().map(Vec::len).sum::<usize>()
+    }
+
+    fn wire<'a>(&'a self, p: &DevicePolicy) -> PolicyWire<'a> {
+        PolicyWire {
+            input: p.input,
+            hidden: p.hidden as u32,
+            leak: p.leak,
+            w1: self.w1.wire(),
+            w2: self.w2.wire(),
+            vectors: [0, 1, 2, 3, 4, 5, 6].map(|i| self.vectors[i].as_slice()),
+        }
+    }
+}
+
+fn encode_blob(
+    model: &Model,
+    policy: Option<&DevicePolicy>,
+    kind: WeightType,
+    regenerate: bool,
+) -> Result<Vec<u8>, Error> {
     let d = model.dims;
     let maps: Vec<MapBytes> = [&model.obs_map, &model.act_map, &model.fut_act_map]
         .iter()
@@ -168,9 +234,13 @@ pub fn to_blob(model: &Model, kind: WeightType, regenerate: bool) -> Result<Vec<
             .sum::<usize>()
         + vectors.iter().map(Vec::len).sum::<usize>()
         + 1024;
+    let policy_bytes = policy.map(|p| (PolicyBytes::of(p, kind), p));
+    let policy_wire = policy_bytes.as_ref().map(|(b, p)| b.wire(p));
+    let bound = bound + policy_bytes.as_ref().map_or(0, |(b, _)| b.len() + 64);
     let mut out = vec![0u8; bound];
     let n = blob::encode(
         &payload,
+        policy_wire.as_ref(),
         kind,
         regenerate,
         model.config.increments,

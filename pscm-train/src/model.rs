@@ -151,6 +151,7 @@ impl Model {
             obs_scale: Tensor::vector(&self.obs_scale),
             obs_min: Tensor::vector(&self.obs_min),
             obs_max: Tensor::vector(&self.obs_max),
+            policy: None,
         })
     }
 

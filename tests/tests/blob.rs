@@ -159,7 +159,7 @@ fn oversized_and_inconsistent_dimensions_are_refused() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let reencode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, WeightType::F32, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -209,7 +209,7 @@ fn non_finite_parameters_and_zero_dimensions_are_refused_by_name() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let encode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, WeightType::I16, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, WeightType::I16, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -310,7 +310,7 @@ proptest! {
         prop_assume!(p.dims[which] != value);
         p.dims[which] = value;
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(&p, None, WeightType::F32, false, false, &mut out).unwrap();
         let r = blob::load(&out[..n]);
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);

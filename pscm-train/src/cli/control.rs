@@ -6,6 +6,7 @@ use super::{EnvArgs, HyperArgs, ProgressArgs, model_files, out, outln};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_train::control::advantage::Discount;
+use pscm_train::control::agent::{AgentFile, POLICY_FILE};
 use pscm_train::control::report::{self, ControlReport};
 use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput, Trained};
 use pscm_train::control::trpo::TrpoConfig;
@@ -158,16 +159,20 @@ pub fn run(a: ControlArgs) -> Result<()> {
                         agents.push((dir.join(f), bytes));
                     }
                 }
-                let agent = serde_json::json!({
-                    "method": name,
-                    "env": env_name,
-                    "observe": env.observed(),
-                    "policy_input": trained.policy_input,
-                    "seed": seed,
-                    "policy": trained.policy,
-                });
+                let spec = env.spec();
+                let bound = |v: &[f64]| v.iter().map(|b| b.is_finite().then_some(*b)).collect();
+                let agent = AgentFile {
+                    method: name.clone(),
+                    env: env_name.clone(),
+                    observe: env.observed().to_vec(),
+                    policy_input: trained.policy_input,
+                    seed,
+                    act_low: bound(&spec.act_low),
+                    act_high: bound(&spec.act_high),
+                    policy: trained.policy.clone(),
+                };
                 agents.push((
-                    dir.join("policy.json"),
+                    dir.join(POLICY_FILE),
                     serde_json::to_string_pretty(&agent)?.into_bytes(),
                 ));
             }

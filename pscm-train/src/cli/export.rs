@@ -1,10 +1,12 @@
-//! `pscm-train export`: write a device blob of a saved model, print its flash and RAM, and
-//! optionally compare the device path with the f64 reference before anything is written.
+//! `pscm-train export`: write a device blob of a saved model — or of an agent, its policy
+//! included — print its flash and RAM, and optionally compare the device path with the f64
+//! reference before anything is written.
 
 use super::{load, outln};
 use anyhow::{Context, Result};
 use clap::Args;
 use pscm_core::blob::WeightType;
+use pscm_train::control::agent::Agent;
 use pscm_train::eval::{BURN_IN, DeviceModel, Protocol, state_error};
 use pscm_train::export::{self, Footprint};
 use pscm_train::model::Model;
@@ -36,7 +38,8 @@ impl WeightArg {
 /// Export a trained model as a device blob; print the flash and RAM it needs.
 #[derive(Args)]
 pub struct ExportArgs {
-    /// Model folder written by `train`.
+    /// Model folder written by `train`, or an agent folder written by `control --out` (its
+    /// `policy.json` goes into the blob's policy section).
     #[arg(long)]
     model: PathBuf,
     /// Weight storage: f32, or i16/i8 with a symmetric per-row scale.
@@ -60,7 +63,23 @@ pub struct ExportArgs {
 /// Runs `export`.
 pub fn run(a: ExportArgs) -> Result<()> {
     check_out_file(&a.out)?;
-    let m = Model::load(&a.model.join("model.json"))?;
+    let agent = if Agent::is_agent_dir(&a.model) {
+        Some(Agent::load(&a.model)?)
+    } else {
+        None
+    };
+    let device_agent = match &agent {
+        Some(agent) => Some(agent.for_device()?),
+        None => None,
+    };
+    let loaded_model;
+    let m: &Model = match &device_agent {
+        Some((model, _)) => model,
+        None => {
+            loaded_model = Model::load(&a.model.join("model.json"))?;
+            &loaded_model
+        }
+    };
     let check = match (&a.check_data, &a.check_test) {
         (Some(path), Some(ids)) => {
             let ds = load(path)?;
@@ -73,8 +92,13 @@ pub fn run(a: ExportArgs) -> Result<()> {
         }
         _ => None,
     };
-    let bytes = export::to_blob(&m, a.weights.kind(), a.regenerate_features)
-        .context("encoding the blob")?;
+    let bytes = match &device_agent {
+        Some((_, policy)) => {
+            export::to_agent_blob(m, policy, a.weights.kind(), a.regenerate_features)
+        }
+        None => export::to_blob(m, a.weights.kind(), a.regenerate_features),
+    }
+    .context("encoding the blob")?;
     let device = DeviceModel { blob: bytes };
     let loaded = pscm_core::blob::load(&device.blob).context("the exported blob does not load")?;
     let fp = Footprint::of(device.blob.len(), &loaded);
@@ -82,15 +106,15 @@ pub fn run(a: ExportArgs) -> Result<()> {
     let comparison = match &check {
         Some((ds, ids)) => {
             let test = ds.select(ids)?;
-            let protocol = Protocol::for_model(&m);
+            let protocol = Protocol::for_model(m);
             ds.check_min_len(
                 &test,
                 BURN_IN + protocol.k,
                 "the device check (burn-in 10 + k)",
             )?;
-            let reference = protocol.mse(&m, &test)?;
+            let reference = protocol.mse(m, &test)?;
             let dev = protocol.mse(&device, &test)?;
-            let (worst, mean) = state_error(&m, &device, &test)?;
+            let (worst, mean) = state_error(m, &device, &test)?;
             Some((reference, dev, worst, mean))
         }
         None => None,
@@ -116,6 +140,18 @@ pub fn run(a: ExportArgs) -> Result<()> {
         fp.state_struct,
         fp.stack
     )?;
+    if let (Some(agent), Some(p)) = (&agent, loaded.parts().policy) {
+        outln!(
+            "policy: {} agent for {}, input {:?} ({} values), {} hidden units, {} actions, {} bytes",
+            agent.file.method,
+            agent.file.env,
+            p.input,
+            p.input_dim(&loaded.dims()),
+            p.hidden(),
+            loaded.dims().d_a,
+            p.stored_bytes()
+        )?;
+    }
     if let Some((reference, dev, worst, mean)) = comparison {
         let k = m.dims.k;
         let row = |label: &str, v: &[f64]| {

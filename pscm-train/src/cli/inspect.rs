@@ -82,6 +82,41 @@ pub fn run(a: InspectArgs) -> Result<()> {
             f.proj.stored_bytes()
         )?;
     }
+    match &parts.policy {
+        None => outln!("policy: none (a forecasting model; `act` refuses it)")?,
+        Some(p) => {
+            let span = |t: &pscm_core::Tensor<'_>| -> String {
+                (0..t.rows)
+                    .map(|i| format!("{:.4}", t.get::<f64>(i)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            outln!(
+                "policy: input {:?} ({} values), {} hidden leaky-ReLU units (slope {}), {} actions, {} bytes",
+                p.input,
+                p.input_dim(&d),
+                p.hidden(),
+                p.leak,
+                d.d_a,
+                p.stored_bytes()
+            )?;
+            outln!(
+                "  w1 {:>5}x{:<5} {:>8} bytes; w2 {:>5}x{:<5} {:>8} bytes",
+                p.w1.rows,
+                p.w1.cols,
+                p.w1.stored_bytes(),
+                p.w2.rows,
+                p.w2.cols,
+                p.w2.stored_bytes()
+            )?;
+            outln!(
+                "  action bounds [{}] to [{}], log-std [{}]",
+                span(&p.act_low),
+                span(&p.act_high),
+                span(&p.log_std)
+            )?;
+        }
+    }
     let fp = Footprint::of(bytes.len(), &model);
     outln!(
         "RAM: state {} B, step scratch {} B, State<f32, {}, {}> = {} B",

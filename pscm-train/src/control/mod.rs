@@ -5,9 +5,11 @@
 //! - [`pendulum`], [`cartpole`]: the built-in systems, written in Rust after Gymnasium's;
 //! - [`gym`]: Gymnasium (MuJoCo) environments through the adapter process;
 //! - [`explore`]: exploration policies and trajectory collection;
-//! - [`speed`]: steps per second, for the benchmark table.
+//! - [`speed`]: steps per second, for the benchmark table;
+//! - [`agent`]: a trained agent as files, and its policy as the device runs it.
 
 pub mod advantage;
+pub mod agent;
 pub mod cartpole;
 pub mod env;
 pub mod explore;
