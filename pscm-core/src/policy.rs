@@ -189,7 +189,7 @@ fn mean<S: Real>(
     }
     let leak = S::from_f64(pol.leak);
     for hj in h.iter_mut() {
-        if !(*hj > S::ZERO) {
+        if *hj <= S::ZERO {
             *hj = leak * *hj;
         }
     }

@@ -1,6 +1,7 @@
 //! The simulated controller firmware: built on `pscm-core` only. It boots from a blob in a
 //! simulated flash region within a RAM budget, and each tick reads a sample, checks it, runs
-//! one `step` and, when asked, a k-step forecast for the planned actions.
+//! one `step` and, when asked, a k-step forecast for the planned actions — or, for an agent's
+//! blob, the policy's next action (`act`), closing the loop on the device.
 //!
 //! Fault policy (the PSCM filter has no predict-only update: kernel Bayes rule needs o_t):
 //! a tick whose observation is missing, non-finite, out of range or stuck, or whose action is
@@ -22,6 +23,8 @@ pub const MAX_FORECAST: usize = 512;
 
 /// A sample-sized buffer: fixed capacity, no heap (firmware authors copy this loop).
 type Sample<T> = heapless::Vec<T, MAX_DIM>;
+/// The last two observations a policy may read, `[o_t, o_{t−1}]`.
+type Recent = heapless::Vec<f32, { 2 * MAX_DIM }>;
 
 /// Why a tick was skipped.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -175,6 +178,8 @@ pub struct Firmware<'a, S: Real> {
     /// The last observation the filter took (models of increments feed `o_t − level`).
     level: Option<Sample<f32>>,
     same: usize,
+    /// `[o_t, o_{t−1}]` of the ticks taken (both o_0 after [`Firmware::begin_episode`]).
+    recent: Recent,
     /// Ticks run.
     pub ticks: u64,
 }
@@ -230,8 +235,63 @@ impl<'a, S: Real> Firmware<'a, S> {
             last_obs,
             level: None,
             same: 0,
+            recent: (0..2 * d.d_o).map(|_| 0.0).collect(),
             ticks: 0,
         })
+    }
+
+    /// A new episode of the controlled system: the state back to q_0, the first observation
+    /// o_0 (the one before any action) as both recent observations, the increment level and
+    /// the stuck detector cleared. `o_0` must be finite and of length d_o.
+    pub fn begin_episode(&mut self, o0: &[f32]) -> Result<(), Error> {
+        let d = self.model.dims();
+        if o0.len() != d.d_o {
+            return Err(Error::InputLength {
+                input: "first observation",
+                expected: d.d_o,
+                found: o0.len(),
+            });
+        }
+        if let Some(index) = o0.iter().position(|o| !o.is_finite()) {
+            return Err(Error::NonFinite {
+                input: "first observation",
+                index,
+            });
+        }
+        *self.state = State::initial(&self.model)?;
+        self.level = None;
+        self.same = 0;
+        self.last_obs.iter_mut().for_each(|o| *o = f32::NAN);
+        self.recent = o0.iter().chain(o0).copied().collect();
+        Ok(())
+    }
+
+    /// The policy's action at the current state, `clip(μ(q_t, o_t, o_{t−1}))`
+    /// (`pscm_core::act`); a blob without a policy is `Error::NoPolicy`, and on any error
+    /// `action` is left as it was.
+    pub fn act(&self, action: &mut [f32]) -> Result<(), Error> {
+        let d = self.model.dims();
+        let n_recent = self
+            .model
+            .parts()
+            .policy
+            .map_or(0, |p| p.input.recent_observations() * d.d_o);
+        let recent: heapless::Vec<S, { 2 * MAX_DIM }> =
+            convert(&self.recent[..n_recent], S::from_f32);
+        if action.len() != d.d_a {
+            return Err(Error::InputLength {
+                input: "action output",
+                expected: d.d_a,
+                found: action.len(),
+            });
+        }
+        // d_a ≤ MAX_DIM: checked at boot.
+        let mut a: Sample<S> = convert(action, |_| S::ZERO);
+        pscm_core::act(&self.model, &self.state, &recent, &mut a)?;
+        for (y, v) in action.iter_mut().zip(&a) {
+            *y = v.to_f64() as f32;
+        }
+        Ok(())
     }
 
     /// The model the firmware runs.
@@ -289,6 +349,10 @@ impl<'a, S: Real> Firmware<'a, S> {
         let o: Sample<S> = convert(&input, S::from_f32);
         step(&self.model, &mut self.state, &a, &o).map_err(Fault::Core)?;
         self.level = Some(convert(obs, |x| x));
+        // [o_t, o_{t−1}] ← [obs, o_t]
+        let d_o = d.d_o;
+        self.recent.copy_within(0..d_o, d_o);
+        self.recent[..d_o].copy_from_slice(obs);
         Ok(())
     }
 

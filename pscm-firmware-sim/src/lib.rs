@@ -5,11 +5,13 @@
 //! - [`firmware`]: the controller loop (flash region, RAM budget, fault policy) on the core only;
 //! - [`counted`]: an `f32` that counts the operations the core performs;
 //! - [`profiles`]: MCU profiles and the cycle estimate;
-//! - [`sim`]: budgets, conformance runs and streams over trajectories.
+//! - [`sim`]: budgets, conformance runs and streams over trajectories;
+//! - [`closed_loop`]: the firmware controlling an environment, next to the f64 agent.
 //!
 //! `smoke/` holds the `no_std` smoke firmware, built on its own by `.ci/run`.
 #![forbid(unsafe_code)]
 
+pub mod closed_loop;
 pub mod counted;
 pub mod firmware;
 pub mod profiles;

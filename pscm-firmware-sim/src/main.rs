@@ -2,12 +2,17 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use pscm_firmware_sim::closed_loop;
 use pscm_firmware_sim::firmware::{Firmware, Flash};
 use pscm_firmware_sim::profiles::{self, Profile};
 use pscm_firmware_sim::sim;
+use pscm_train::control::agent::{Agent, agent_core};
+use pscm_train::control::args::EnvArgs;
+use pscm_train::control::observe::PscmState;
 use pscm_train::data::Dataset;
 use pscm_train::model::Model;
 use rand::{Rng, SeedableRng};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -21,8 +26,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Count the operations of one step and one forecast; estimate µs, CPU share, flash and
-    /// RAM fit on MCU profiles.
+    /// Count the operations of one step, one forecast and (for an agent) one `act`; estimate
+    /// µs, CPU share per tick, flash and RAM fit on MCU profiles.
     Budget {
         /// The model blob.
         #[arg(long)]
@@ -87,6 +92,38 @@ enum Command {
         /// RAM budget in bytes.
         #[arg(long, default_value_t = 1 << 20)]
         ram: usize,
+    },
+    /// Close the loop: the firmware steps and acts on an environment, next to the f64
+    /// reference agent and a random policy on the same episodes; report the mean returns.
+    Control {
+        /// The agent's blob (`pscm-train export --model AGENT_DIR`).
+        #[arg(long)]
+        blob: PathBuf,
+        /// The environment and what it observes.
+        #[command(flatten)]
+        env: EnvArgs,
+        /// The trained agent directory (`control --out`): the f64 reference. Without it the
+        /// reference is the blob's own parameters in f64 arithmetic.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Episodes per controller.
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// Seed of the episodes' start states (and of the random policy and the faults).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Per-tick fault probabilities on the device, as `run` takes them.
+        #[arg(long)]
+        inject: Option<String>,
+        /// Exit non-zero when the ratio is below this (or undefined).
+        #[arg(long, allow_negative_numbers = true)]
+        min_ratio: Option<f64>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Print no progress bar (it is also off when stderr is not a terminal).
+        #[arg(long)]
+        quiet: bool,
     },
     /// Drive the firmware with the synthetic system generated live, next to the f64 reference.
     Soak {
@@ -214,18 +251,36 @@ fn run(cli: Cli) -> Result<()> {
                 f.trig,
                 budget.normals_forecast
             )?;
+            if let Some(a) = &budget.act {
+                outln!(
+                    "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+                    "act",
+                    a.mac(),
+                    a.add,
+                    a.div,
+                    a.sqrt,
+                    a.trig,
+                    0
+                )?;
+            }
+            let act = if budget.act.is_some() {
+                " and one act"
+            } else {
+                ""
+            };
             outln!(
                 "at {rate} Hz{}:",
                 if with_forecast {
-                    ", one step and one forecast per tick"
+                    format!(", one step{act} and one forecast per tick")
                 } else {
-                    ", one step per tick"
+                    format!(", one step{act} per tick")
                 }
             )?;
             outln!(
-                "{:<16}{:>12}{:>14}{:>11}{:>7}{:>7}",
+                "{:<16}{:>12}{:>10}{:>14}{:>11}{:>7}{:>7}",
                 "profile",
                 "µs/step",
+                "µs/act",
                 "µs/forecast",
                 "CPU share",
                 "flash",
@@ -234,9 +289,10 @@ fn run(cli: Cli) -> Result<()> {
             for fit in &fits {
                 let yes = |b: bool| if b { "fits" } else { "NO" };
                 outln!(
-                    "{:<16}{:>12.1}{:>14.1}{:>10.1}%{:>7}{:>7}",
+                    "{:<16}{:>12.1}{:>10}{:>14.1}{:>10.1}%{:>7}{:>7}",
                     fit.profile,
                     fit.step_us,
+                    fit.act_us.map_or("-".into(), |a| format!("{a:.1}")),
                     fit.forecast_us,
                     100.0 * fit.cpu_share,
                     yes(fit.flash_fits),
@@ -422,6 +478,27 @@ fn run(cli: Cli) -> Result<()> {
             let faults = ticks - counts.get("ok").copied().unwrap_or(0);
             verdict(sim::fault_verdict(faults, ticks, max_fault_share))
         }
+        Command::Control {
+            blob,
+            env,
+            model,
+            episodes,
+            seed,
+            inject,
+            min_ratio,
+            json,
+            quiet,
+        } => control(ControlArgs {
+            blob,
+            env,
+            model,
+            episodes,
+            seed,
+            inject,
+            min_ratio,
+            json,
+            quiet,
+        }),
         Command::Soak {
             blob,
             model,
@@ -465,6 +542,202 @@ fn run(cli: Cli) -> Result<()> {
             verdict(sim::fault_verdict(r.faults, r.ticks, max_fault_share))
         }
     }
+}
+
+/// The settings of `control`.
+struct ControlArgs {
+    blob: PathBuf,
+    env: EnvArgs,
+    model: Option<PathBuf>,
+    episodes: usize,
+    seed: u64,
+    inject: Option<String>,
+    min_ratio: Option<f64>,
+    json: bool,
+    quiet: bool,
+}
+
+/// `control`: the device, the reference and the random policy on the same episodes.
+fn control(a: ControlArgs) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let rates = parse_faults(a.inject.as_deref())?;
+    let bytes = read(&a.blob)?;
+    let header =
+        pscm_core::blob::parse_header(&bytes).with_context(|| a.blob.display().to_string())?;
+    let loaded = pscm_core::blob::load(&bytes).with_context(|| a.blob.display().to_string())?;
+    if loaded.parts().policy.is_none() {
+        bail!("{}: {}", a.blob.display(), pscm_core::Error::NoPolicy);
+    }
+    let d = loaded.dims();
+    let agent = match &a.model {
+        Some(dir) => Some(Agent::load(dir)?),
+        None => None,
+    };
+    let mut env = a.env.open()?;
+    let spec = env.spec().clone();
+    if (spec.obs_dim, spec.act_dim) != (d.d_o, d.d_a) {
+        bail!(
+            "{}: the blob takes d_o = {}, d_a = {}, but {} observes {} values (indices {:?}) and takes {} actions; choose the agent's --observe",
+            a.blob.display(),
+            d.d_o,
+            d.d_a,
+            spec.name,
+            spec.obs_dim,
+            env.observed(),
+            spec.act_dim
+        );
+    }
+    let device_agent = match &agent {
+        Some(ag) => {
+            if ag.file.env != a.env.env || ag.file.observe != env.observed() {
+                bail!(
+                    "{}: the agent was trained on {} observing {:?}, this run is {} observing {:?}",
+                    ag.dir.display(),
+                    ag.file.env,
+                    ag.file.observe,
+                    a.env.env,
+                    env.observed()
+                );
+            }
+            let (model, policy) = ag.for_device()?;
+            if model.dims.p != d.p || model.dims.k != d.k {
+                bail!(
+                    "{} and {} are different models: p = {} and {}",
+                    a.blob.display(),
+                    ag.dir.display(),
+                    d.p,
+                    model.dims.p
+                );
+            }
+            Some((model, policy))
+        }
+        None => None,
+    };
+    let bar = indicatif::ProgressBar::new(3 * a.episodes as u64);
+    if a.quiet {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    } else {
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "[{elapsed}] {bar:30} {pos}/{len} episodes {msg}",
+            )
+            .expect("a valid template"),
+        );
+    }
+    let n = a.episodes as u64;
+    let mut status = BTreeMap::new();
+    let mut run = |label: &str,
+                   ctl: &mut dyn closed_loop::Controller,
+                   faults: Option<&mut closed_loop::Faults>,
+                   status: &mut BTreeMap<String, u64>|
+     -> Result<Vec<f64>> {
+        bar.set_message(label.to_string());
+        let mut faults = faults;
+        (0..n)
+            .map(|i| {
+                let r =
+                    closed_loop::episode(&mut env, ctl, a.seed, i, faults.as_deref_mut(), status)
+                        .with_context(|| format!("{label}, episode {i}"))?;
+                bar.inc(1);
+                Ok(r.ret)
+            })
+            .collect()
+    };
+    let mut device = closed_loop::FirmwareController {
+        firmware: Firmware::<f32>::boot(&bytes, usize::MAX)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", a.blob.display()))?,
+    };
+    let mut faults = closed_loop::Faults::new(rates, a.seed);
+    let device_returns = run("device (f32)", &mut device, Some(&mut faults), &mut status)?;
+    let mut ignored = BTreeMap::new();
+    let (reference_label, reference_returns) = match &device_agent {
+        Some((model, policy)) => {
+            let core = agent_core(model, policy)?;
+            let filter = PscmState::new(model, policy.input.recent_observations() > 0)?;
+            let mut ctl = closed_loop::ReferenceController {
+                filter,
+                agent: core,
+            };
+            let dir = a
+                .model
+                .as_ref()
+                .map(|m| m.display().to_string())
+                .unwrap_or_default();
+            (
+                format!("agent {dir}"),
+                run("reference (f64)", &mut ctl, None, &mut ignored)?,
+            )
+        }
+        None => {
+            let mut ctl = closed_loop::FirmwareController {
+                firmware: Firmware::<f64>::boot(&bytes, usize::MAX)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", a.blob.display()))?,
+            };
+            (
+                "blob in f64".to_string(),
+                run("reference (blob in f64)", &mut ctl, None, &mut ignored)?,
+            )
+        }
+    };
+    let mut random = closed_loop::RandomController::new(&spec.act_low, &spec.act_high, a.seed);
+    let random_returns = run("random policy", &mut random, None, &mut ignored)?;
+    bar.finish_and_clear();
+    let weights = format!("{:?}", header.weights).to_lowercase();
+    let report = closed_loop::report(
+        &a.env.env,
+        a.seed,
+        &weights,
+        &reference_label,
+        [device_returns, reference_returns, random_returns],
+        status,
+    );
+    if a.json {
+        outln!("{}", serde_json::to_string(&report)?)?;
+    } else {
+        outln!(
+            "{} ({weights} weights) on {}, {} episodes from seed {}:",
+            a.blob.display(),
+            report.env,
+            report.episodes,
+            report.seed
+        )?;
+        outln!("{:<28}{:>14}", "controller", "mean return")?;
+        outln!("{:<28}{:>14.2}", "device (f32)", report.return_mean)?;
+        outln!(
+            "{:<28}{:>14.2}",
+            format!("reference ({reference_label})"),
+            report.reference_return_mean
+        )?;
+        outln!("{:<28}{:>14.2}", "random policy", report.random_return_mean)?;
+        outln!(
+            "ratio (device − random)/(reference − random): {}",
+            report.ratio.map_or(
+                "undefined (the reference does no better than random)".into(),
+                |r| format!("{r:.4}")
+            )
+        )?;
+        outln!(
+            "device ticks by status: {}",
+            report
+                .ticks_by_status
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )?;
+    }
+    if let Some(min) = a.min_ratio {
+        match report.ratio {
+            Some(r) if r >= min => {}
+            Some(r) => bail!("ratio {r:.4} is below --min-ratio {min}"),
+            None => bail!(
+                "the ratio is undefined (the reference does no better than random), --min-ratio {min} cannot hold"
+            ),
+        }
+    }
+    Ok(())
 }
 
 /// Prints the summary line of [`sim::fault_verdict`] on stderr; a failed verdict is an error.

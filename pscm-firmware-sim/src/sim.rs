@@ -22,6 +22,8 @@ pub struct Budget {
     pub step: OpCounts,
     /// Operations of one k-step forecast (featurisation included).
     pub forecast: OpCounts,
+    /// Operations of one `act` (the policy's action after the step), for an agent's blob.
+    pub act: Option<OpCounts>,
     /// Frequencies regenerated per step (0 when stored).
     pub normals_step: u64,
     /// Frequencies regenerated per forecast.
@@ -54,11 +56,20 @@ pub fn budget(blob_bytes: &[u8]) -> Result<Budget, BootError> {
     fw.forecast(&vec![0.0f32; d.k * d.d_a], &mut out)
         .map_err(BootError::Blob)?;
     let forecast = counts().since(&before);
+    let act = match p.policy {
+        None => None,
+        Some(_) => {
+            let before = counts();
+            fw.act(&mut vec![0.0f32; d.d_a]).map_err(BootError::Blob)?;
+            Some(counts().since(&before))
+        }
+    };
     Ok(Budget {
         flash: blob_bytes.len(),
         ram: crate::firmware::ram_needed::<f32>(fw.model()),
         step,
         forecast,
+        act,
         normals_step: regenerated(&p.obs_map.freqs) + regenerated(&p.act_map.freqs),
         normals_forecast: regenerated(&p.fut_act_map.freqs),
     })
@@ -73,7 +84,10 @@ pub struct Fit {
     pub step_us: f64,
     /// Estimated µs per forecast.
     pub forecast_us: f64,
-    /// CPU share of one step (and one forecast, if `with_forecast`) per tick at the rate.
+    /// Estimated µs per `act` (agents' blobs).
+    pub act_us: Option<f64>,
+    /// CPU share of one step, plus one `act` for an agent (and one forecast, if
+    /// `with_forecast`), per tick at the rate.
     pub cpu_share: f64,
     /// The blob fits the flash.
     pub flash_fits: bool,
@@ -86,11 +100,14 @@ impl Budget {
     pub fn on(&self, profile: &Profile, rate_hz: f64, with_forecast: bool) -> Fit {
         let step_us = profile.micros(&self.step, self.normals_step);
         let forecast_us = profile.micros(&self.forecast, self.normals_forecast);
-        let per_tick = step_us + if with_forecast { forecast_us } else { 0.0 };
+        let act_us = self.act.as_ref().map(|a| profile.micros(a, 0));
+        let per_tick =
+            step_us + act_us.unwrap_or(0.0) + if with_forecast { forecast_us } else { 0.0 };
         Fit {
             profile: profile.name.clone(),
             step_us,
             forecast_us,
+            act_us,
             cpu_share: per_tick * rate_hz / 1e6,
             flash_fits: self.flash <= profile.flash_bytes,
             ram_fits: self.ram <= profile.ram_bytes,

@@ -44,7 +44,28 @@ fn crc_fixed(mut b: Vec<u8>) -> Vec<u8> {
     b
 }
 
-/// Loads and, if it loads, runs a step and a forecast: must never panic.
+/// The blob of an agent: the small model with a random policy over its state and the last
+/// two observations.
+fn agent_blob(kind: WeightType) -> Vec<u8> {
+    use pscm_train::control::agent::DevicePolicy;
+    use pscm_train::control::policy::MlpPolicy;
+    let n_in = model().dims.p + 2;
+    let mut k = 0.0;
+    let mlp = MlpPolicy::new(n_in, 4, 1, vec![0.1; n_in], vec![2.0; n_in], || {
+        k += 0.37;
+        (k * 7.0f64).sin()
+    });
+    let policy = DevicePolicy::from_mlp(
+        &mlp,
+        pscm_core::policy::InputLayout::StateAndLastTwoObservations,
+        &[Some(-2.0)],
+        &[Some(2.0)],
+    );
+    pscm_train::export::to_agent_blob(model(), &policy, kind, false).unwrap()
+}
+
+/// Loads and, if it loads, runs a step, a forecast and (for an agent) both `act`s: must
+/// never panic.
 fn exercise(bytes: &[u8]) -> Result<(), Error> {
     let m = blob::load(bytes)?;
     let mut s: DevState = State::initial(&m)?;
@@ -54,6 +75,10 @@ fn exercise(bytes: &[u8]) -> Result<(), Error> {
     let _ = step(&m, &mut s, &a, &o);
     let mut out = vec![0.0f32; d.k * d.d_o];
     let _ = forecast(&m, &s, &vec![0.0f32; d.k * d.d_a], &mut out);
+    let mut action = vec![0.0f32; d.d_a];
+    let recent = vec![0.3f32; 2 * d.d_o];
+    let _ = pscm_core::act(&m, &s, &recent, &mut action);
+    let _ = pscm_core::act_sampled(&m, &s, &recent, &vec![0.5f32; d.d_a], &mut action);
     Ok(())
 }
 
@@ -148,6 +173,37 @@ fn every_truncation_and_every_bit_flip_is_refused() {
             b[bit / 8] ^= 1 << (bit % 8);
             assert!(blob::load(&b).is_err(), "bit {bit} flipped was accepted");
             b[bit / 8] ^= 1 << (bit % 8);
+        }
+    }
+}
+
+#[test]
+fn an_agent_blob_round_trips_and_every_bit_flip_of_it_is_refused() {
+    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+        let b = agent_blob(kind);
+        let m = blob::load(&b).unwrap();
+        assert_eq!(blob::parse_header(&b).unwrap().version, 2);
+        let p = m.parts().policy.expect("the policy section");
+        assert_eq!(
+            (p.hidden(), p.input_dim(&m.dims())),
+            (4, model().dims.p + 2)
+        );
+        exercise(&b).unwrap();
+        // Without a policy the same model is the format-1 blob, byte for byte a prefix-less
+        // match of the agent's model part.
+        let plain = blob_of(kind, false);
+        assert_eq!(blob::parse_header(&plain).unwrap().version, 1);
+        assert_eq!(&b[12..plain.len() - 4], &plain[12..plain.len() - 4]);
+    }
+    let b = agent_blob(WeightType::I8);
+    for i in 0..b.len() {
+        for bit in [0, 5] {
+            let mut c = b.clone();
+            c[i] ^= 1 << bit;
+            assert!(
+                blob::load(&c).is_err(),
+                "flip at byte {i} bit {bit} accepted"
+            );
         }
     }
 }
@@ -331,8 +387,11 @@ proptest! {
         let mut b = blob_of(WeightType::I16, false);
         b[4..6].copy_from_slice(&version.to_le_bytes());
         let b = crc_fixed(b);
-        if version != blob::FORMAT_VERSION {
-            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 1 }));
+        if !(1..=blob::FORMAT_VERSION).contains(&version) {
+            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 2 }));
+        } else if version == 2 {
+            // A format-1 payload read as format 2 lacks the policy section's tag.
+            prop_assert_eq!(blob::load(&b).err(), Some(Error::Payload));
         }
         let mut c = b.clone();
         c[0..4].copy_from_slice(&magic);
@@ -349,6 +408,24 @@ proptest! {
         let n = b.len();
         for (at, v) in edits {
             let i = blob::HEADER_LEN + at.index(n - blob::HEADER_LEN - blob::TRAILER_LEN);
+            b[i] = v;
+        }
+        let _ = exercise(&crc_fixed(b));
+    }
+
+    /// The same for an agent's blob: the policy section's bytes reach the decoder too.
+    #[test]
+    fn corrupt_agent_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..8)) {
+        let mut b = agent_blob(WeightType::I16);
+        let n = b.len();
+        let span = n - blob::HEADER_LEN - blob::TRAILER_LEN;
+        for (at, v, in_policy) in edits {
+            // Half the edits land in the last 200 payload bytes, where the policy sits.
+            let i = if in_policy {
+                n - blob::TRAILER_LEN - 1 - at.index(200.min(span))
+            } else {
+                blob::HEADER_LEN + at.index(span)
+            };
             b[i] = v;
         }
         let _ = exercise(&crc_fixed(b));

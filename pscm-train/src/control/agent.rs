@@ -354,6 +354,7 @@ mod tests {
         );
         assert_eq!(dev.act_low, vec![-(f32::MAX as f64), -2.0]);
         assert_eq!(dev.act_high, vec![f32::MAX as f64, 2.0]);
-        assert_eq!(dev.w1[1 * 3 + 2], mlp.theta[2 * 4 + 1], "W₁ is transposed");
+        // W₁[i = 1, j = 2] of the core is θ[j·n_in + i] of the host.
+        assert_eq!(dev.w1[3 + 2], mlp.theta[2 * 4 + 1], "W₁ is transposed");
     }
 }

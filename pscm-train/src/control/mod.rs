@@ -6,10 +6,12 @@
 //! - [`gym`]: Gymnasium (MuJoCo) environments through the adapter process;
 //! - [`explore`]: exploration policies and trajectory collection;
 //! - [`speed`]: steps per second, for the benchmark table;
-//! - [`agent`]: a trained agent as files, and its policy as the device runs it.
+//! - [`agent`]: a trained agent as files, and its policy as the device runs it;
+//! - [`args`]: the flags that choose an environment (`--env`, `--observe`, `--python`).
 
 pub mod advantage;
 pub mod agent;
+pub mod args;
 pub mod cartpole;
 pub mod env;
 pub mod explore;

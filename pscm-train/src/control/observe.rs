@@ -153,6 +153,16 @@ impl<'a> PscmState<'a> {
     pub fn q(&self) -> &[f64] {
         self.state.as_slice()
     }
+
+    /// The filter state holding q_t (for the core's `act`).
+    pub fn state(&self) -> &HostState {
+        &self.state
+    }
+
+    /// `[o_t, o_{t−1}]`, raw, newest first (both o_0 after `begin`).
+    pub fn recent(&self) -> &[f64] {
+        &self.last
+    }
 }
 
 impl Observer for PscmState<'_> {

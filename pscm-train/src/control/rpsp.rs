@@ -252,6 +252,54 @@ fn observer<'a>(
     })
 }
 
+/// The observation range an agent's model ends with: `obs_min`/`obs_max` (in the units the
+/// filter takes) and `level_range` for a model of increments, widened over every batch. An
+/// agent's range is so the range of everything its filter took in training — exploration
+/// and every batch — which is what the device's plausibility check and the forecast clamp
+/// must accept: a policy that balances the cart-pole for 500 steps drives it far outside the
+/// few steps of random exploration. It is set after the last iteration, so training itself
+/// is unchanged bit for bit.
+struct ObservedRange {
+    d_o: usize,
+    increments: bool,
+    fed: (Vec<f64>, Vec<f64>),
+    level: Option<(Vec<f64>, Vec<f64>)>,
+}
+
+impl ObservedRange {
+    fn of(m: &Model) -> ObservedRange {
+        ObservedRange {
+            d_o: m.dims.d_o,
+            increments: m.config.increments,
+            fed: (m.obs_min.clone(), m.obs_max.clone()),
+            level: m.level_range.clone(),
+        }
+    }
+
+    fn widen(&mut self, trajectories: &[Trajectory]) {
+        let d_o = self.d_o;
+        let widen = |(lo, hi): &mut (Vec<f64>, Vec<f64>), obs: &[f64]| {
+            for row in obs.chunks_exact(d_o) {
+                for c in 0..d_o {
+                    lo[c] = lo[c].min(row[c]);
+                    hi[c] = hi[c].max(row[c]);
+                }
+            }
+        };
+        for t in trajectories {
+            widen(&mut self.fed, &t.filter_input(d_o, self.increments).obs);
+            if let Some(level) = &mut self.level {
+                widen(level, &t.obs);
+            }
+        }
+    }
+
+    fn set(self, m: &mut Model) {
+        (m.obs_min, m.obs_max) = self.fed;
+        m.level_range = self.level;
+    }
+}
+
 /// Per-coordinate mean and spread of the observer's inputs over `trajectories` (each
 /// started from its first observation): the policy's fixed input normalisation.
 fn input_statistics(
@@ -402,6 +450,7 @@ pub fn train(
     // Training episodes start after the exploration's in the seed sequence.
     let mut episode = cfg.explore_trajectories as u64;
     let mut curve = Vec::with_capacity(cfg.iterations);
+    let mut range = model.as_ref().map(ObservedRange::of);
     let iterations_start = Instant::now();
     for iteration in 0..cfg.iterations {
         let batch: Batch = {
@@ -453,6 +502,9 @@ pub fn train(
             }
             _ => None,
         };
+        if let Some(r) = &mut range {
+            r.widen(&batch.trajectories);
+        }
         let n = batch.finished_returns.len();
         let stats = IterationStats {
             mean_return: (n > 0).then(|| batch.finished_returns.iter().sum::<f64>() / n as f64),
@@ -462,6 +514,9 @@ pub fn train(
         };
         progress(iteration, &stats);
         curve.push(stats);
+    }
+    if let (Some(m), Some(r)) = (&mut model, range) {
+        r.set(m);
     }
     Ok(Trained {
         method,
