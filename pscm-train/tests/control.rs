@@ -91,6 +91,54 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     }
     let model = pscm_train::model::Model::load(&out.join("rpsp/seed-0/model.json")).unwrap();
     assert_eq!(model.dims.p, 8);
+    // An RPSP agent exports with its policy (format 2) and inspect shows it; a baseline
+    // without a PSCM is refused by name, and nothing is written.
+    let blob = dir.path().join("agent.pscm");
+    let agent_dir = out.join("rpsp/seed-0");
+    let e = run(&[
+        "export",
+        "--model",
+        agent_dir.to_str().unwrap(),
+        "--weights",
+        "i16",
+        "--out",
+        blob.to_str().unwrap(),
+    ]);
+    assert!(e.status.success(), "{}", stderr(&e));
+    let said = String::from_utf8_lossy(&e.stdout).into_owned();
+    assert!(
+        said.contains(
+            "policy: rpsp agent for pendulum, input State (8 values), 16 hidden units, 1 actions"
+        ),
+        "{said}"
+    );
+    let i = run(&["inspect", blob.to_str().unwrap()]);
+    let shown = String::from_utf8_lossy(&i.stdout).into_owned();
+    assert!(
+        shown.contains("format version 2") && shown.contains("action bounds [-2.0000] to [2.0000]"),
+        "{shown}"
+    );
+    let fm1 = dir.path().join("fm1.pscm");
+    let e = run(&[
+        "export",
+        "--model",
+        out.join("fm1/seed-0").to_str().unwrap(),
+        "--out",
+        fm1.to_str().unwrap(),
+    ]);
+    assert!(
+        !e.status.success() && stderr(&e).contains("the `fm1` agent has no PSCM"),
+        "{}",
+        stderr(&e)
+    );
+    assert!(!fm1.exists());
+    // The policy file names the bounds the device clips to.
+    let pf: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(agent_dir.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(
+        (pf["act_low"].clone(), pf["act_high"].clone()),
+        (serde_json::json!([-2.0]), serde_json::json!([2.0]))
+    );
     assert!(plot.join("returns.png").is_file() && plot.join("returns.csv").is_file());
     // The same seeds again: the same returns, to the bit.
     let again = run(&args);
