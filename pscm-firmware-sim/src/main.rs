@@ -703,14 +703,16 @@ fn control(a: ControlArgs) -> Result<()> {
             report.episodes,
             report.seed
         )?;
-        outln!("{:<28}{:>14}", "controller", "mean return")?;
-        outln!("{:<28}{:>14.2}", "device (f32)", report.return_mean)?;
+        let reference_row = format!("reference ({reference_label})");
+        let w = reference_row.chars().count().max(14) + 2;
+        outln!("{:<w$}{:>14}", "controller", "mean return")?;
+        outln!("{:<w$}{:>14.2}", "device (f32)", report.return_mean)?;
         outln!(
-            "{:<28}{:>14.2}",
-            format!("reference ({reference_label})"),
+            "{:<w$}{:>14.2}",
+            reference_row,
             report.reference_return_mean
         )?;
-        outln!("{:<28}{:>14.2}", "random policy", report.random_return_mean)?;
+        outln!("{:<w$}{:>14.2}", "random policy", report.random_return_mean)?;
         outln!(
             "ratio (device − random)/(reference − random): {}",
             report.ratio.map_or(

@@ -1,36 +1,42 @@
-//! The smoke firmware's embedded model, input sequence and expected outputs
-//! (`pscm-firmware-sim/smoke/*.bin`, `model.pscm`) agree with the host core: the firmware,
-//! built `no_std`, must reproduce them bit for bit. Run with `PSCM_REGENERATE_SMOKE=1` to
+//! The smoke firmware's embedded agent (a PSCM with its policy, format 2), input sequence and
+//! expected outputs (`pscm-firmware-sim/smoke/*.bin`, `model.pscm`) agree with the host core:
+//! the firmware, built `no_std`, must reproduce them bit for bit — every state, every action
+//! and the final forecast. Run with `PSCM_REGENERATE_SMOKE=1` to
 //! rewrite the files after a deliberate format or arithmetic change.
 
 use pscm_core::blob::{self, WeightType};
+use pscm_core::policy::InputLayout;
 use pscm_core::{State, forecast, step};
 use pscm_train::config::Config;
-use pscm_train::export::to_blob;
+use pscm_train::control::agent::DevicePolicy;
+use pscm_train::control::policy::MlpPolicy;
+use pscm_train::export::to_agent_blob;
 use pscm_train::learn;
 use pscm_train::synth::{SynthConfig, generate};
 use std::path::Path;
 
 const DIR: &str = "../pscm-firmware-sim/smoke";
 
+/// After each step: q, then the policy's action from q and `[o_t, o_{t−1}]` (both the
+/// first observation before the first step); at the end the forecast.
 fn outputs(blob_bytes: &[u8], sequence: &[u8]) -> Vec<u8> {
     let model = blob::load(blob_bytes).unwrap();
     let d = model.dims();
     let mut state: State<f32, 16, 1024> = State::initial(&model).unwrap();
     let mut out = Vec::new();
     let f = |b: &[u8], i: usize| f32::from_le_bytes(b[4 * i..4 * i + 4].try_into().unwrap());
+    let mut recent = [f(sequence, 1); 2];
     for t in 0..sequence.len() / 8 {
-        step(
-            &model,
-            &mut state,
-            &[f(sequence, 2 * t)],
-            &[f(sequence, 2 * t + 1)],
-        )
-        .unwrap();
+        let o = f(sequence, 2 * t + 1);
+        step(&model, &mut state, &[f(sequence, 2 * t)], &[o]).unwrap();
         state
             .as_slice()
             .iter()
             .for_each(|q| out.extend_from_slice(&q.to_le_bytes()));
+        recent = [o, recent[0]];
+        let mut a = [0.0f32];
+        pscm_core::act(&model, &state, &recent, &mut a).unwrap();
+        out.extend_from_slice(&a[0].to_le_bytes());
     }
     let mut fc = vec![0.0f32; d.k * d.d_o];
     forecast(&model, &state, &vec![0.1f32; d.k * d.d_a], &mut fc).unwrap();
@@ -56,7 +62,21 @@ fn smoke_firmware_vectors_match_the_host_core() {
             ..Config::default()
         };
         let model = learn::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
-        let blob_bytes = to_blob(&model, WeightType::I16, true).unwrap();
+        // A policy with fixed pseudo-random weights over [q, o_t, o_{t−1}].
+        let n_in = cfg.p + 2;
+        let mut k = 0.0f64;
+        let mut mlp = MlpPolicy::new(n_in, 8, 1, vec![0.0; n_in], vec![0.5; n_in], || 0.0);
+        for w in &mut mlp.theta {
+            k += 1.0;
+            *w = (0.7 * k).sin();
+        }
+        let policy = DevicePolicy::from_mlp(
+            &mlp,
+            InputLayout::StateAndLastTwoObservations,
+            &[Some(-1.0)],
+            &[Some(1.0)],
+        );
+        let blob_bytes = to_agent_blob(&model, &policy, WeightType::I16, true).unwrap();
         let t = &ds.trajectories[3];
         let sequence: Vec<u8> = (0..40)
             .flat_map(|i| [t.act[i] as f32, t.obs[i] as f32])
@@ -72,7 +92,18 @@ fn smoke_firmware_vectors_match_the_host_core() {
     assert_eq!(outputs(&blob_bytes, &sequence), expected);
     let header = blob::parse_header(&blob_bytes).unwrap();
     assert_eq!(
-        (header.weights, header.regenerated),
-        (WeightType::I16, true)
+        (header.version, header.weights, header.regenerated),
+        (2, WeightType::I16, true)
     );
+    // Some actions are clipped, some not: the golden vector covers both paths.
+    let p = blob::load(&blob_bytes).unwrap().dims().p;
+    let actions: Vec<f32> = expected
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .skip(p)
+        .step_by(p + 1)
+        .take(sequence.len() / 8)
+        .collect();
+    assert!(actions.iter().any(|a| a.abs() == 1.0), "{actions:?}");
+    assert!(actions.iter().any(|a| a.abs() < 1.0), "{actions:?}");
 }

@@ -1,7 +1,8 @@
-//! Smoke firmware: `#![no_std]`, `#![no_main]`, its own panic handler, no heap. Embeds a model
-//! blob, filters an embedded (action, observation) sequence with the f32 device path, then
-//! forecasts; every state and the forecast must equal, bit for bit, what the host computed
-//! with the same core (`expected.bin`). Prints a CRC-32 of its outputs and exits 0 on a match.
+//! Smoke firmware: `#![no_std]`, `#![no_main]`, its own panic handler, no heap. Embeds an
+//! agent's blob (a PSCM and its policy), filters an embedded (action, observation) sequence
+//! with the f32 device path, acts after every step, then forecasts; every state, every action
+//! and the forecast must equal, bit for bit, what the host computed with the same core
+//! (`expected.bin`). Prints a CRC-32 of its outputs and exits 0 on a match.
 //!
 //! On a microcontroller `main` would be the reset handler's callee and `write` a UART; on this
 //! host it is the C runtime's `main`, and `write`/`abort` come from the C library, the only
@@ -9,12 +10,12 @@
 #![no_std]
 #![no_main]
 
-use pscm_core::{State, blob, crc32::crc32, forecast, step};
+use pscm_core::{State, act, blob, crc32::crc32, forecast, step};
 
 static BLOB: &[u8] = include_bytes!("../model.pscm");
 /// (a_t, o_t) pairs, f32 LE.
 static SEQUENCE: &[u8] = include_bytes!("../sequence.bin");
-/// q after every step, then the final forecast, f32 LE.
+/// q and the action after every step, then the final forecast, f32 LE.
 static EXPECTED: &[u8] = include_bytes!("../expected.bin");
 
 // The host C library stands in for the board support package (UART and reset).
@@ -68,6 +69,8 @@ fn run() -> Result<(bool, u32), pscm_core::Error> {
     let mut state: State<f32, 16, 1024> = State::initial(&model)?;
     let mut out = [0u8; 4096];
     let mut n = 0;
+    // [o_t, o_{t−1}], both the first observation before the first step.
+    let mut recent = [f32_at(SEQUENCE, 1); 2];
     for t in 0..SEQUENCE.len() / 8 {
         let (a, o) = ([f32_at(SEQUENCE, 2 * t)], [f32_at(SEQUENCE, 2 * t + 1)]);
         step(&model, &mut state, &a, &o)?;
@@ -75,6 +78,11 @@ fn run() -> Result<(bool, u32), pscm_core::Error> {
             out[n..n + 4].copy_from_slice(&q.to_le_bytes());
             n += 4;
         }
+        recent = [o[0], recent[0]];
+        let mut next = [0.0f32];
+        act(&model, &state, &recent, &mut next)?;
+        out[n..n + 4].copy_from_slice(&next[0].to_le_bytes());
+        n += 4;
     }
     let plan = [0.1f32; 16];
     let mut f = [0.0f32; 16];
