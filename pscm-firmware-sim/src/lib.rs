@@ -6,13 +6,16 @@
 //! - [`counted`]: an `f32` that counts the operations the core performs;
 //! - [`profiles`]: MCU profiles and the cycle estimate;
 //! - [`sim`]: budgets, conformance runs and streams over trajectories;
-//! - [`closed_loop`]: the firmware controlling an environment, next to the f64 agent.
+//! - [`closed_loop`]: the firmware controlling an environment, next to the f64 agent;
+//! - [`qemu`]: the Cortex-M firmware (`cortex-m/`) built for a board and run under QEMU.
 //!
-//! `smoke/` holds the `no_std` smoke firmware, built on its own by `.ci/run`.
+//! `smoke/` holds the `no_std` smoke firmware, built on its own by `.ci/run`; `cortex-m/` the
+//! firmware for real Cortex-M boards.
 #![forbid(unsafe_code)]
 
 pub mod closed_loop;
 pub mod counted;
 pub mod firmware;
 pub mod profiles;
+pub mod qemu;
 pub mod sim;

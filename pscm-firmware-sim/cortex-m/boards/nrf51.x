@@ -1,0 +1,6 @@
+/* nRF51822 (QEMU microbit), Cortex-M0 without FPU: 256 KB flash, 16 KB RAM. */
+MEMORY
+{
+  FLASH : ORIGIN = 0x00000000, LENGTH = 256K
+  RAM   : ORIGIN = 0x20000000, LENGTH = 16K
+}

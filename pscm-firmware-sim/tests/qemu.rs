@@ -1,0 +1,210 @@
+//! `pscm-firmware-sim qemu`: the Cortex-M firmware on every board, for a small synth model in
+//! f32, i16 and i8 and for an agent's blob (states, actions and the forecast), bit for bit
+//! against the host core; a blob too large for the board is refused before anything is built.
+//!
+//! Needs Debian's rustc-web, rust-web-src and qemu-system-arm (`scripts/test-tools` installs
+//! them). Without them the tests say so and pass — except under `CI=true`, where they fail.
+
+use pscm_core::blob::WeightType;
+use pscm_train::config::Config;
+use pscm_train::export::to_blob;
+use pscm_train::synth::{SynthConfig, generate};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pscm-firmware-sim"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+/// True when the tools are here; false (after saying why) when they are not and this is not
+/// CI; a failure under CI=true.
+fn tools_present() -> bool {
+    match pscm_firmware_sim::qemu::Toolchain::find() {
+        Ok(_) => true,
+        Err(e) if std::env::var("CI").as_deref() == Ok("true") => {
+            panic!("CI=true and the Cortex-M tools are missing: {e:#}")
+        }
+        Err(e) => {
+            eprintln!("skipping the QEMU conformance: {e:#}");
+            false
+        }
+    }
+}
+
+/// Synth data, a small model's blobs in the three weight types, and an agent's blob (the smoke
+/// firmware's: i16, frequencies regenerated, a policy over the state and two observations).
+struct Fixture {
+    dir: tempfile::TempDir,
+    data: PathBuf,
+    blobs: Vec<(WeightType, PathBuf)>,
+    agent: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = generate(&SynthConfig {
+            trajectories: 6,
+            steps: 60,
+            seed: 3,
+            ..Default::default()
+        });
+        let cfg = Config {
+            num_freqs: 24,
+            p: 5,
+            past: 6,
+            horizon: 4,
+            ..Config::default()
+        };
+        let model =
+            pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+        let data = dir.path().join("d.csv");
+        std::fs::write(&data, ds.to_csv()).unwrap();
+        let blobs = [WeightType::F32, WeightType::I16, WeightType::I8]
+            .into_iter()
+            .map(|w| {
+                let p = dir.path().join(format!("m-{w:?}.pscm"));
+                std::fs::write(&p, to_blob(&model, w, false).unwrap()).unwrap();
+                (w, p)
+            })
+            .collect();
+        let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("smoke/model.pscm");
+        Fixture {
+            data,
+            blobs,
+            agent,
+            dir,
+        }
+    })
+}
+
+fn qemu_json(blob: &Path, board: &str, data: &Path) -> serde_json::Value {
+    let o = run(&[
+        "qemu",
+        "--blob",
+        blob.to_str().unwrap(),
+        "--board",
+        board,
+        "--data",
+        data.to_str().unwrap(),
+        "--test",
+        "5",
+        "--steps",
+        "30",
+        "--json",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{board}: {err}");
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{board}: {e}: {err}"))
+}
+
+fn conforms_on(board: &str, target: &str) {
+    if !tools_present() {
+        return;
+    }
+    let f = fixture();
+    for (w, blob) in &f.blobs {
+        let r = qemu_json(blob, board, &f.data);
+        assert_eq!(r["board"], board);
+        assert_eq!(r["target"], target);
+        assert_eq!(r["bit_exact"], true, "{w:?}: {r}");
+        assert_eq!(r["max_abs_diff"], 0.0, "{w:?}: {r}");
+        assert_eq!(r["steps"], 30);
+        // 30 states of p = 5 and a forecast of k = 4.
+        assert_eq!(r["outputs"], 30 * 5 + 4);
+        let blob_len = std::fs::metadata(blob).unwrap().len();
+        let flash = r["flash_bytes"].as_u64().unwrap();
+        assert!(flash > blob_len && flash < blob_len + 200_000, "{r}");
+        let stack = r["stack_bytes"].as_u64().unwrap();
+        assert!((1000..16_384).contains(&stack), "{r}");
+        for key in ["instructions_per_step", "instructions_per_forecast"] {
+            assert!(r[key].as_f64().unwrap() > 1000.0, "{key}: {r}");
+        }
+        assert!(r["instructions_per_act"].is_null());
+    }
+    // An agent: its actions are compared too.
+    let r = qemu_json(&f.agent, board, &f.data);
+    assert_eq!(r["bit_exact"], true, "{r}");
+    assert_eq!(r["outputs"], 30 * (5 + 1) + 4);
+    assert!(r["instructions_per_act"].as_f64().unwrap() > 100.0, "{r}");
+}
+
+#[test]
+fn the_firmware_is_bit_exact_on_the_stm32f405() {
+    conforms_on("stm32f405", "thumbv7em-none-eabihf");
+}
+
+#[test]
+fn the_firmware_is_bit_exact_on_the_cortex_m7() {
+    conforms_on("cortex-m7", "thumbv7em-none-eabihf");
+}
+
+#[test]
+fn the_firmware_is_bit_exact_on_the_nrf51() {
+    conforms_on("nrf51", "thumbv6m-none-eabi");
+}
+
+/// A blob larger than the nRF51's 256 KB of flash is refused with both numbers, before any
+/// build (no tools needed for that).
+#[test]
+fn a_model_too_large_for_the_board_is_refused_before_building() {
+    let f = fixture();
+    let ds = generate(&SynthConfig {
+        trajectories: 3,
+        steps: 80,
+        seed: 3,
+        ..Default::default()
+    });
+    let cfg = Config {
+        num_freqs: 40,
+        p: 40,
+        past: 6,
+        horizon: 4,
+        ..Config::default()
+    };
+    let model = pscm_train::learn::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let big = f.dir.path().join("big.pscm");
+    std::fs::write(&big, to_blob(&model, WeightType::I8, false).unwrap()).unwrap();
+    let build = f.dir.path().join("build");
+    let o = run(&[
+        "qemu",
+        "--blob",
+        big.to_str().unwrap(),
+        "--board",
+        "nrf51",
+        "--data",
+        f.data.to_str().unwrap(),
+        "--test",
+        "5",
+        "--build-dir",
+        build.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    let size = std::fs::metadata(&big).unwrap().len();
+    assert!(size > 262_144);
+    assert!(
+        e.contains(&format!(
+            "the blob has {size} bytes, the nrf51 has 262144 bytes of flash"
+        )),
+        "{e}"
+    );
+    assert!(!build.exists(), "nothing may be built");
+    let o = run(&[
+        "qemu",
+        "--blob",
+        big.to_str().unwrap(),
+        "--board",
+        "esp32",
+        "--data",
+        "x",
+        "--test",
+        "0",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown board `esp32`"));
+}
