@@ -190,8 +190,8 @@ fn a_model_too_large_for_the_board_is_refused_before_building() {
     assert!(size > 262_144);
     assert!(
         e.contains(&format!(
-            "the blob has {size} bytes, the nrf51 has 262144 bytes of flash"
-        )),
+            "the blob has {size} bytes, with the firmware's code"
+        )) && e.contains("the nrf51 has 262144 bytes of flash"),
         "{e}"
     );
     assert!(!build.exists(), "nothing may be built");
