@@ -674,6 +674,7 @@ fn qemu_run(a: QemuArgs) -> Result<()> {
         std::time::Duration::from_secs(a.timeout),
     )?;
     let fw = qemu::parse(&text)?;
+    let estimate = qemu::estimate(&board, &bytes)?;
     let report = qemu::compare(
         &board,
         &host,
@@ -681,6 +682,7 @@ fn qemu_run(a: QemuArgs) -> Result<()> {
         sizes,
         bytes.len(),
         model.parts().policy.is_some(),
+        estimate,
     );
     if a.json {
         outln!("{}", serde_json::to_string(&report)?)?;
@@ -719,6 +721,14 @@ fn qemu_run(a: QemuArgs) -> Result<()> {
             report
                 .instructions_per_act
                 .map_or(String::new(), |a| format!(", {a:.0} per act"))
+        )?;
+        outln!(
+            "profile {} estimates {:.0} cycles per step ({:.2}× the instructions), {:.0} per forecast ({:.2}×)",
+            report.profile,
+            report.estimated_cycles_per_step,
+            report.estimated_cycles_per_step / report.instructions_per_step,
+            report.estimated_cycles_per_forecast,
+            report.estimated_cycles_per_forecast / report.instructions_per_forecast
         )?;
     }
     if !report.bit_exact {

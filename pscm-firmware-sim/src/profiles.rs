@@ -1,16 +1,23 @@
-//! MCU profiles: clock, flash, RAM and estimated cycles per operation, and the estimate of
-//! µs per step from the counted operations.
+//! MCU profiles: clock, flash, RAM and cycles per operation, and the estimate of µs per step
+//! from the counted operations.
 //!
-//! The cycle costs are *estimates* for compiled loops, not instruction latencies: a multiply
-//! in the core's loops comes with loads of a weight and an operand, so its cost includes them.
-//! Sources: Arm Cortex-M4 Technical Reference Manual (FPU instruction timings: VADD/VSUB/VMUL
-//! 1 cycle, VFMA/VMLA 3, VDIV/VSQRT 14); Arm Cortex-M7 TRM (single-precision VDIV/VSQRT 14,
-//! dual issue of loads with arithmetic); Cortex-M0+ has no FPU, so every float operation is a
-//! libgcc/compiler-rt soft-float call (tens of cycles for add/mul, hundreds for div/sqrt, on
-//! the order of a thousand for sinf/cosf); the ESP32-S3's Xtensa LX7 has a single-precision FPU
-//! with pipelined add/mul/madd but no divide or square-root instruction (they are Newton
-//! sequences). `sinf`/`cosf` are libm's software routines everywhere. Treat every figure as
-//! ±50 %; a profile file (`--profile-file`) overrides them with measured numbers.
+//! The costs are per operation *of the core's compiled loops* (a multiply comes with the loads
+//! of a weight and an operand, the index arithmetic and the bounds checks), so they are not
+//! instruction latencies. For the three Arm profiles they are **measured**: the firmware of
+//! `cortex-m/`, run under QEMU with instruction counting (`pscm-firmware-sim qemu`), on 27
+//! synth models (p ∈ {5, 10, 20} × D ∈ {50, 100, 300} × f32/i16/i8), fitted by least squares
+//! to the counted operations of each step and forecast: per multiply-add, per sine or cosine,
+//! per division or square root (which also carries the solve's per-pivot work), and per
+//! regenerated frequency (an f64 Box–Muller) from blobs with `--regenerate-features`. Boards:
+//! STM32F405 (`cortex-m4f`: a multiply-add 10.3 instructions, a sine or cosine 1,160 — libm's
+//! `sinf` reduces in f64, which a single-precision FPU runs in software), MPS2 AN500 Cortex-M7
+//! with a double-precision FPU (`cortex-m7`: 9.5 and 123), nRF51 Cortex-M0 (`cortex-m0plus`,
+//! the same ARMv6-M instruction set: 235 and 3,352, all in soft float). The fit is within
+//! −18…+12 % (M4F), −34…+20 % (M7) and −13…+6 % (M0) of every measurement. They count
+//! instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
+//! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
+//! Xtensa LX7 has a single-precision FPU with pipelined add/mul/madd but no divide or square
+//! root; ±50 %). A profile file (`--profile-file`) overrides them with figures of your own.
 
 use crate::counted::OpCounts;
 use serde::{Deserialize, Serialize};
@@ -78,7 +85,7 @@ pub fn builtin() -> Vec<Profile> {
             168.0,
             1024,
             192,
-            [1.0, 3.0, 14.0, 14.0, 80.0, 2.0, 1500.0],
+            [1.0, 9.3, 432.0, 432.0, 1160.0, 2.0, 6260.0],
         ),
         profile(
             "cortex-m7",
@@ -86,7 +93,7 @@ pub fn builtin() -> Vec<Profile> {
             480.0,
             2048,
             1024,
-            [1.0, 1.5, 14.0, 14.0, 50.0, 1.0, 900.0],
+            [1.0, 8.5, 373.0, 373.0, 123.0, 1.0, 411.0],
         ),
         profile(
             "cortex-m0plus",
@@ -94,7 +101,7 @@ pub fn builtin() -> Vec<Profile> {
             64.0,
             512,
             144,
-            [70.0, 60.0, 200.0, 250.0, 1500.0, 30.0, 12000.0],
+            [117.0, 118.0, 450.0, 450.0, 3352.0, 30.0, 18870.0],
         ),
         profile(
             "esp32-s3",
@@ -145,10 +152,10 @@ mod tests {
             trig: 2,
             cmp: 0,
         };
-        // 100·1 + 100·3 + 14 + 14 + 2·80 = 588 cycles at 168 MHz
-        assert!((p.cycles(&ops, 0) - 588.0).abs() < 1e-9);
-        assert!((p.micros(&ops, 0) - 588.0 / 168.0).abs() < 1e-9);
-        assert!((p.cycles(&OpCounts::default(), 2) - 3000.0).abs() < 1e-9);
+        // 100·1 + 100·9.3 + 432 + 432 + 2·1160 = 4214 cycles at 168 MHz
+        assert!((p.cycles(&ops, 0) - 4214.0).abs() < 1e-9);
+        assert!((p.micros(&ops, 0) - 4214.0 / 168.0).abs() < 1e-9);
+        assert!((p.cycles(&OpCounts::default(), 2) - 12520.0).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
     }

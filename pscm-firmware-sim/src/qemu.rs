@@ -33,6 +33,8 @@ pub struct Board {
     pub ram_bytes: usize,
     /// What it is.
     pub part: &'static str,
+    /// The `budget` profile calibrated on it.
+    pub profile: &'static str,
 }
 
 /// The boards (their memory maps are `cortex-m/boards/<name>.x`).
@@ -45,6 +47,7 @@ pub const BOARDS: [Board; 3] = [
         flash_bytes: 1024 * 1024,
         ram_bytes: 128 * 1024,
         part: "STM32F405, Cortex-M4F (single-precision FPU) at 168 MHz",
+        profile: "cortex-m4f",
     },
     Board {
         name: "cortex-m7",
@@ -54,6 +57,7 @@ pub const BOARDS: [Board; 3] = [
         flash_bytes: 4096 * 1024,
         ram_bytes: 4096 * 1024,
         part: "MPS2 AN500, Cortex-M7 (double-precision FPU) at 25 MHz",
+        profile: "cortex-m7",
     },
     Board {
         name: "nrf51",
@@ -63,6 +67,7 @@ pub const BOARDS: [Board; 3] = [
         flash_bytes: 256 * 1024,
         ram_bytes: 16 * 1024,
         part: "nRF51822, Cortex-M0 without FPU (soft float) at 16 MHz",
+        profile: "cortex-m0plus",
     },
 ];
 
@@ -529,6 +534,13 @@ pub struct QemuReport {
     pub instructions_per_tick: f64,
     /// Steps run.
     pub steps: usize,
+    /// The `budget` profile of this board.
+    pub profile: String,
+    /// That profile's estimate of one step, in cycles (its costs are instruction counts
+    /// measured on this board, see `profiles.rs`).
+    pub estimated_cycles_per_step: f64,
+    /// That profile's estimate of the forecast.
+    pub estimated_cycles_per_forecast: f64,
 }
 
 /// Compares the firmware's outputs with the host's.
@@ -539,6 +551,7 @@ pub fn compare(
     sizes: (u64, u64),
     blob_bytes: usize,
     has_policy: bool,
+    estimate: (f64, f64),
 ) -> QemuReport {
     let first_mismatch =
         (0..host.len().max(fw.outputs.len())).find(|&i| host.get(i) != fw.outputs.get(i));
@@ -573,7 +586,20 @@ pub fn compare(
         instructions_per_act: has_policy.then(|| fw.act_ticks as f64 * ipt / steps),
         instructions_per_tick: ipt,
         steps: fw.step_ticks.2 as usize,
+        profile: board.profile.into(),
+        estimated_cycles_per_step: estimate.0,
+        estimated_cycles_per_forecast: estimate.1,
     }
+}
+
+/// The board's profile estimate of one step and one forecast of the blob, in cycles.
+pub fn estimate(board: &Board, blob_bytes: &[u8]) -> Result<(f64, f64)> {
+    let b = crate::sim::budget(blob_bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let p = crate::profiles::find(board.profile).context("the board's profile")?;
+    Ok((
+        p.cycles(&b.step, b.normals_step),
+        p.cycles(&b.forecast, b.normals_forecast),
+    ))
 }
 
 #[cfg(test)]
@@ -597,6 +623,7 @@ mod tests {
             (10, 2),
             5,
             true,
+            (1.0, 2.0),
         );
         assert_eq!((rep.bit_exact, rep.first_mismatch), (false, Some(3)));
         assert!(rep.max_abs_diff > 0.0 && rep.max_abs_diff < 1e-6);

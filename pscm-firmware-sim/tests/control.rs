@@ -154,8 +154,12 @@ fn the_device_closes_the_loop_like_its_f64_reference() {
             get("reference_return_mean"),
             get("random_return_mean"),
         );
-        let ratio = get("ratio");
-        assert!((ratio - (dev - rnd) / (refr - rnd)).abs() < 1e-12, "{r}");
+        // The ratio is (device − random)/(reference − random), undefined (null) when the
+        // briefly trained reference does no better than random.
+        match r["ratio"].as_f64() {
+            Some(ratio) => assert!((ratio - (dev - rnd) / (refr - rnd)).abs() < 1e-12, "{r}"),
+            None => assert!(refr <= rnd + 1e-9 * rnd.abs(), "{r}"),
+        }
         // The mean of the listed returns is the reported mean.
         let listed: Vec<f64> = r["returns"]
             .as_array()
@@ -177,7 +181,11 @@ fn the_device_closes_the_loop_like_its_f64_reference() {
     // Without the agent, the reference is the blob itself in f64.
     let r = control_json(&f.f32, &[]);
     assert_eq!(r["reference"], "blob in f64");
-    assert!((r["ratio"].as_f64().unwrap() - 1.0).abs() < 0.01, "{r}");
+    let (dev, refr) = (
+        r["return_mean"].as_f64().unwrap(),
+        r["reference_return_mean"].as_f64().unwrap(),
+    );
+    assert!((dev - refr).abs() <= 0.01 * refr.abs(), "{r}");
 }
 
 #[test]
@@ -238,7 +246,8 @@ fn blobs_and_environments_that_do_not_go_together_are_refused() {
                 "--min-ratio",
                 "2",
             ],
-            "below --min-ratio 2",
+            // Below 2, or undefined: either way the requirement fails.
+            "--min-ratio 2",
         ),
     ];
     for (args, want) in cases {

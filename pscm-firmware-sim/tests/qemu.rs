@@ -126,6 +126,14 @@ fn conforms_on(board: &str, target: &str) {
             assert!(r[key].as_f64().unwrap() > 1000.0, "{key}: {r}");
         }
         assert!(r["instructions_per_act"].is_null());
+        // The board's profile, calibrated on these boards, estimates within the fit's spread
+        // (−34 … +20 % over the calibration models), here with room for a model outside them.
+        let ratio = r["estimated_cycles_per_step"].as_f64().unwrap()
+            / r["instructions_per_step"].as_f64().unwrap();
+        assert!(
+            (0.6..1.5).contains(&ratio),
+            "{w:?}: estimate / measured = {ratio}: {r}"
+        );
     }
     // An agent: its actions are compared too.
     let r = qemu_json(&f.agent, board, &f.data);
