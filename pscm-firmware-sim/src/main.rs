@@ -658,21 +658,29 @@ fn qemu_run(a: QemuArgs) -> Result<()> {
             pscm_train::output::write_atomic(path, &content)?;
         }
     }
-    if !a.json {
-        eprintln!(
-            "building the firmware for {} ({}) …",
-            board.name, board.target
-        );
-    }
-    let elf = qemu::build(&tools, &board, &blob_path, &input_path, &build_dir)?;
+    // A spinner on stderr (drawn only on a terminal): a first build for a board compiles
+    // `core` and takes about a minute.
+    let spinner = indicatif::ProgressBar::new_spinner();
+    spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+    spinner.set_message(format!(
+        "building the firmware for {} ({})",
+        board.name, board.target
+    ));
+    let built = qemu::build(&tools, &board, &blob_path, &input_path, &build_dir);
+    spinner.set_message(format!("running it under QEMU {}", board.machine));
+    let ran = built.and_then(|elf| {
+        let text = qemu::run(
+            &tools,
+            &board,
+            &elf,
+            std::time::Duration::from_secs(a.timeout),
+        )?;
+        Ok((elf, text))
+    });
+    spinner.finish_and_clear();
+    let (elf, text) = ran?;
     let elf_bytes = read(&elf)?;
     let sizes = qemu::elf_sizes(&elf_bytes)?;
-    let text = qemu::run(
-        &tools,
-        &board,
-        &elf,
-        std::time::Duration::from_secs(a.timeout),
-    )?;
     let fw = qemu::parse(&text)?;
     let estimate = qemu::estimate(&board, &bytes)?;
     let report = qemu::compare(
