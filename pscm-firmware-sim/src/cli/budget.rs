@@ -1,0 +1,167 @@
+//! `pscm-firmware-sim budget`: count the operations of one step, one forecast and (for an
+//! agent) one `act`; estimate µs, CPU share per tick, flash and RAM fit on MCU profiles.
+
+use super::{outln, read};
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use pscm_firmware_sim::profiles::{self, Profile};
+use pscm_firmware_sim::sim;
+use std::io::Write;
+use std::path::PathBuf;
+
+/// Count the operations of one step, one forecast and (for an agent) one `act`; estimate
+/// µs, CPU share per tick, flash and RAM fit on MCU profiles.
+#[derive(Args)]
+pub struct BudgetArgs {
+    /// The model blob.
+    #[arg(long)]
+    blob: PathBuf,
+    /// One profile (default: every built-in one): cortex-m4f, cortex-m7, cortex-m0plus, esp32-s3.
+    #[arg(long)]
+    profile: Option<String>,
+    /// A JSON file with a list of profiles (overrides the built-in ones).
+    #[arg(long)]
+    profile_file: Option<PathBuf>,
+    /// Control rate in Hz.
+    #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
+    rate: f64,
+    /// Count one forecast per tick in the CPU share.
+    #[arg(long)]
+    with_forecast: bool,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `budget`.
+pub fn run(a: BudgetArgs) -> Result<()> {
+    let BudgetArgs {
+        blob,
+        profile,
+        profile_file,
+        rate,
+        with_forecast,
+        json,
+    } = a;
+    if !(rate > 0.0 && rate.is_finite()) {
+        bail!("--rate {rate}: the control rate must be a positive number of ticks per second");
+    }
+    let bytes = read(&blob)?;
+    let budget = sim::budget(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", blob.display()))?;
+    let mut list: Vec<Profile> = match &profile_file {
+        Some(f) => serde_json::from_slice(&read(f)?)
+            .with_context(|| format!("{}: not a list of profiles", f.display()))?,
+        None => profiles::builtin(),
+    };
+    if let Some(name) = &profile {
+        list.retain(|p| &p.name == name);
+        if list.is_empty() {
+            bail!(
+                "unknown profile `{name}`; known: {}",
+                profiles::builtin()
+                    .iter()
+                    .map(|p| p.name.clone())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+    }
+    let fits: Vec<sim::Fit> = list
+        .iter()
+        .map(|p| budget.on(p, rate, with_forecast))
+        .collect();
+    if json {
+        outln!(
+            "{}",
+            serde_json::json!({ "budget": budget, "rate_hz": rate, "profiles": fits })
+        )?;
+        return Ok(());
+    }
+    let s = &budget.step;
+    let f = &budget.forecast;
+    outln!(
+        "{}: flash {} B, RAM {} B (f32 state + scratch)",
+        blob.display(),
+        budget.flash,
+        budget.ram
+    )?;
+    outln!(
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+        "per",
+        "mul-add",
+        "add",
+        "div",
+        "sqrt",
+        "sin/cos",
+        "regen. freq"
+    )?;
+    outln!(
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+        "step",
+        s.mac(),
+        s.add,
+        s.div,
+        s.sqrt,
+        s.trig,
+        budget.normals_step
+    )?;
+    outln!(
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+        "forecast",
+        f.mac(),
+        f.add,
+        f.div,
+        f.sqrt,
+        f.trig,
+        budget.normals_forecast
+    )?;
+    if let Some(a) = &budget.act {
+        outln!(
+            "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+            "act",
+            a.mac(),
+            a.add,
+            a.div,
+            a.sqrt,
+            a.trig,
+            0
+        )?;
+    }
+    let act = if budget.act.is_some() {
+        " and one act"
+    } else {
+        ""
+    };
+    outln!(
+        "at {rate} Hz{}:",
+        if with_forecast {
+            format!(", one step{act} and one forecast per tick")
+        } else {
+            format!(", one step{act} per tick")
+        }
+    )?;
+    outln!(
+        "{:<16}{:>12}{:>10}{:>14}{:>11}{:>7}{:>7}",
+        "profile",
+        "µs/step",
+        "µs/act",
+        "µs/forecast",
+        "CPU share",
+        "flash",
+        "RAM"
+    )?;
+    for fit in &fits {
+        let yes = |b: bool| if b { "fits" } else { "NO" };
+        outln!(
+            "{:<16}{:>12.1}{:>10}{:>14.1}{:>10.1}%{:>7}{:>7}",
+            fit.profile,
+            fit.step_us,
+            fit.act_us.map_or("-".into(), |a| format!("{a:.1}")),
+            fit.forecast_us,
+            100.0 * fit.cpu_share,
+            yes(fit.flash_fits),
+            yes(fit.ram_fits)
+        )?;
+    }
+    Ok(())
+}
