@@ -151,6 +151,15 @@ impl PolicyRef<'_> {
     }
 }
 
+/// How many values `recent` holds for [`act`] on `model`: `2·d_o` for a policy that reads
+/// the last two observations, 0 for one that reads the state only (or for no policy).
+pub fn recent_len(model: &ModelRef<'_>) -> usize {
+    model
+        .parts()
+        .policy
+        .map_or(0, |p| p.input.recent_observations() * model.dims().d_o)
+}
+
 /// The policy of `model`, or [`Error::NoPolicy`].
 fn policy_of<'m, 'a>(model: &'m ModelRef<'a>) -> Result<&'m PolicyRef<'a>, Error> {
     model.parts().policy.as_ref().ok_or(Error::NoPolicy)
@@ -172,11 +181,7 @@ fn mean<S: Real>(
             found: q.len(),
         });
     }
-    check_input(
-        "recent observations",
-        recent,
-        pol.input.recent_observations() * d.d_o,
-    )?;
+    check_input("recent observations", recent, recent_len(model))?;
     let mut h = [S::ZERO; MAX_HIDDEN];
     let h = &mut h[..pol.hidden()];
     // h = b₁ + Σ_i z_i·W₁[i, :],  z_i = (x_i − m_i)·s⁻¹_i

@@ -92,11 +92,7 @@ pub struct ReferenceController<'a> {
 
 impl ReferenceController<'_> {
     fn act_into(&self, action: &mut [f64]) -> Result<(), pscm_core::Error> {
-        let n_recent = self
-            .agent
-            .parts()
-            .policy
-            .map_or(0, |p| p.input.recent_observations() * self.agent.dims().d_o);
+        let n_recent = pscm_core::policy::recent_len(&self.agent);
         pscm_core::act(
             &self.agent,
             self.filter.state(),

@@ -271,11 +271,7 @@ impl<'a, S: Real> Firmware<'a, S> {
     /// `action` is left as it was.
     pub fn act(&self, action: &mut [f32]) -> Result<(), Error> {
         let d = self.model.dims();
-        let n_recent = self
-            .model
-            .parts()
-            .policy
-            .map_or(0, |p| p.input.recent_observations() * d.d_o);
+        let n_recent = pscm_core::policy::recent_len(&self.model);
         let recent: heapless::Vec<S, { 2 * MAX_DIM }> =
             convert(&self.recent[..n_recent], S::from_f32);
         if action.len() != d.d_a {

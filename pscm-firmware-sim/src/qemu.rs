@@ -180,10 +180,7 @@ pub fn host_outputs(blob_bytes: &[u8], input: &Input) -> Result<Outputs> {
         Box::new(State::initial(&model)?);
     let mut out = Vec::new();
     let (d_a, d_o) = (d.d_a, d.d_o);
-    let n_recent = model
-        .parts()
-        .policy
-        .map_or(0, |p| p.input.recent_observations() * d_o);
+    let n_recent = pscm_core::policy::recent_len(&model);
     let mut recent: Vec<f32> = [&input.raw[..d_o], &input.raw[..d_o]].concat();
     for t in 0..input.steps() {
         step(

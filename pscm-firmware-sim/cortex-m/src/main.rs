@@ -195,10 +195,7 @@ fn main() -> ! {
         recent[c] = row(0, d_a + d_o + c);
         recent[d_o + c] = row(0, d_a + d_o + c);
     }
-    let n_recent = model
-        .parts()
-        .policy
-        .map_or(0, |p| p.input.recent_observations() * d_o);
+    let n_recent = pscm_core::policy::recent_len(&model);
     let (mut step_total, mut step_max, mut act_total) = (0u64, 0u32, 0u64);
     let mut a = [0.0f32; IO_CAP];
     let mut o = [0.0f32; IO_CAP];
