@@ -338,15 +338,23 @@ fn an_interpreter_without_gymnasium_says_what_to_install() {
     // The same interpreter, isolated from its site-packages: Gymnasium is not importable.
     let dir = tempfile::tempdir().unwrap();
     let bare = dir.path().join("python");
-    std::fs::write(
-        &bare,
-        format!("#!/bin/sh\nexec '{}' -I -S \"$@\"\n", python.display()),
-    )
-    .unwrap();
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&bare, std::fs::Permissions::from_mode(0o755)).unwrap();
-    }
+    // A `sh` child writes the script: were this multi-threaded test process to hold it open
+    // for writing, a concurrent test's fork could inherit the descriptor and the exec of the
+    // script would fail with "Text file busy" (ETXTBSY), as it once did in CI.
+    let status = Command::new("sh")
+        .args([
+            "-c",
+            "printf '%s' \"$1\" > \"$2\" && chmod 755 \"$2\"",
+            "sh",
+        ])
+        .arg(format!(
+            "#!/bin/sh\nexec '{}' -I -S \"$@\"\n",
+            python.display()
+        ))
+        .arg(&bare)
+        .status()
+        .unwrap();
+    assert!(status.success());
     let r = run(&[
         "collect",
         "--env",

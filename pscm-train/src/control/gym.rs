@@ -631,11 +631,23 @@ mod tests {
     use super::*;
 
     /// A stand-in interpreter: a shell script that ignores the adapter source it is given.
+    ///
+    /// A `sh` child writes it, so this multi-threaded test process never holds the script
+    /// open for writing: a concurrent test's fork would inherit that descriptor, and executing
+    /// the script while any process has it open fails with "Text file busy" (ETXTBSY).
     fn fake_python(dir: &std::path::Path, body: &str) -> PathBuf {
-        use std::os::unix::fs::PermissionsExt;
         let path = dir.join("python");
-        std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).unwrap();
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let status = std::process::Command::new("sh")
+            .args([
+                "-c",
+                "printf '%s' \"$1\" > \"$2\" && chmod 755 \"$2\"",
+                "sh",
+            ])
+            .arg(format!("#!/bin/sh\n{body}\n"))
+            .arg(&path)
+            .status()
+            .unwrap();
+        assert!(status.success());
         path
     }
 
