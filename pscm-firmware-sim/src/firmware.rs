@@ -161,11 +161,9 @@ impl Flash {
     }
 }
 
-/// RAM a model needs on the device in precision `S`: state vector capacity plus step scratch.
-pub fn ram_needed<S>(model: &ModelRef<'_>) -> usize {
-    let d = model.dims();
-    std::mem::size_of::<S>() * (d.max_vector() + d.step_scratch()) + std::mem::size_of::<usize>()
-}
+/// RAM a model needs on the device in precision `S`: state vector capacity plus step scratch
+/// (the figure `budget`, `export` and `tune` use).
+pub use pscm_train::device::budget::ram_needed;
 
 /// The controller firmware in precision `S` (`f32` on a device, [`crate::counted::Counted`]
 /// to count operations). Every buffer has a fixed capacity: a tick allocates nothing.

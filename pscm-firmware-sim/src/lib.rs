@@ -3,8 +3,8 @@
 //! its conformance against the f64 reference.
 //!
 //! - [`firmware`]: the controller loop (flash region, RAM budget, fault policy) on the core only;
-//! - [`counted`]: an `f32` that counts the operations the core performs;
-//! - [`profiles`]: MCU profiles and the cycle estimate;
+//! - [`counted`], [`profiles`]: the counting `f32` and the MCU profiles, `pscm-train`'s
+//!   (`tune` checks the same figures), re-exported;
 //! - [`sim`]: budgets, conformance runs and streams over trajectories;
 //! - [`closed_loop`]: the firmware controlling an environment, next to the f64 agent;
 //! - [`qemu`]: the Cortex-M firmware (`cortex-m/`) built for a board and run under QEMU.
@@ -14,8 +14,7 @@
 #![forbid(unsafe_code)]
 
 pub mod closed_loop;
-pub mod counted;
 pub mod firmware;
-pub mod profiles;
 pub mod qemu;
 pub mod sim;
+pub use pscm_train::device::{counted, profiles};

@@ -1,118 +1,22 @@
 //! Runs of the firmware: operation budgets, conformance against the f64 reference, forecast
 //! streams, and long soaks on the synthetic system generated live.
 
-use crate::counted::{Counted, OpCounts, counts};
-use crate::firmware::{BootError, Fault, Firmware};
-use crate::profiles::Profile;
-use pscm_core::{HostState, Storage, blob};
+use crate::firmware::{BootError, Firmware};
+use pscm_core::{HostState, blob};
 use pscm_train::data::Trajectory;
 use pscm_train::eval::{BURN_IN, EvalError, Forecaster, Protocol, relative_error};
 use pscm_train::model::Model;
 use pscm_train::synth::SynthConfig;
 use serde::Serialize;
 
-/// Operations of one step and one forecast, counted on the device path.
-#[derive(Clone, Debug, Serialize)]
-pub struct Budget {
-    /// Blob bytes.
-    pub flash: usize,
-    /// RAM bytes (f32 state capacity + step scratch).
-    pub ram: usize,
-    /// Operations of one filter step (featurisation included).
-    pub step: OpCounts,
-    /// Operations of one k-step forecast (featurisation included).
-    pub forecast: OpCounts,
-    /// Operations of one `act` (the policy's action after the step), for an agent's blob.
-    pub act: Option<OpCounts>,
-    /// Frequencies regenerated per step (0 when stored).
-    pub normals_step: u64,
-    /// Frequencies regenerated per forecast.
-    pub normals_forecast: u64,
-}
+pub use pscm_train::device::{Budget, Fit};
 
-fn regenerated(t: &pscm_core::Tensor<'_>) -> u64 {
-    if matches!(t.storage, Storage::Normal { .. }) {
-        t.len() as u64
-    } else {
-        0
-    }
-}
-
-/// Counts one step and one forecast of the blob's model with [`Counted`] arithmetic.
+/// The operation budget of a blob (`pscm_train::device::budget`, the figures `tune` checks),
+/// after the firmware has booted it: a blob the firmware refuses (its buffers, a bad blob) has
+/// no budget.
 pub fn budget(blob_bytes: &[u8]) -> Result<Budget, BootError> {
-    let mut fw: Firmware<'_, Counted> = Firmware::boot(blob_bytes, usize::MAX)?;
-    let d = fw.model().dims();
-    let p = *fw.model().parts();
-    let obs: Vec<f32> = (0..d.d_o).map(|i| p.obs_mean.get::<f32>(i)).collect();
-    let act = vec![0.0f32; d.d_a];
-    let before = counts();
-    fw.tick(&act, Some(&obs)).map_err(|f| match f {
-        Fault::Core(e) => BootError::Blob(e),
-        _ => BootError::Blob(pscm_core::Error::Diverged),
-    })?;
-    let step = counts().since(&before);
-    let before = counts();
-    let mut out = vec![0.0f32; d.k * d.d_o];
-    fw.forecast(&vec![0.0f32; d.k * d.d_a], &mut out)
-        .map_err(BootError::Blob)?;
-    let forecast = counts().since(&before);
-    let act = match p.policy {
-        None => None,
-        Some(_) => {
-            let before = counts();
-            fw.act(&mut vec![0.0f32; d.d_a]).map_err(BootError::Blob)?;
-            Some(counts().since(&before))
-        }
-    };
-    Ok(Budget {
-        flash: blob_bytes.len(),
-        ram: crate::firmware::ram_needed::<f32>(fw.model()),
-        step,
-        forecast,
-        act,
-        normals_step: regenerated(&p.obs_map.freqs) + regenerated(&p.act_map.freqs),
-        normals_forecast: regenerated(&p.fut_act_map.freqs),
-    })
-}
-
-/// A budget on one profile at one control rate.
-#[derive(Clone, Debug, Serialize)]
-pub struct Fit {
-    /// Profile name.
-    pub profile: String,
-    /// Estimated µs per step.
-    pub step_us: f64,
-    /// Estimated µs per forecast.
-    pub forecast_us: f64,
-    /// Estimated µs per `act` (agents' blobs).
-    pub act_us: Option<f64>,
-    /// CPU share of one step, plus one `act` for an agent (and one forecast, if
-    /// `with_forecast`), per tick at the rate.
-    pub cpu_share: f64,
-    /// The blob fits the flash.
-    pub flash_fits: bool,
-    /// State and scratch fit the RAM.
-    pub ram_fits: bool,
-}
-
-impl Budget {
-    /// The estimate on `profile` at `rate_hz` ticks per second.
-    pub fn on(&self, profile: &Profile, rate_hz: f64, with_forecast: bool) -> Fit {
-        let step_us = profile.micros(&self.step, self.normals_step);
-        let forecast_us = profile.micros(&self.forecast, self.normals_forecast);
-        let act_us = self.act.as_ref().map(|a| profile.micros(a, 0));
-        let per_tick =
-            step_us + act_us.unwrap_or(0.0) + if with_forecast { forecast_us } else { 0.0 };
-        Fit {
-            profile: profile.name.clone(),
-            step_us,
-            forecast_us,
-            act_us,
-            cpu_share: per_tick * rate_hz / 1e6,
-            flash_fits: self.flash <= profile.flash_bytes,
-            ram_fits: self.ram <= profile.ram_bytes,
-        }
-    }
+    Firmware::<'_, f32>::boot(blob_bytes, usize::MAX)?;
+    pscm_train::device::budget(blob_bytes).map_err(BootError::Blob)
 }
 
 /// Named tolerances of the conformance check, per weight type: relative change of the k-step

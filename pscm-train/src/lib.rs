@@ -9,6 +9,7 @@ pub mod bench;
 pub mod config;
 pub mod control;
 pub mod data;
+pub mod device;
 pub mod eval;
 pub mod export;
 pub mod features;

@@ -197,6 +197,27 @@ fn counted_arithmetic_is_the_f32_arithmetic_and_counts_are_data_independent() {
     assert_eq!(budget.step, per_step[0]);
 }
 
+/// The budget (`pscm_train::device::budget`, which `tune` checks) counts what the firmware
+/// does: a tick and a forecast of a model of increments (its summing included).
+#[test]
+fn the_budget_counts_the_firmwares_tick_and_forecast_of_increments() {
+    let (ds, m) = small_model(true);
+    let blob = to_blob(&m, WeightType::I16, false).unwrap();
+    let mut fw: Firmware<'_, Counted> = Firmware::boot(&blob, usize::MAX).unwrap();
+    let t = &ds.trajectories[4];
+    let before = counts();
+    fw.tick(&[t.act[0] as f32], Some(&[t.obs[0] as f32]))
+        .unwrap();
+    let step = counts().since(&before);
+    let before = counts();
+    fw.forecast(&[0.0; 5], &mut [0.0; 5]).unwrap();
+    let forecast = counts().since(&before);
+    let budget = sim::budget(&blob).unwrap();
+    assert_eq!((budget.step, budget.forecast), (step, forecast));
+    assert_eq!(budget.flash, blob.len());
+    assert_eq!(budget, pscm_train::device::budget(&blob).unwrap());
+}
+
 /// A model of increments on the firmware: no forecast before the first observation (there
 /// is no level to sum onto); afterwards forecasts are the reference's increments summed onto
 /// the last observation taken, and a skipped tick keeps that level.

@@ -19,7 +19,7 @@
 //! Xtensa LX7 has a single-precision FPU with pipelined add/mul/madd but no divide or square
 //! root; ±50 %). A profile file (`--profile-file`) overrides them with figures of your own.
 
-use crate::counted::OpCounts;
+use super::counted::OpCounts;
 use serde::{Deserialize, Serialize};
 
 /// One target.
