@@ -18,6 +18,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::ops::ControlFlow;
 
 /// The optimiser of the refinement (shared with the GRU baseline).
 pub use crate::optim::Optimizer;
@@ -588,13 +589,14 @@ pub struct RefineReport {
 }
 
 /// Refines `model` in place by BPTT on `train`, early-stopping on `val` (on the training loss
-/// when `val` is empty). `progress(iteration, train_loss, val_loss)` after every epoch.
+/// when `val` is empty). `progress(iteration, train_loss, val_loss)` after every epoch; when it
+/// answers `Break` (a deadline), the refinement ends there with the best weights so far.
 pub fn refine(
     model: &mut Model,
     train: &[&Trajectory],
     val: &[&Trajectory],
     cfg: &RefineConfig,
-    progress: &dyn Fn(usize, f64, Option<f64>),
+    progress: &dyn Fn(usize, f64, Option<f64>) -> ControlFlow<()>,
 ) -> Result<RefineReport, pscm_core::Error> {
     if model.config.state_norm_clamp.is_some() {
         // The exact gradient below follows the filter without the core's state-norm clamp.
@@ -679,20 +681,24 @@ pub fn refine(
             val_loss: va,
             learning_rate: schedule.lr,
         });
-        progress(iteration, tr, va);
+        let flow = progress(iteration, tr, va);
         let s = score(tr, va);
         if s.is_finite() && s < best_score {
             (best, best_score, best_iteration) = (params.clone(), s, iteration);
             schedule.improved();
-            continue;
+        } else {
+            let verdict = schedule.stale(!s.is_finite());
+            if verdict != Verdict::Continue {
+                // Worse than the best for too long: restore the best weights (and halve the
+                // step).
+                params = best.clone();
+                stepper.reset();
+            }
+            if verdict == Verdict::Stop {
+                break;
+            }
         }
-        let verdict = schedule.stale(!s.is_finite());
-        if verdict != Verdict::Continue {
-            // Worse than the best for too long: restore the best weights (and halve the step).
-            params = best.clone();
-            stepper.reset();
-        }
-        if verdict == Verdict::Stop {
+        if flow.is_break() {
             break;
         }
     }
@@ -853,7 +859,10 @@ mod tests {
             ..RefineConfig::default()
         };
         let before = m.clone();
-        let rep = refine(&mut m, &train, &val, &cfg, &|_, _, _| {}).unwrap();
+        let rep = refine(&mut m, &train, &val, &cfg, &|_, _, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
         let best = rep
             .curve
             .iter()
@@ -875,6 +884,36 @@ mod tests {
         assert_ne!(m.w_h, before.w_h);
         assert_eq!(m.u_st, before.u_st);
         assert_eq!(m.obs_map, before.obs_map);
+    }
+
+    /// A `Break` from the progress callback (tune's deadline) ends the refinement after that
+    /// epoch; up to there it is the uninterrupted refinement, epoch for epoch.
+    #[test]
+    fn a_break_ends_the_refinement_after_that_epoch() {
+        let (m, trajs) = small(5);
+        let (train, val): (Vec<&Trajectory>, Vec<&Trajectory>) =
+            (trajs[..2].iter().collect(), trajs[2..].iter().collect());
+        let cfg = RefineConfig {
+            iterations: 15,
+            learning_rate: 3e-3,
+            burn_in: 2,
+            ..RefineConfig::default()
+        };
+        let (mut full, mut cut) = (m.clone(), m);
+        let all = refine(&mut full, &train, &val, &cfg, &|_, _, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        let stop_at = |i: usize, _: f64, _: Option<f64>| {
+            if i == 4 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        };
+        let part = refine(&mut cut, &train, &val, &cfg, &stop_at).unwrap();
+        assert_eq!(part.curve.len(), 5);
+        assert_eq!(part.curve[..], all.curve[..5]);
     }
 
     #[test]

@@ -236,7 +236,8 @@ pub fn choose(
                         iteration,
                         train: tr,
                         val: va,
-                    })
+                    });
+                    std::ops::ControlFlow::Continue(())
                 })
                 .map_err(|source| RestartError::Refine {
                     restart,

@@ -408,7 +408,9 @@ pub fn train(
         let refs: Vec<&Trajectory> = trajectories.iter().collect();
         let mut m = learn::fit(&refs, d_o, d_a, &cfg.pscm, &|_| {})?;
         if let Some(r) = &cfg.pscm.refine {
-            refine::refine(&mut m, &refs, &[], r, &|_, _, _| {})?;
+            refine::refine(&mut m, &refs, &[], r, &|_, _, _| {
+                std::ops::ControlFlow::Continue(())
+            })?;
         }
         Some(m)
     } else {
