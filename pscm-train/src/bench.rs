@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use std::time::Instant;
 
 /// Every model `bench` knows, in report order.
-pub const MODEL_NAMES: [&str; 9] = [
+pub const MODEL_NAMES: [&str; 10] = [
     "last-obs",
     "arx",
     "rff-arx",
@@ -21,7 +21,11 @@ pub const MODEL_NAMES: [&str; 9] = [
     "pscm-cond",
     "pscm-joint-refined",
     "pscm-cond-refined",
+    "pscm-tuned",
 ];
+
+/// The models run only when named: `tune`'s search inside the split (its limits apply).
+pub const ON_REQUEST: [&str; 1] = ["pscm-tuned"];
 
 /// The models that need `--refine N`.
 pub const REFINED: [&str; 2] = ["pscm-joint-refined", "pscm-cond-refined"];
@@ -48,6 +52,7 @@ pub fn parse_models(spec: Option<&str>, refined: bool) -> Result<Vec<String>> {
     let Some(spec) = spec else {
         return Ok(MODEL_NAMES
             .iter()
+            .filter(|n| !ON_REQUEST.contains(n))
             .filter(|n| refined || !REFINED.contains(n))
             .map(|s| s.to_string())
             .collect());
@@ -84,14 +89,17 @@ pub struct BenchRun {
 }
 
 /// Trains each named model on `split.train` (validation where a model chooses settings),
-/// scores it on `split.test`. Each PSCM is the best of `restarts` feature seeds on validation.
+/// scores it on `split.test`. Each PSCM is the best of `restarts` feature seeds on validation;
+/// `pscm-tuned` is `tune`'s search from `cfg` within `tune` on the split's validation set.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     split: &Split<'_>,
     models: &[String],
     cfg: &Config,
     restarts: usize,
     gru: &GruConfig,
-    progress: &dyn Fn(&str),
+    tune: &crate::tune::Limits,
+    progress: &(dyn Fn(&str) + Sync),
 ) -> Result<BenchRun> {
     restarts::check(restarts, &split.val)?;
     let k = cfg.horizon;
@@ -198,6 +206,40 @@ pub fn run(
                 .with_context(|| name.clone())?
                 .model;
                 (Box::new(m.clone()), Some(m))
+            }
+            "pscm-tuned" => {
+                let min_len = split
+                    .train
+                    .iter()
+                    .map(|t| t.len(split.d_o))
+                    .min()
+                    .unwrap_or(0);
+                let space = crate::tune::Space::for_data(min_len, k)
+                    .context("pscm-tuned: the training trajectories are too short to search L")?;
+                let base = Config {
+                    refine: None,
+                    ..cfg.clone()
+                };
+                let found = crate::tune::search(
+                    &split.train,
+                    &split.val,
+                    split.d_o,
+                    split.d_a,
+                    &base,
+                    &space,
+                    tune,
+                    None,
+                    &|p| {
+                        if let Some((v, id)) = p.best {
+                            progress(&format!(
+                                "pscm-tuned: {} trials, best validation MSE {v:.5} (trial {id})",
+                                p.done
+                            ))
+                        }
+                    },
+                )
+                .context("pscm-tuned")?;
+                (Box::new(found.model.clone()), Some(found.model))
             }
             other => bail!("unknown model `{other}`"),
         };

@@ -25,4 +25,5 @@ pub mod restarts;
 pub mod rows;
 pub mod stage1;
 pub mod synth;
+pub mod tune;
 pub mod windows;

@@ -20,6 +20,9 @@ enum Command {
     Demo(cli::demo::DemoArgs),
     /// Fit a PSCM on trajectories of a CSV and write model.json and config.json.
     Train(cli::train::TrainArgs),
+    /// Search the PSCM settings on validation trajectories (optionally among those that fit
+    /// an MCU profile); write the best model like `train`, and tune.csv.
+    Tune(cli::tune::TuneCmdArgs),
     /// Evaluate a trained model on test trajectories (paper protocol), next to last-obs.
     Eval(cli::eval::EvalArgs),
     /// Train every known model (or those named) on one split and print the MSE table.
@@ -52,6 +55,7 @@ fn main() {
     let result = match Cli::parse().command {
         Command::Demo(a) => cli::demo::run(a),
         Command::Train(a) => cli::train::run(a),
+        Command::Tune(a) => cli::tune::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Bench(a) => cli::bench::run(a),
         Command::Export(a) => cli::export::run(a),

@@ -2,6 +2,7 @@
 //! or several, and print the MSE table.
 
 use super::plot::bench_plot_files;
+use super::tune::TuneArgs;
 use super::{DataArgs, GruArgs, HyperArgs, ProgressArgs, load, print_or_json, split_label};
 use anyhow::Result;
 use clap::Args;
@@ -34,7 +35,9 @@ pub struct BenchArgs {
     #[arg(long)]
     allow_overlap: bool,
     /// Comma-separated models: last-obs, arx, rff-arx, n4sid, gru, pscm-joint, pscm-cond,
-    /// pscm-joint-refined, pscm-cond-refined (default: all; the refined ones with --refine).
+    /// pscm-joint-refined, pscm-cond-refined, pscm-tuned (default: all but pscm-tuned; the
+    /// refined ones with --refine). pscm-tuned runs `tune`'s search on --val within the
+    /// --time-limit, --screen, --arms, --max-epochs and --jobs given here.
     #[arg(long)]
     models: Option<String>,
     /// Run once per seed in this id range (e.g. `0-4`) and report mean, min and max.
@@ -48,6 +51,8 @@ pub struct BenchArgs {
     hyper: HyperArgs,
     #[command(flatten)]
     gru: GruArgs,
+    #[command(flatten)]
+    tune: TuneArgs,
     /// Print exactly one JSON object on stdout instead of the table.
     #[arg(long)]
     json: bool,
@@ -59,6 +64,7 @@ pub struct BenchArgs {
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = a.hyper.config()?;
     let gru = a.gru.config()?;
+    let tune = a.tune.limits()?;
     let models = bench::parse_models(a.models.as_deref(), cfg.refine.is_some())?;
     if let Some(dir) = &a.plot {
         check_out_dir(dir)?;
@@ -114,7 +120,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             seed,
             ..cfg.clone()
         };
-        let run = bench::run(&split, &models, &cfg, a.hyper.restarts, &gru, &|s| {
+        let run = bench::run(&split, &models, &cfg, a.hyper.restarts, &gru, &tune, &|s| {
             if let Some(m) = models.iter().position(|m| m == s) {
                 bar.set_position((n * models.len() + m) as u64);
             }

@@ -10,6 +10,7 @@ use pscm_train::bench::{self, Split};
 use pscm_train::config::Config;
 use pscm_train::output::{check_out_dir, write_dir};
 use pscm_train::synth::{self, SynthConfig};
+use pscm_train::tune::Limits;
 use std::path::PathBuf;
 
 /// Generate the synthetic benchmark, train joint and conditional PSCMs, compare with the
@@ -55,7 +56,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         readout: Readout::Observation,
         ..GruConfig::default()
     };
-    let run = bench::run(&split, &models, &cfg, 1, &gru, &|s| {
+    let run = bench::run(&split, &models, &cfg, 1, &gru, &Limits::default(), &|s| {
         if let Some(m) = models.iter().position(|m| m == s) {
             bar.set_position(m as u64);
         }

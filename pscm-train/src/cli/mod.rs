@@ -14,6 +14,7 @@ pub mod plot;
 pub mod summary;
 pub mod synth_check;
 pub mod train;
+pub mod tune;
 
 use anyhow::Result;
 use clap::Args;

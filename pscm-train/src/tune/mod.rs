@@ -1,0 +1,16 @@
+//! `tune`: the most accurate PSCM on validation trajectories, optionally among those that fit
+//! a device — a search over the settings the README's best models were found by hand with.
+//!
+//! - [`space`]: the settings searched and their values;
+//! - [`device`]: the flash, RAM and time-per-tick constraint of a profile;
+//! - [`search`]: the screen of unrefined fits, then successive halving over refinement epochs;
+//! - [`record`]: `tune.csv`, one row per trial.
+
+pub mod device;
+pub mod record;
+pub mod search;
+pub mod space;
+
+pub use device::{DeviceFigures, DeviceTarget};
+pub use search::{Limits, Outcome, Phase, Progress, Status, Trial, TuneError, search};
+pub use space::Space;

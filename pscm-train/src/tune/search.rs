@@ -1,0 +1,603 @@
+//! The search of `tune`: a screen of unrefined two-stage fits (cheap: seconds each), then
+//! successive halving over refinement epochs among the best structures, every trial scored on
+//! validation (mean MSE over horizons 1..k, the protocol of `bench`).
+//!
+//! Screen: batches of [`BATCH`] structures — the base settings (the paper's) first, then half
+//! drawn uniformly and half mutations (one or two settings moved) of the three best so far.
+//! Refinement: the best structures, each with [`REFINEMENTS_PER_STRUCTURE`] refinement
+//! settings, are refined for `max_epochs/27`, `/9`, `/3` and `max_epochs` epochs; after each
+//! rung the best third goes on (successive halving with η = 3). Every refinement starts
+//! from the two-stage fit, so each trial's model is exactly what `train` gives with the
+//! trial's settings; a refinement that its own schedule ended before the rung's epochs is
+//! final and not run again.
+//!
+//! Without a time limit the search is a function of its seed and limits (same bits on any
+//! number of threads). With one, the screen stops at 35 % of it, refinements stop at it
+//! (keeping their best epoch, recorded as the epochs run, so the row still reproduces), and
+//! the best trial found is kept; a two-stage fit under way finishes first.
+
+use super::device::{DeviceFigures, DeviceTarget};
+use super::space::{Refinement, Space, Structure};
+use crate::config::Config;
+use crate::data::Trajectory;
+use crate::eval::Protocol;
+use crate::learn;
+use crate::model::Model;
+use crate::refine::{self, RefineReport};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeSet;
+use std::ops::ControlFlow;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+/// Structures per screening batch (fixed, so the search does not depend on the threads).
+pub const BATCH: usize = 4;
+/// Refinement settings tried per structure.
+pub const REFINEMENTS_PER_STRUCTURE: usize = 3;
+/// Share of the time limit the screen may take.
+pub const SCREEN_SHARE: f64 = 0.35;
+/// Stream of the search's random draws (apart from the fits' own streams).
+const TUNE_STREAM: u64 = 0x7475_6e65;
+
+/// How much the search may do.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limits {
+    /// Wall-clock limit of the whole search.
+    pub time_limit: Option<Duration>,
+    /// Structures screened (unrefined fits) at most.
+    pub screen: usize,
+    /// Refinement arms (structure × refinement settings) of the first rung.
+    pub arms: usize,
+    /// Refinement epochs of the last rung (0: no refinement).
+    pub max_epochs: usize,
+    /// Worker threads.
+    pub jobs: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            time_limit: None,
+            screen: 32,
+            arms: 9,
+            max_epochs: 162,
+            jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        }
+    }
+}
+
+impl Limits {
+    /// The epochs of each rung: `max_epochs/27, /9, /3, max_epochs`, those ≥ 1, distinct.
+    pub fn rungs(&self) -> Vec<usize> {
+        let mut r: Vec<usize> = [27, 9, 3, 1]
+            .iter()
+            .map(|d| self.max_epochs / d)
+            .filter(|&e| e >= 1)
+            .collect();
+        r.dedup();
+        r
+    }
+
+    /// Trials the search plans (the screen and every rung): the progress bar's length.
+    pub fn planned(&self) -> usize {
+        let mut n = self.screen;
+        let mut alive = self.arms;
+        for _ in self.rungs() {
+            n += alive;
+            alive = alive.div_ceil(3);
+        }
+        n
+    }
+}
+
+/// Where a trial stands.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Status {
+    /// Fitted (and refined) and scored.
+    Ok,
+    /// Refinement stopped at the time limit (the best epoch so far kept and scored).
+    Cut,
+    /// Does not fit the device (why, in words); not scored.
+    DoesNotFit(String),
+    /// The fit or its scoring failed (the error, in words).
+    Failed(String),
+}
+
+impl Status {
+    /// The CSV word.
+    pub fn word(&self) -> &'static str {
+        match self {
+            Status::Ok => "ok",
+            Status::Cut => "cut-at-time-limit",
+            Status::DoesNotFit(_) => "does-not-fit",
+            Status::Failed(_) => "failed",
+        }
+    }
+}
+
+/// Which part of the search a trial belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// Unrefined fit.
+    Screen,
+    /// Refinement rung (index from 0).
+    Rung(usize),
+}
+
+/// One trial: its settings, scores and costs.
+#[derive(Clone, Debug)]
+pub struct Trial {
+    /// Number in the search, from 0.
+    pub id: usize,
+    /// Screen or rung.
+    pub phase: Phase,
+    /// The structural settings' indices.
+    pub structure: Structure,
+    /// The refinement settings' indices, if refined.
+    pub refinement: Option<Refinement>,
+    /// Every setting (with `refine.iterations` = the epochs run).
+    pub config: Config,
+    /// Outcome.
+    pub status: Status,
+    /// Validation MSE at horizons 1..k (empty when not scored).
+    pub val_mse: Vec<f64>,
+    /// Their mean (∞ when not scored).
+    pub val_mean: f64,
+    /// The device figures, when a target is set.
+    pub device: Option<DeviceFigures>,
+    /// Wall time of the trial (fit or refinement, and scoring).
+    pub seconds: f64,
+}
+
+/// What the search found.
+pub struct Outcome {
+    /// The trial of lowest validation MSE.
+    pub best: usize,
+    /// Its model.
+    pub model: Model,
+    /// Its refinement report, if refined.
+    pub refine: Option<RefineReport>,
+    /// Every trial, in order.
+    pub trials: Vec<Trial>,
+    /// The time limit ended the search.
+    pub stopped_by_limit: bool,
+    /// Wall time of the search.
+    pub seconds: f64,
+}
+
+/// Progress of the search, after every trial.
+pub struct Progress<'a> {
+    /// Trials done.
+    pub done: usize,
+    /// The trial just done.
+    pub trial: &'a Trial,
+    /// Lowest validation MSE so far and its trial.
+    pub best: Option<(f64, usize)>,
+}
+
+/// Why the search found nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum TuneError {
+    /// Validation trajectories are needed to choose.
+    #[error("tune chooses on validation trajectories: give --val (none were given)")]
+    NoValidation,
+    /// A limit is out of range.
+    #[error("{0}")]
+    Limits(&'static str),
+    /// No trial gave a model that fits and scores.
+    #[error("no trial gave a model{}: {first}", if *.device { " that fits the device" } else { "" })]
+    NothingFound {
+        /// A device target was set.
+        device: bool,
+        /// The first trial's outcome, in words.
+        first: String,
+    },
+}
+
+/// The search's shared state: trials done, the best model, the deadline.
+struct Book<'a> {
+    trials: Mutex<Vec<Trial>>,
+    best: Mutex<Option<(f64, usize, Model, Option<RefineReport>)>>,
+    next_id: AtomicUsize,
+    deadline: Option<Instant>,
+    progress: &'a (dyn Fn(&Progress<'_>) + Sync),
+}
+
+impl Book<'_> {
+    fn past_deadline(&self) -> bool {
+        self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
+    /// Records a trial (ids are given in record order within a batch by the caller).
+    fn record(&self, trial: Trial, model: Option<(&Model, Option<&RefineReport>)>) {
+        let mut best = self.best.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((m, rep)) = model {
+            let better = match &*best {
+                None => true,
+                Some((v, id, _, _)) => (trial.val_mean, trial.id) < (*v, *id),
+            };
+            if trial.val_mean.is_finite() && better {
+                *best = Some((trial.val_mean, trial.id, m.clone(), rep.cloned()));
+            }
+        }
+        let best_now = best.as_ref().map(|(v, id, _, _)| (*v, *id));
+        drop(best);
+        let mut trials = self.trials.lock().unwrap_or_else(|e| e.into_inner());
+        trials.push(trial);
+        let done = trials.len();
+        (self.progress)(&Progress {
+            done,
+            trial: trials.last().expect("just pushed"),
+            best: best_now,
+        });
+    }
+}
+
+/// Runs `f` on every item on up to `jobs` threads; results in item order.
+fn parallel<T: Sync, R: Send>(
+    jobs: usize,
+    items: &[T],
+    f: impl Fn(usize, &T) -> R + Sync,
+) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..items.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..jobs.clamp(1, items.len().max(1)) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= items.len() {
+                        break;
+                    }
+                    let r = f(i, &items[i]);
+                    out.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
+                }
+            });
+        }
+    });
+    out.into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .into_iter()
+        .map(|r| r.expect("every item ran"))
+        .collect()
+}
+
+/// The inputs every trial shares.
+struct Ctx<'a> {
+    train: &'a [&'a Trajectory],
+    val: &'a [&'a Trajectory],
+    d_o: usize,
+    d_a: usize,
+    base: &'a Config,
+    space: &'a Space,
+    target: Option<&'a DeviceTarget>,
+    protocol: Protocol,
+}
+
+impl Ctx<'_> {
+    /// Validation MSE per horizon and its mean; an error in words.
+    fn score(&self, model: &Model) -> Result<(Vec<f64>, f64), String> {
+        let mse = self
+            .protocol
+            .mse(model, self.val)
+            .map_err(|e| e.to_string())?;
+        let mean = mse.iter().sum::<f64>() / mse.len().max(1) as f64;
+        if mean.is_finite() {
+            Ok((mse, mean))
+        } else {
+            Err("the validation MSE is not finite (the filter diverged)".into())
+        }
+    }
+
+    /// The unrefined fit of `s`: the trial, and the model when it fits and scores.
+    fn screen(&self, id: usize, s: Structure) -> (Trial, Option<Model>) {
+        let start = Instant::now();
+        let config = self.space.config(self.base, s);
+        let mut trial = Trial {
+            id,
+            phase: Phase::Screen,
+            structure: s,
+            refinement: None,
+            config: config.clone(),
+            status: Status::Ok,
+            val_mse: Vec::new(),
+            val_mean: f64::INFINITY,
+            device: None,
+            seconds: 0.0,
+        };
+        let model = match learn::fit(self.train, self.d_o, self.d_a, &config, &|_| {}) {
+            Ok(m) => m,
+            Err(e) => {
+                trial.status = Status::Failed(e.to_string());
+                trial.seconds = start.elapsed().as_secs_f64();
+                return (trial, None);
+            }
+        };
+        if let Some(target) = self.target {
+            match target.figures(&model) {
+                Ok(f) => {
+                    if let Some(why) = f.misfit(target) {
+                        trial.status = Status::DoesNotFit(why);
+                    }
+                    trial.device = Some(f);
+                }
+                Err(e) => trial.status = Status::Failed(format!("blob: {e}")),
+            }
+            if trial.status != Status::Ok {
+                trial.seconds = start.elapsed().as_secs_f64();
+                return (trial, None);
+            }
+        }
+        let model = match self.score(&model) {
+            Ok((mse, mean)) => {
+                (trial.val_mse, trial.val_mean) = (mse, mean);
+                Some(model)
+            }
+            Err(e) => {
+                trial.status = Status::Failed(e);
+                None
+            }
+        };
+        trial.seconds = start.elapsed().as_secs_f64();
+        (trial, model)
+    }
+
+    /// `fit` refined with `r` for `epochs` epochs (stopping at the deadline): the trial, the
+    /// model when it scores, its report, and whether its own schedule ended it early.
+    fn refine(
+        &self,
+        id: usize,
+        rung: usize,
+        screened: &Trial,
+        fit: &Model,
+        r: Refinement,
+        epochs: usize,
+        book: &Book<'_>,
+    ) -> (Trial, Option<(Model, RefineReport)>, bool) {
+        let start = Instant::now();
+        let mut model = fit.clone();
+        let mut rc = self.space.refine_config(r, epochs, self.base.seed);
+        let cut = std::sync::atomic::AtomicBool::new(false);
+        let result = refine::refine(&mut model, self.train, self.val, &rc, &|_, _, _| {
+            if book.past_deadline() {
+                cut.store(true, Ordering::Relaxed);
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+        let mut trial = Trial {
+            id,
+            phase: Phase::Rung(rung),
+            structure: screened.structure,
+            refinement: Some(r),
+            config: screened.config.clone(),
+            status: Status::Ok,
+            val_mse: Vec::new(),
+            val_mean: f64::INFINITY,
+            device: screened.device.clone(),
+            seconds: 0.0,
+        };
+        let report = match result {
+            Ok(rep) => rep,
+            Err(e) => {
+                trial.status = Status::Failed(format!("refinement: {e}"));
+                trial.config.refine = Some(rc);
+                trial.seconds = start.elapsed().as_secs_f64();
+                return (trial, None, false);
+            }
+        };
+        let run = report.curve.len() - 1;
+        let cut = cut.into_inner();
+        let converged = run < epochs && !cut;
+        // The epochs run: `train` with these settings gives this model, cut or not.
+        rc.iterations = run;
+        model.config.refine = Some(rc.clone());
+        trial.config.refine = Some(rc);
+        if cut {
+            trial.status = Status::Cut;
+        }
+        let out = match self.score(&model) {
+            Ok((mse, mean)) => {
+                (trial.val_mse, trial.val_mean) = (mse, mean);
+                Some((model, report))
+            }
+            Err(e) => {
+                trial.status = Status::Failed(e);
+                None
+            }
+        };
+        trial.seconds = start.elapsed().as_secs_f64();
+        (trial, out, converged)
+    }
+}
+
+/// Searches the settings of a PSCM on `val` (see the module's documentation).
+#[allow(clippy::too_many_arguments)]
+pub fn search(
+    train: &[&Trajectory],
+    val: &[&Trajectory],
+    d_o: usize,
+    d_a: usize,
+    base: &Config,
+    space: &Space,
+    limits: &Limits,
+    target: Option<&DeviceTarget>,
+    progress: &(dyn Fn(&Progress<'_>) + Sync),
+) -> Result<Outcome, TuneError> {
+    if val.is_empty() {
+        return Err(TuneError::NoValidation);
+    }
+    if limits.screen == 0 {
+        return Err(TuneError::Limits("--screen must be at least 1"));
+    }
+    if limits.jobs == 0 {
+        return Err(TuneError::Limits("--jobs must be at least 1"));
+    }
+    let start = Instant::now();
+    let book = Book {
+        trials: Mutex::new(Vec::new()),
+        best: Mutex::new(None),
+        next_id: AtomicUsize::new(0),
+        deadline: limits.time_limit.map(|t| start + t),
+        progress,
+    };
+    let ctx = Ctx {
+        train,
+        val,
+        d_o,
+        d_a,
+        base,
+        space,
+        target,
+        protocol: Protocol::from_training(train, d_o, base.horizon),
+    };
+    let screen_over = || {
+        limits
+            .time_limit
+            .is_some_and(|t| start.elapsed().as_secs_f64() >= SCREEN_SHARE * t.as_secs_f64())
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(base.seed ^ TUNE_STREAM);
+
+    // The screen.
+    let mut seen = BTreeSet::new();
+    let mut screened: Vec<(Trial, Option<Model>)> = Vec::new();
+    while screened.len() < limits.screen && !screen_over() {
+        let n = BATCH.min(limits.screen - screened.len());
+        let mut ranked: Vec<&(Trial, Option<Model>)> =
+            screened.iter().filter(|(_, m)| m.is_some()).collect();
+        ranked.sort_by(|a, b| {
+            (a.0.val_mean, a.0.id)
+                .partial_cmp(&(b.0.val_mean, b.0.id))
+                .expect("finite scores")
+        });
+        let parents: Vec<Structure> = ranked.iter().take(3).map(|(t, _)| t.structure).collect();
+        let mut batch = Vec::with_capacity(n);
+        for i in 0..n {
+            let mut s = space.random_structure(&mut rng);
+            for _ in 0..64 {
+                s = if seen.is_empty() && i == 0 {
+                    space.nearest(base)
+                } else if i % 2 == 1 && !parents.is_empty() {
+                    let parent = parents[rng.random_range(0..parents.len())];
+                    space.mutate(parent, &mut rng)
+                } else {
+                    space.random_structure(&mut rng)
+                };
+                if !seen.contains(&s) {
+                    break;
+                }
+            }
+            if seen.insert(s) {
+                batch.push(s);
+            }
+        }
+        if batch.is_empty() {
+            break; // the space is exhausted
+        }
+        let first_id = book.next_id.fetch_add(batch.len(), Ordering::Relaxed);
+        let results = parallel(limits.jobs, &batch, |i, &s| {
+            let (trial, model) = ctx.screen(first_id + i, s);
+            book.record(trial.clone(), model.as_ref().map(|m| (m, None)));
+            (trial, model)
+        });
+        screened.extend(results);
+    }
+
+    // Successive halving over refinement epochs.
+    let mut ranked: Vec<usize> = (0..screened.len())
+        .filter(|&i| screened[i].1.is_some())
+        .collect();
+    ranked.sort_by(|&a, &b| {
+        (screened[a].0.val_mean, a)
+            .partial_cmp(&(screened[b].0.val_mean, b))
+            .expect("finite scores")
+    });
+    let n_structures = limits.arms.div_ceil(REFINEMENTS_PER_STRUCTURE);
+    let mut arms: Vec<(usize, Refinement)> = Vec::new();
+    for &i in ranked.iter().take(n_structures) {
+        let mut mine = BTreeSet::new();
+        for _ in 0..64 {
+            if mine.len() == REFINEMENTS_PER_STRUCTURE {
+                break;
+            }
+            mine.insert(space.random_refinement(&mut rng));
+        }
+        arms.extend(mine.into_iter().map(|r| (i, r)));
+    }
+    arms.truncate(limits.arms);
+    if limits.max_epochs == 0 {
+        arms.clear();
+    }
+    // Per arm: its latest validation mean, and whether its refinement is final.
+    let mut latest: Vec<(f64, bool)> = vec![(f64::INFINITY, false); arms.len()];
+    let mut alive: Vec<usize> = (0..arms.len()).collect();
+    let rungs = limits.rungs();
+    for (rung, &epochs) in rungs.iter().enumerate() {
+        if book.past_deadline() || alive.is_empty() {
+            break;
+        }
+        let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !latest[a].1).collect();
+        let first_id = book.next_id.fetch_add(to_run.len(), Ordering::Relaxed);
+        let results = parallel(limits.jobs, &to_run, |i, &a| {
+            if book.past_deadline() {
+                return None;
+            }
+            let (si, r) = arms[a];
+            let (screen_trial, fit) = &screened[si];
+            let fit = fit.as_ref().expect("ranked fits have models");
+            let (trial, out, converged) =
+                ctx.refine(first_id + i, rung, screen_trial, fit, r, epochs, &book);
+            let mean = trial.val_mean;
+            book.record(trial, out.as_ref().map(|(m, rep)| (m, Some(rep))));
+            Some((mean, converged))
+        });
+        for (&a, r) in to_run.iter().zip(results) {
+            if let Some(r) = r {
+                latest[a] = r;
+            }
+        }
+        let keep = alive.len().div_ceil(3);
+        alive.sort_by(|&a, &b| {
+            (latest[a].0, a)
+                .partial_cmp(&(latest[b].0, b))
+                .expect("no NaN")
+        });
+        alive.retain(|&a| latest[a].0.is_finite());
+        alive.truncate(keep);
+    }
+
+    let mut trials = book.trials.into_inner().unwrap_or_else(|e| e.into_inner());
+    trials.sort_by_key(|t| t.id);
+    // Numbered 0.. without the gaps of rung slots the deadline left unrun.
+    let renumber = |id: usize| trials.iter().position(|t| t.id == id).unwrap_or(id);
+    let best = book.best.into_inner().unwrap_or_else(|e| e.into_inner());
+    let best = best.map(|(v, id, m, r)| (v, renumber(id), m, r));
+    for (i, t) in trials.iter_mut().enumerate() {
+        t.id = i;
+    }
+    let stopped_by_limit = book.deadline.is_some_and(|d| Instant::now() >= d)
+        || trials.iter().any(|t| t.status == Status::Cut);
+    match best {
+        Some((_, best, model, refine)) => Ok(Outcome {
+            best,
+            model,
+            refine,
+            trials,
+            stopped_by_limit,
+            seconds: start.elapsed().as_secs_f64(),
+        }),
+        None => Err(TuneError::NothingFound {
+            device: target.is_some(),
+            first: trials
+                .first()
+                .map_or("no trial ran".into(), |t| match &t.status {
+                    Status::DoesNotFit(why) => format!("trial 0 does not fit ({why})"),
+                    Status::Failed(why) => format!("trial 0 failed ({why})"),
+                    _ => "no score".into(),
+                }),
+        }),
+    }
+}
