@@ -12,7 +12,7 @@
 //! final and not run again.
 //!
 //! Without a time limit the search is a function of its seed and limits (same bits on any
-//! number of threads). With one, the screen stops at 35 % of it, refinements stop at it
+//! number of threads). With one, the screen stops at 35 % of it (after its first batch), refinements stop at it
 //! (keeping their best epoch, recorded as the epochs run, so the row still reproduces), and
 //! the best trial found is kept; a two-stage fit under way finishes first.
 
@@ -196,10 +196,13 @@ pub enum TuneError {
     },
 }
 
+/// The best trial so far: its validation mean, id, model and refinement report.
+type Best = (f64, usize, Model, Option<RefineReport>);
+
 /// The search's shared state: trials done, the best model, the deadline.
 struct Book<'a> {
     trials: Mutex<Vec<Trial>>,
-    best: Mutex<Option<(f64, usize, Model, Option<RefineReport>)>>,
+    best: Mutex<Option<Best>>,
     next_id: AtomicUsize,
     deadline: Option<Instant>,
     progress: &'a (dyn Fn(&Progress<'_>) + Sync),
@@ -464,7 +467,8 @@ pub fn search(
     // The screen.
     let mut seen = BTreeSet::new();
     let mut screened: Vec<(Trial, Option<Model>)> = Vec::new();
-    while screened.len() < limits.screen && !screen_over() {
+    // The first batch always runs: a time limit leaves the search with a model.
+    while screened.len() < limits.screen && (screened.is_empty() || !screen_over()) {
         let n = BATCH.min(limits.screen - screened.len());
         let mut ranked: Vec<&(Trial, Option<Model>)> =
             screened.iter().filter(|(_, m)| m.is_some()).collect();
@@ -599,5 +603,267 @@ pub fn search(
                     _ => "no score".into(),
                 }),
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::device::profiles::{self, Profile};
+    use crate::synth::{SynthConfig, generate};
+    use pscm_core::blob::WeightType;
+
+    fn data() -> crate::data::Dataset {
+        generate(&SynthConfig {
+            trajectories: 6,
+            steps: 90,
+            ..SynthConfig::default()
+        })
+    }
+
+    /// A space small enough for a test: two values of most settings.
+    fn small_space() -> Space {
+        Space {
+            p: vec![4, 8],
+            lambda: vec![1e-3, 0.1],
+            lambda_filter: vec![1e-3],
+            num_freqs: vec![40, 80],
+            past: vec![5, 10],
+            bandwidth_percentile: vec![50.0],
+            method: vec![crate::config::Stage1Method::Joint],
+            increments: vec![false, true],
+            history_linear: vec![false, true],
+            learning_rate: vec![1e-3, 3e-3],
+            weight_decay: vec![0.0, 1.0],
+            batch: vec![1, 0],
+        }
+    }
+
+    fn base() -> Config {
+        Config {
+            horizon: 4,
+            num_freqs: 80,
+            p: 8,
+            past: 10,
+            seed: 3,
+            ..Config::default()
+        }
+    }
+
+    fn limits(jobs: usize) -> Limits {
+        Limits {
+            time_limit: None,
+            screen: 8,
+            arms: 4,
+            max_epochs: 9,
+            jobs,
+        }
+    }
+
+    /// Same seed, same trials and model on one thread or three; the best is the trial of
+    /// lowest validation MSE, and its settings give its model again through `fit` + `refine`.
+    #[test]
+    fn the_search_is_deterministic_and_keeps_the_best_trial_which_reproduces() {
+        let ds = data();
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let (train, val) = (&all[..4], &all[4..]);
+        let go = |jobs| {
+            search(
+                train,
+                val,
+                1,
+                1,
+                &base(),
+                &small_space(),
+                &limits(jobs),
+                None,
+                &|_| {},
+            )
+            .unwrap()
+        };
+        let (a, b) = (go(1), go(3));
+        assert_eq!(a.model, b.model);
+        assert_eq!(a.best, b.best);
+        let key = |o: &Outcome| {
+            o.trials
+                .iter()
+                .map(|t| (t.config.clone(), t.val_mean.to_bits(), t.status.clone()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(key(&a), key(&b));
+        // Screen 8, then rungs of 1, 3 and 9 epochs over 4 arms, the best third going on.
+        assert_eq!(limits(1).rungs(), vec![1, 3, 9]);
+        let screened = a.trials.iter().filter(|t| t.phase == Phase::Screen).count();
+        assert_eq!(screened, 8);
+        assert!(a.trials.iter().any(|t| t.phase == Phase::Rung(2)));
+        assert_eq!(
+            a.trials[0].config,
+            small_space().config(&base(), small_space().nearest(&base()))
+        );
+        let best = &a.trials[a.best];
+        let lowest = a
+            .trials
+            .iter()
+            .map(|t| t.val_mean)
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(best.val_mean, lowest);
+        assert_eq!(&a.model.config, &best.config);
+        // `train` with the chosen settings: the same model, bit for bit.
+        let mut again = learn::fit(
+            train,
+            1,
+            1,
+            &Config {
+                refine: None,
+                ..best.config.clone()
+            },
+            &|_| {},
+        )
+        .unwrap();
+        if let Some(r) = &best.config.refine {
+            refine::refine(&mut again, train, val, r, &|_, _, _| {
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+            again.config.refine = Some(r.clone());
+        }
+        assert_eq!(again, a.model);
+        let csv = super::super::record::tune_csv(&a.trials, 4, a.best).unwrap();
+        let text = String::from_utf8(csv).unwrap();
+        assert_eq!(text.lines().count(), a.trials.len() + 1);
+        assert_eq!(
+            text.lines().filter(|l| l.contains(",true,")).count() >= 1,
+            true
+        );
+    }
+
+    /// With a device target only models that fit are scored and chosen; when none fits the
+    /// search says so.
+    #[test]
+    fn a_device_target_keeps_only_models_that_fit() {
+        let ds = data();
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let (train, val) = (&all[..4], &all[4..]);
+        let mut profile = profiles::find("cortex-m4f").unwrap();
+        // A flash between the blobs of D = 40 and D = 80 at p = 4 (i8 weights).
+        let size = |d: usize, p: usize| {
+            let cfg = Config {
+                num_freqs: d,
+                p,
+                past: 5,
+                ..base()
+            };
+            let m = learn::fit(train, 1, 1, &cfg, &|_| {}).unwrap();
+            crate::export::to_blob(&m, WeightType::I8, false)
+                .unwrap()
+                .len()
+        };
+        profile.flash_bytes = (size(40, 4) + size(80, 4)) / 2;
+        let target = DeviceTarget {
+            profile,
+            rate_hz: 1.0,
+            weights: WeightType::I8,
+            with_forecast: false,
+        };
+        let lim = Limits {
+            max_epochs: 3,
+            ..limits(2)
+        };
+        let found = search(
+            train,
+            val,
+            1,
+            1,
+            &base(),
+            &small_space(),
+            &lim,
+            Some(&target),
+            &|_| {},
+        )
+        .unwrap();
+        let misfits = found
+            .trials
+            .iter()
+            .filter(|t| matches!(t.status, Status::DoesNotFit(_)));
+        assert!(misfits.clone().count() > 0);
+        assert!(
+            misfits
+                .clone()
+                .all(|t| t.val_mse.is_empty()
+                    && t.device.as_ref().is_some_and(|d| !d.fit.flash_fits))
+        );
+        let best = &found.trials[found.best];
+        assert!(best.device.as_ref().unwrap().fit.fits());
+        assert_eq!(best.config.num_freqs, 40);
+        let blob = crate::export::to_blob(&found.model, WeightType::I8, false).unwrap();
+        assert_eq!(blob.len(), best.device.as_ref().unwrap().flash);
+        let tiny = DeviceTarget {
+            profile: Profile {
+                flash_bytes: 100,
+                ..target.profile.clone()
+            },
+            ..target
+        };
+        let e = search(
+            train,
+            val,
+            1,
+            1,
+            &base(),
+            &small_space(),
+            &lim,
+            Some(&tiny),
+            &|_| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains("no trial gave a model that fits the device"),
+            "{e}"
+        );
+        assert!(e.contains("> flash 100 B"), "{e}");
+    }
+
+    /// A time limit too short for the plan stops the search with the best model so far.
+    #[test]
+    fn a_time_limit_keeps_the_best_found() {
+        let ds = data();
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let lim = Limits {
+            time_limit: Some(Duration::from_millis(1)),
+            screen: 1000,
+            ..limits(1)
+        };
+        let found = search(
+            &all[..4],
+            &all[4..],
+            1,
+            1,
+            &base(),
+            &small_space(),
+            &lim,
+            None,
+            &|_| {},
+        )
+        .unwrap();
+        assert!(found.stopped_by_limit);
+        assert!(found.trials.len() < 1000);
+        assert!(found.trials[found.best].val_mean.is_finite());
+        let e = search(
+            &all[..4],
+            &[],
+            1,
+            1,
+            &base(),
+            &small_space(),
+            &limits(1),
+            None,
+            &|_| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("give --val"), "{e}");
     }
 }
