@@ -731,10 +731,7 @@ mod tests {
         let csv = super::super::record::tune_csv(&a.trials, 4, a.best).unwrap();
         let text = String::from_utf8(csv).unwrap();
         assert_eq!(text.lines().count(), a.trials.len() + 1);
-        assert_eq!(
-            text.lines().filter(|l| l.contains(",true,")).count() >= 1,
-            true
-        );
+        assert_eq!(text.lines().filter(|l| l.contains(",true,")).count(), 1);
     }
 
     /// With a device target only models that fit are scored and chosen; when none fits the
