@@ -191,8 +191,28 @@ fn with_a_profile_the_chosen_model_fits_as_export_reports_it() {
     let flash = std::fs::metadata(&blob).unwrap().len();
     assert!(line.contains(&format!("flash {flash} B")), "{line}");
     let csv = std::fs::read_to_string(out.join("tune.csv")).unwrap();
-    let chosen = csv.lines().find(|l| l.contains(",true,")).unwrap();
-    assert!(chosen.contains(&format!(",{flash},")), "{chosen}");
+    let mut rows = csv::Reader::from_reader(csv.as_bytes());
+    let header = rows.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let records: Vec<csv::StringRecord> = rows.records().map(|r| r.unwrap()).collect();
+    let chosen = records
+        .iter()
+        .find(|r| &r[col("chosen")] == "true")
+        .unwrap();
+    assert_eq!(chosen[col("flash_bytes")], flash.to_string());
+    // Every scored row fits; every row that does not fit is unscored and says why.
+    for r in &records {
+        match &r[col("status")] {
+            "does-not-fit" => {
+                assert_eq!(&r[col("val_mse_mean")], "");
+                assert!(r[col("note")].contains('>'), "{r:?}");
+            }
+            _ => assert!(
+                r[col("step_us")].parse::<f64>().unwrap() <= 10_000.0,
+                "{r:?}"
+            ),
+        }
+    }
 }
 
 #[test]

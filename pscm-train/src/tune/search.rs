@@ -731,7 +731,21 @@ mod tests {
         let csv = super::super::record::tune_csv(&a.trials, 4, a.best).unwrap();
         let text = String::from_utf8(csv).unwrap();
         assert_eq!(text.lines().count(), a.trials.len() + 1);
-        assert_eq!(text.lines().filter(|l| l.contains(",true,")).count(), 1);
+        let mut rows = csv::Reader::from_reader(text.as_bytes());
+        let chosen = rows
+            .headers()
+            .unwrap()
+            .iter()
+            .position(|h| h == "chosen")
+            .unwrap();
+        let marked: Vec<usize> = rows
+            .records()
+            .map(|r| r.unwrap())
+            .enumerate()
+            .filter(|(_, r)| &r[chosen] == "true")
+            .map(|(i, _)| i)
+            .collect();
+        assert_eq!(marked, vec![a.best]);
     }
 
     /// With a device target only models that fit are scored and chosen; when none fits the
