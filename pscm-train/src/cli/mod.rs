@@ -301,6 +301,21 @@ pub fn model_files(model: &Model) -> Result<Vec<(PathBuf, Vec<u8>)>> {
     ])
 }
 
+/// `learning_curve.csv` and `learning_curve.svg` of a refinement (`train` and `tune`).
+pub fn learning_curve_files(
+    rep: &pscm_train::refine::RefineReport,
+) -> Result<Vec<(PathBuf, Vec<u8>)>> {
+    let svg = pscm_train::plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    Ok(vec![
+        (
+            "learning_curve.csv".into(),
+            pscm_train::plot::learning_curve_csv(&rep.curve).into_bytes(),
+        ),
+        ("learning_curve.svg".into(), svg.into_bytes()),
+    ])
+}
+
 /// The label of a split in reports: files and selections.
 pub fn split_label(
     path: &Path,

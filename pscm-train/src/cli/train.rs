@@ -1,13 +1,15 @@
 //! `pscm-train train`: fit a PSCM (optionally refined, the best of several feature seeds) and
 //! write its model folder; with `--val`, print its validation table.
 
-use super::{DataArgs, HyperArgs, ProgressArgs, load, model_files, out, outln};
+use super::{
+    DataArgs, HyperArgs, ProgressArgs, learning_curve_files, load, model_files, out, outln,
+};
 use anyhow::Result;
 use clap::Args;
 use pscm_train::eval::{Protocol, test_variance};
 use pscm_train::output::{check_out_dir, write_dir};
 use pscm_train::report::{ModelScore, Report};
-use pscm_train::{plot, restarts};
+use pscm_train::restarts;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -86,13 +88,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         files.push(("restarts.csv".into(), restarts_csv(&chosen).into_bytes()));
     }
     if let Some(rep) = &chosen.refine {
-        files.push((
-            "learning_curve.csv".into(),
-            plot::learning_curve_csv(&rep.curve).into_bytes(),
-        ));
-        let svg = plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
-            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
-        files.push(("learning_curve.svg".into(), svg.into_bytes()));
+        files.extend(learning_curve_files(rep)?);
     }
     let seconds = start.elapsed().as_secs_f64();
     write_dir(&a.out, &files)?;

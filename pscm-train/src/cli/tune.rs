@@ -2,14 +2,13 @@
 //! those that fit a device) and write the best model like `train`, with `tune.csv`.
 
 use super::export::WeightArg;
-use super::{DataArgs, ProgressArgs, load, model_files, out, outln};
+use super::{DataArgs, ProgressArgs, learning_curve_files, load, model_files, out, outln};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_train::config::Config;
 use pscm_train::device::profiles::{self, Profile};
 use pscm_train::eval::test_variance;
 use pscm_train::output::{check_out_dir, write_dir};
-use pscm_train::plot;
 use pscm_train::report::{ModelScore, Report};
 use pscm_train::tune::{self, DeviceTarget, Limits, Phase, Space, Status};
 use std::path::PathBuf;
@@ -203,13 +202,7 @@ pub fn run(a: TuneCmdArgs) -> Result<()> {
         tune::record::tune_csv(&outcome.trials, a.horizon, outcome.best)?,
     ));
     if let Some(rep) = &outcome.refine {
-        files.push((
-            "learning_curve.csv".into(),
-            plot::learning_curve_csv(&rep.curve).into_bytes(),
-        ));
-        let svg = plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
-            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
-        files.push(("learning_curve.svg".into(), svg.into_bytes()));
+        files.extend(learning_curve_files(rep)?);
     }
     write_dir(&a.out, &files)?;
     let count = |f: &dyn Fn(&tune::Trial) -> bool| outcome.trials.iter().filter(|t| f(t)).count();

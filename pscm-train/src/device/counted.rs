@@ -2,7 +2,7 @@
 //!
 //! Running the core's `step` and `forecast` with `S = Counted` gives the exact operation mix of
 //! the device path (the arithmetic is the f32 arithmetic, bit for bit); the counts feed the
-//! cycle estimates of [`crate::profiles`]. Counters are per thread.
+//! cycle estimates of [`super::profiles`]. Counters are per thread.
 #![allow(clippy::suspicious_arithmetic_impl)]
 
 use pscm_core::Real;

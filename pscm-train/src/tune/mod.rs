@@ -3,7 +3,7 @@
 //!
 //! - [`space`]: the settings searched and their values;
 //! - [`device`]: the flash, RAM and time-per-tick constraint of a profile;
-//! - [`search`]: the screen of unrefined fits, then successive halving over refinement epochs;
+//! - [`search`](mod@search): the screen of unrefined fits, then successive halving over refinement epochs;
 //! - [`record`]: `tune.csv`, one row per trial.
 
 pub mod device;
