@@ -4,12 +4,13 @@
 //!
 //! Screen: batches of [`BATCH`] structures — the base settings (the paper's) first, then half
 //! drawn uniformly and half mutations (one or two settings moved) of the three best so far.
-//! Refinement: the best structures, each with [`REFINEMENTS_PER_STRUCTURE`] refinement
-//! settings, are refined for `max_epochs/27`, `/9`, `/3` and `max_epochs` epochs; after each
-//! rung the best third goes on (successive halving with η = 3). Every refinement starts
-//! from the two-stage fit, so each trial's model is exactly what `train` gives with the
-//! trial's settings; a refinement that its own schedule ended before the rung's epochs is
-//! final and not run again.
+//! Refinement: the best structures (one per value of λ first), each with
+//! [`REFINEMENTS_PER_STRUCTURE`] refinement settings, are refined to `max_epochs/27`, `/9`,
+//! `/3` and `max_epochs` epochs; after each rung the best third goes on (successive halving
+//! with η = 3). An arm's refinement continues from rung to rung, and a continued refinement is
+//! bit for bit an uninterrupted one ([`RefineRun`]), so each trial's model is exactly what
+//! `train` gives with the trial's settings; a refinement that its own schedule ended is final
+//! and not run again.
 //!
 //! Without a time limit the search is a function of its seed and limits (same bits on any
 //! number of threads). With one, the screen stops at 35 % of it (after its first batch), refinements stop at it
@@ -23,7 +24,7 @@ use crate::data::Trajectory;
 use crate::eval::Protocol;
 use crate::learn;
 use crate::model::Model;
-use crate::refine::{self, RefineReport};
+use crate::refine::{RefineReport, RefineRun};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeSet;
@@ -347,23 +348,21 @@ impl Ctx<'_> {
         (trial, model)
     }
 
-    /// `fit` refined with `r` for `epochs` epochs (stopping at the deadline): the trial, the
-    /// model when it scores, its report, and whether its own schedule ended it early.
+    /// Continues the arm's refinement to `epochs` epochs (stopping at the deadline): the
+    /// trial, and the model with its report when it scores.
     fn refine(
         &self,
         id: usize,
         rung: usize,
         screened: &Trial,
-        fit: &Model,
+        run: &mut RefineRun,
         r: Refinement,
         epochs: usize,
         book: &Book<'_>,
-    ) -> (Trial, Option<(Model, RefineReport)>, bool) {
+    ) -> (Trial, Option<(Model, RefineReport)>) {
         let start = Instant::now();
-        let mut model = fit.clone();
-        let mut rc = self.space.refine_config(r, epochs, self.base.seed);
         let cut = std::sync::atomic::AtomicBool::new(false);
-        let result = refine::refine(&mut model, self.train, self.val, &rc, &|_, _, _| {
+        run.run_to(epochs, &|_, _, _| {
             if book.past_deadline() {
                 cut.store(true, Ordering::Relaxed);
                 ControlFlow::Break(())
@@ -371,41 +370,28 @@ impl Ctx<'_> {
                 ControlFlow::Continue(())
             }
         });
+        // `iterations` = the epochs run: `train` with these settings gives this model.
+        let model = run.model();
         let mut trial = Trial {
             id,
             phase: Phase::Rung(rung),
             structure: screened.structure,
             refinement: Some(r),
-            config: screened.config.clone(),
-            status: Status::Ok,
+            config: model.config.clone(),
+            status: if cut.into_inner() {
+                Status::Cut
+            } else {
+                Status::Ok
+            },
             val_mse: Vec::new(),
             val_mean: f64::INFINITY,
             device: screened.device.clone(),
             seconds: 0.0,
         };
-        let report = match result {
-            Ok(rep) => rep,
-            Err(e) => {
-                trial.status = Status::Failed(format!("refinement: {e}"));
-                trial.config.refine = Some(rc);
-                trial.seconds = start.elapsed().as_secs_f64();
-                return (trial, None, false);
-            }
-        };
-        let run = report.curve.len() - 1;
-        let cut = cut.into_inner();
-        let converged = run < epochs && !cut;
-        // The epochs run: `train` with these settings gives this model, cut or not.
-        rc.iterations = run;
-        model.config.refine = Some(rc.clone());
-        trial.config.refine = Some(rc);
-        if cut {
-            trial.status = Status::Cut;
-        }
         let out = match self.score(&model) {
             Ok((mse, mean)) => {
                 (trial.val_mse, trial.val_mean) = (mse, mean);
-                Some((model, report))
+                Some((model, run.report()))
             }
             Err(e) => {
                 trial.status = Status::Failed(e);
@@ -413,8 +399,39 @@ impl Ctx<'_> {
             }
         };
         trial.seconds = start.elapsed().as_secs_f64();
-        (trial, out, converged)
+        (trial, out)
     }
+}
+
+/// The structures to refine: the best by unrefined validation MSE, one per value of λ first
+/// (then the next best), because the unrefined ranking of λ does not survive refinement
+/// (README: on synth λ = 1e-3 screens best unrefined, λ = 0.1 refines best).
+fn refine_candidates(screened: &[(Trial, Option<Model>)], n: usize) -> Vec<usize> {
+    let mut ranked: Vec<usize> = (0..screened.len())
+        .filter(|&i| screened[i].1.is_some())
+        .collect();
+    ranked.sort_by(|&a, &b| {
+        (screened[a].0.val_mean, a)
+            .partial_cmp(&(screened[b].0.val_mean, b))
+            .expect("finite scores")
+    });
+    let mut picked: Vec<usize> = Vec::new();
+    for &i in &ranked {
+        let lambda = screened[i].0.config.lambda;
+        if picked.len() < n
+            && picked
+                .iter()
+                .all(|&j| screened[j].0.config.lambda != lambda)
+        {
+            picked.push(i);
+        }
+    }
+    for &i in &ranked {
+        if picked.len() < n && !picked.contains(&i) {
+            picked.push(i);
+        }
+    }
+    picked
 }
 
 /// Searches the settings of a PSCM on `val` (see the module's documentation).
@@ -510,18 +527,10 @@ pub fn search(
         screened.extend(results);
     }
 
-    // Successive halving over refinement epochs.
-    let mut ranked: Vec<usize> = (0..screened.len())
-        .filter(|&i| screened[i].1.is_some())
-        .collect();
-    ranked.sort_by(|&a, &b| {
-        (screened[a].0.val_mean, a)
-            .partial_cmp(&(screened[b].0.val_mean, b))
-            .expect("finite scores")
-    });
-    let n_structures = limits.arms.div_ceil(REFINEMENTS_PER_STRUCTURE);
+    // Successive halving over refinement epochs; each arm's refinement continues from rung
+    // to rung.
     let mut arms: Vec<(usize, Refinement)> = Vec::new();
-    for &i in ranked.iter().take(n_structures) {
+    for i in refine_candidates(&screened, limits.arms.div_ceil(REFINEMENTS_PER_STRUCTURE)) {
         let mut mine = BTreeSet::new();
         for _ in 0..64 {
             if mine.len() == REFINEMENTS_PER_STRUCTURE {
@@ -535,15 +544,20 @@ pub fn search(
     if limits.max_epochs == 0 {
         arms.clear();
     }
-    // Per arm: its latest validation mean, and whether its refinement is final.
-    let mut latest: Vec<(f64, bool)> = vec![(f64::INFINITY, false); arms.len()];
+    let runs: Vec<Mutex<Option<RefineRun>>> = arms.iter().map(|_| Mutex::new(None)).collect();
+    // Per arm: its latest validation mean.
+    let mut latest: Vec<f64> = vec![f64::INFINITY; arms.len()];
     let mut alive: Vec<usize> = (0..arms.len()).collect();
-    let rungs = limits.rungs();
-    for (rung, &epochs) in rungs.iter().enumerate() {
+    for (rung, &epochs) in limits.rungs().iter().enumerate() {
         if book.past_deadline() || alive.is_empty() {
             break;
         }
-        let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !latest[a].1).collect();
+        // An arm whose schedule stopped it is final: it keeps its score, unrun.
+        let stopped = |a: usize| {
+            let run = runs[a].lock().unwrap_or_else(|e| e.into_inner());
+            run.as_ref().is_some_and(|r| r.stopped())
+        };
+        let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !stopped(a)).collect();
         let first_id = book.next_id.fetch_add(to_run.len(), Ordering::Relaxed);
         let results = parallel(limits.jobs, &to_run, |i, &a| {
             if book.past_deadline() {
@@ -551,12 +565,31 @@ pub fn search(
             }
             let (si, r) = arms[a];
             let (screen_trial, fit) = &screened[si];
-            let fit = fit.as_ref().expect("ranked fits have models");
-            let (trial, out, converged) =
-                ctx.refine(first_id + i, rung, screen_trial, fit, r, epochs, &book);
+            let fit = fit.as_ref().expect("refined structures have models");
+            let mut slot = runs[a].lock().unwrap_or_else(|e| e.into_inner());
+            if slot.is_none() {
+                let rc = space.refine_config(r, limits.max_epochs, base.seed);
+                match RefineRun::new(fit, train, val, &rc) {
+                    Ok(run) => *slot = Some(run),
+                    Err(e) => {
+                        let mut trial = screen_trial.clone();
+                        trial.id = first_id + i;
+                        trial.phase = Phase::Rung(rung);
+                        trial.refinement = Some(r);
+                        trial.config.refine = Some(rc);
+                        trial.status = Status::Failed(format!("refinement: {e}"));
+                        (trial.val_mse, trial.val_mean, trial.seconds) =
+                            (Vec::new(), f64::INFINITY, 0.0);
+                        book.record(trial, None);
+                        return Some(f64::INFINITY);
+                    }
+                }
+            }
+            let run = slot.as_mut().expect("set above");
+            let (trial, out) = ctx.refine(first_id + i, rung, screen_trial, run, r, epochs, &book);
             let mean = trial.val_mean;
             book.record(trial, out.as_ref().map(|(m, rep)| (m, Some(rep))));
-            Some((mean, converged))
+            Some(mean)
         });
         for (&a, r) in to_run.iter().zip(results) {
             if let Some(r) = r {
@@ -564,12 +597,8 @@ pub fn search(
             }
         }
         let keep = alive.len().div_ceil(3);
-        alive.sort_by(|&a, &b| {
-            (latest[a].0, a)
-                .partial_cmp(&(latest[b].0, b))
-                .expect("no NaN")
-        });
-        alive.retain(|&a| latest[a].0.is_finite());
+        alive.sort_by(|&a, &b| (latest[a], a).partial_cmp(&(latest[b], b)).expect("no NaN"));
+        alive.retain(|&a| latest[a].is_finite());
         alive.truncate(keep);
     }
 
@@ -610,6 +639,7 @@ pub fn search(
 mod tests {
     use super::*;
     use crate::device::profiles::{self, Profile};
+    use crate::refine;
     use crate::synth::{SynthConfig, generate};
     use pscm_core::blob::WeightType;
 
