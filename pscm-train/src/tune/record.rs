@@ -9,6 +9,7 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
     let mut w = csv::Writer::from_writer(Vec::new());
     let mut header: Vec<String> = [
         "trial",
+        "bracket",
         "phase",
         "epochs",
         "p",
@@ -47,6 +48,7 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
         let opt = |x: Option<String>| x.unwrap_or_default();
         let mut row = vec![
             t.id.to_string(),
+            t.bracket.to_string(),
             match t.phase {
                 Phase::Screen => "screen".into(),
                 Phase::Rung(i) => format!("rung{}", i + 1),

@@ -18,7 +18,7 @@
 //! the best trial found is kept; a two-stage fit under way finishes first.
 
 use super::device::{DeviceFigures, DeviceTarget};
-use super::space::{Refinement, Space, Structure};
+use super::space::{REFINEMENT_AXES, Refinement, Space, Structure};
 use crate::config::Config;
 use crate::data::Trajectory;
 use crate::eval::Protocol;
@@ -132,6 +132,8 @@ pub enum Phase {
 pub struct Trial {
     /// Number in the search, from 0.
     pub id: usize,
+    /// The bracket (screen, then successive halving) it belongs to, from 0.
+    pub bracket: usize,
     /// Screen or rung.
     pub phase: Phase,
     /// The structural settings' indices.
@@ -296,11 +298,12 @@ impl Ctx<'_> {
     }
 
     /// The unrefined fit of `s`: the trial, and the model when it fits and scores.
-    fn screen(&self, id: usize, s: Structure) -> (Trial, Option<Model>) {
+    fn screen(&self, id: usize, bracket: usize, s: Structure) -> (Trial, Option<Model>) {
         let start = Instant::now();
         let config = self.space.config(self.base, s);
         let mut trial = Trial {
             id,
+            bracket,
             phase: Phase::Screen,
             structure: s,
             refinement: None,
@@ -353,6 +356,7 @@ impl Ctx<'_> {
     fn refine(
         &self,
         id: usize,
+        bracket: usize,
         rung: usize,
         screened: &Trial,
         run: &mut RefineRun,
@@ -374,6 +378,7 @@ impl Ctx<'_> {
         let model = run.model();
         let mut trial = Trial {
             id,
+            bracket,
             phase: Phase::Rung(rung),
             structure: screened.structure,
             refinement: Some(r),
@@ -406,9 +411,14 @@ impl Ctx<'_> {
 /// The structures to refine: the best by unrefined validation MSE, one per value of λ first
 /// (then the next best), because the unrefined ranking of λ does not survive refinement
 /// (README: on synth λ = 1e-3 screens best unrefined, λ = 0.1 refines best).
-fn refine_candidates(screened: &[(Trial, Option<Model>)], n: usize) -> Vec<usize> {
+/// Only structures for which `open` holds (refinement settings left to try) are taken.
+fn refine_candidates(
+    screened: &[(Trial, Option<Model>)],
+    n: usize,
+    open: impl Fn(usize) -> bool,
+) -> Vec<usize> {
     let mut ranked: Vec<usize> = (0..screened.len())
-        .filter(|&i| screened[i].1.is_some())
+        .filter(|&i| screened[i].1.is_some() && open(i))
         .collect();
     ranked.sort_by(|&a, &b| {
         (screened[a].0.val_mean, a)
@@ -474,132 +484,168 @@ pub fn search(
         target,
         protocol: Protocol::from_training(train, d_o, base.horizon),
     };
-    let screen_over = || {
-        limits
-            .time_limit
-            .is_some_and(|t| start.elapsed().as_secs_f64() >= SCREEN_SHARE * t.as_secs_f64())
-    };
     let mut rng = ChaCha8Rng::seed_from_u64(base.seed ^ TUNE_STREAM);
 
-    // The screen.
+    // Brackets: a screen, then successive halving. Without a time limit, one; with one, as
+    // many as fit (each screens new structures and refines new pairs of settings).
     let mut seen = BTreeSet::new();
     let mut screened: Vec<(Trial, Option<Model>)> = Vec::new();
-    // The first batch always runs: a time limit leaves the search with a model.
-    while screened.len() < limits.screen && (screened.is_empty() || !screen_over()) {
-        let n = BATCH.min(limits.screen - screened.len());
-        let mut ranked: Vec<&(Trial, Option<Model>)> =
-            screened.iter().filter(|(_, m)| m.is_some()).collect();
-        ranked.sort_by(|a, b| {
-            (a.0.val_mean, a.0.id)
-                .partial_cmp(&(b.0.val_mean, b.0.id))
-                .expect("finite scores")
+    let mut tried: BTreeSet<(Structure, Refinement)> = BTreeSet::new();
+    for bracket in 0.. {
+        let bracket_start = Instant::now();
+        let screen_until = book.deadline.map(|d| {
+            bracket_start
+                + d.saturating_duration_since(bracket_start)
+                    .mul_f64(SCREEN_SHARE)
         });
-        let parents: Vec<Structure> = ranked.iter().take(3).map(|(t, _)| t.structure).collect();
-        let mut batch = Vec::with_capacity(n);
-        for i in 0..n {
-            let mut s = space.random_structure(&mut rng);
-            for _ in 0..64 {
-                s = if seen.is_empty() && i == 0 {
-                    space.nearest(base)
-                } else if i % 2 == 1 && !parents.is_empty() {
-                    let parent = parents[rng.random_range(0..parents.len())];
-                    space.mutate(parent, &mut rng)
-                } else {
-                    space.random_structure(&mut rng)
-                };
-                if !seen.contains(&s) {
-                    break;
-                }
-            }
-            if seen.insert(s) {
-                batch.push(s);
-            }
-        }
-        if batch.is_empty() {
-            break; // the space is exhausted
-        }
-        let first_id = book.next_id.fetch_add(batch.len(), Ordering::Relaxed);
-        let results = parallel(limits.jobs, &batch, |i, &s| {
-            let (trial, model) = ctx.screen(first_id + i, s);
-            book.record(trial.clone(), model.as_ref().map(|m| (m, None)));
-            (trial, model)
-        });
-        screened.extend(results);
-    }
-
-    // Successive halving over refinement epochs; each arm's refinement continues from rung
-    // to rung.
-    let mut arms: Vec<(usize, Refinement)> = Vec::new();
-    for i in refine_candidates(&screened, limits.arms.div_ceil(REFINEMENTS_PER_STRUCTURE)) {
-        let mut mine = BTreeSet::new();
-        for _ in 0..64 {
-            if mine.len() == REFINEMENTS_PER_STRUCTURE {
-                break;
-            }
-            mine.insert(space.random_refinement(&mut rng));
-        }
-        arms.extend(mine.into_iter().map(|r| (i, r)));
-    }
-    arms.truncate(limits.arms);
-    if limits.max_epochs == 0 {
-        arms.clear();
-    }
-    let runs: Vec<Mutex<Option<RefineRun>>> = arms.iter().map(|_| Mutex::new(None)).collect();
-    // Per arm: its latest validation mean.
-    let mut latest: Vec<f64> = vec![f64::INFINITY; arms.len()];
-    let mut alive: Vec<usize> = (0..arms.len()).collect();
-    for (rung, &epochs) in limits.rungs().iter().enumerate() {
-        if book.past_deadline() || alive.is_empty() {
-            break;
-        }
-        // An arm whose schedule stopped it is final: it keeps its score, unrun.
-        let stopped = |a: usize| {
-            let run = runs[a].lock().unwrap_or_else(|e| e.into_inner());
-            run.as_ref().is_some_and(|r| r.stopped())
-        };
-        let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !stopped(a)).collect();
-        let first_id = book.next_id.fetch_add(to_run.len(), Ordering::Relaxed);
-        let results = parallel(limits.jobs, &to_run, |i, &a| {
-            if book.past_deadline() {
-                return None;
-            }
-            let (si, r) = arms[a];
-            let (screen_trial, fit) = &screened[si];
-            let fit = fit.as_ref().expect("refined structures have models");
-            let mut slot = runs[a].lock().unwrap_or_else(|e| e.into_inner());
-            if slot.is_none() {
-                let rc = space.refine_config(r, limits.max_epochs, base.seed);
-                match RefineRun::new(fit, train, val, &rc) {
-                    Ok(run) => *slot = Some(run),
-                    Err(e) => {
-                        let mut trial = screen_trial.clone();
-                        trial.id = first_id + i;
-                        trial.phase = Phase::Rung(rung);
-                        trial.refinement = Some(r);
-                        trial.config.refine = Some(rc);
-                        trial.status = Status::Failed(format!("refinement: {e}"));
-                        (trial.val_mse, trial.val_mean, trial.seconds) =
-                            (Vec::new(), f64::INFINITY, 0.0);
-                        book.record(trial, None);
-                        return Some(f64::INFINITY);
+        let screen_over = || screen_until.is_some_and(|t| Instant::now() >= t);
+        // The first batch always runs: a time limit leaves the search with a model.
+        let target = screened.len() + limits.screen;
+        let first = screened.len();
+        while screened.len() < target && (screened.len() == first || !screen_over()) {
+            let n = BATCH.min(target - screened.len());
+            let mut ranked: Vec<&(Trial, Option<Model>)> =
+                screened.iter().filter(|(_, m)| m.is_some()).collect();
+            ranked.sort_by(|a, b| {
+                (a.0.val_mean, a.0.id)
+                    .partial_cmp(&(b.0.val_mean, b.0.id))
+                    .expect("finite scores")
+            });
+            let parents: Vec<Structure> = ranked.iter().take(3).map(|(t, _)| t.structure).collect();
+            let mut batch = Vec::with_capacity(n);
+            for i in 0..n {
+                let mut s = space.random_structure(&mut rng);
+                for _ in 0..64 {
+                    s = if seen.is_empty() && i == 0 {
+                        space.nearest(base)
+                    } else if i % 2 == 1 && !parents.is_empty() {
+                        let parent = parents[rng.random_range(0..parents.len())];
+                        space.mutate(parent, &mut rng)
+                    } else {
+                        space.random_structure(&mut rng)
+                    };
+                    if !seen.contains(&s) {
+                        break;
                     }
                 }
+                if seen.insert(s) {
+                    batch.push(s);
+                }
             }
-            let run = slot.as_mut().expect("set above");
-            let (trial, out) = ctx.refine(first_id + i, rung, screen_trial, run, r, epochs, &book);
-            let mean = trial.val_mean;
-            book.record(trial, out.as_ref().map(|(m, rep)| (m, Some(rep))));
-            Some(mean)
-        });
-        for (&a, r) in to_run.iter().zip(results) {
-            if let Some(r) = r {
-                latest[a] = r;
+            if batch.is_empty() {
+                break; // the space is exhausted
             }
+            let first_id = book.next_id.fetch_add(batch.len(), Ordering::Relaxed);
+            let results = parallel(limits.jobs, &batch, |i, &s| {
+                let (trial, model) = ctx.screen(first_id + i, bracket, s);
+                book.record(trial.clone(), model.as_ref().map(|m| (m, None)));
+                (trial, model)
+            });
+            screened.extend(results);
         }
-        let keep = alive.len().div_ceil(3);
-        alive.sort_by(|&a, &b| (latest[a], a).partial_cmp(&(latest[b], b)).expect("no NaN"));
-        alive.retain(|&a| latest[a].is_finite());
-        alive.truncate(keep);
+
+        // Successive halving over refinement epochs; each arm's refinement continues from rung
+        // to rung.
+        let mut arms: Vec<(usize, Refinement)> = Vec::new();
+        let open = |i: usize| {
+            let s = screened[i].0.structure;
+            tried
+                .range((s, Refinement([0; REFINEMENT_AXES]))..)
+                .take_while(|(t, _)| *t == s)
+                .count()
+                < space.refinements()
+        };
+        let n_structures = limits.arms.div_ceil(REFINEMENTS_PER_STRUCTURE);
+        for i in refine_candidates(&screened, n_structures, open) {
+            let mut mine = BTreeSet::new();
+            for _ in 0..64 {
+                if mine.len() == REFINEMENTS_PER_STRUCTURE {
+                    break;
+                }
+                let r = space.random_refinement(&mut rng);
+                if !tried.contains(&(screened[i].0.structure, r)) {
+                    mine.insert(r);
+                }
+            }
+            arms.extend(mine.into_iter().map(|r| (i, r)));
+        }
+        arms.truncate(limits.arms);
+        if limits.max_epochs == 0 {
+            arms.clear();
+        }
+        tried.extend(arms.iter().map(|&(i, r)| (screened[i].0.structure, r)));
+        let progressed = screened.len() > first || !arms.is_empty();
+        let runs: Vec<Mutex<Option<RefineRun>>> = arms.iter().map(|_| Mutex::new(None)).collect();
+        // Per arm: its latest validation mean.
+        let mut latest: Vec<f64> = vec![f64::INFINITY; arms.len()];
+        let mut alive: Vec<usize> = (0..arms.len()).collect();
+        for (rung, &epochs) in limits.rungs().iter().enumerate() {
+            if book.past_deadline() || alive.is_empty() {
+                break;
+            }
+            // An arm whose schedule stopped it is final: it keeps its score, unrun.
+            let stopped = |a: usize| {
+                let run = runs[a].lock().unwrap_or_else(|e| e.into_inner());
+                run.as_ref().is_some_and(|r| r.stopped())
+            };
+            let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !stopped(a)).collect();
+            let first_id = book.next_id.fetch_add(to_run.len(), Ordering::Relaxed);
+            let results = parallel(limits.jobs, &to_run, |i, &a| {
+                if book.past_deadline() {
+                    return None;
+                }
+                let (si, r) = arms[a];
+                let (screen_trial, fit) = &screened[si];
+                let fit = fit.as_ref().expect("refined structures have models");
+                let mut slot = runs[a].lock().unwrap_or_else(|e| e.into_inner());
+                if slot.is_none() {
+                    let rc = space.refine_config(r, limits.max_epochs, base.seed);
+                    match RefineRun::new(fit, train, val, &rc) {
+                        Ok(run) => *slot = Some(run),
+                        Err(e) => {
+                            let mut trial = screen_trial.clone();
+                            trial.id = first_id + i;
+                            trial.phase = Phase::Rung(rung);
+                            trial.bracket = bracket;
+                            trial.refinement = Some(r);
+                            trial.config.refine = Some(rc);
+                            trial.status = Status::Failed(format!("refinement: {e}"));
+                            (trial.val_mse, trial.val_mean, trial.seconds) =
+                                (Vec::new(), f64::INFINITY, 0.0);
+                            book.record(trial, None);
+                            return Some(f64::INFINITY);
+                        }
+                    }
+                }
+                let run = slot.as_mut().expect("set above");
+                let (trial, out) = ctx.refine(
+                    first_id + i,
+                    bracket,
+                    rung,
+                    screen_trial,
+                    run,
+                    r,
+                    epochs,
+                    &book,
+                );
+                let mean = trial.val_mean;
+                book.record(trial, out.as_ref().map(|(m, rep)| (m, Some(rep))));
+                Some(mean)
+            });
+            for (&a, r) in to_run.iter().zip(results) {
+                if let Some(r) = r {
+                    latest[a] = r;
+                }
+            }
+            let keep = alive.len().div_ceil(3);
+            alive.sort_by(|&a, &b| (latest[a], a).partial_cmp(&(latest[b], b)).expect("no NaN"));
+            alive.retain(|&a| latest[a].is_finite());
+            alive.truncate(keep);
+        }
+
+        if limits.time_limit.is_none() || book.past_deadline() || !progressed {
+            break;
+        }
     }
 
     let mut trials = book.trials.into_inner().unwrap_or_else(|e| e.into_inner());
@@ -864,6 +910,59 @@ mod tests {
             "{e}"
         );
         assert!(e.contains("> flash 100 B"), "{e}");
+    }
+
+    /// With a time limit, brackets follow each other; a space used up ends the search before
+    /// the limit, every structure screened once and no pair of settings refined twice.
+    #[test]
+    fn brackets_run_until_the_space_is_used_up() {
+        let ds = data();
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let space = Space {
+            p: vec![4],
+            lambda: vec![1e-3, 0.1],
+            num_freqs: vec![40],
+            past: vec![5],
+            increments: vec![false],
+            history_linear: vec![false, true],
+            learning_rate: vec![1e-3],
+            weight_decay: vec![0.0, 1.0],
+            batch: vec![0],
+            ..small_space()
+        };
+        let lim = Limits {
+            time_limit: Some(Duration::from_secs(3600)),
+            screen: 2,
+            arms: 3,
+            max_epochs: 3,
+            jobs: 2,
+        };
+        let found = search(
+            &all[..4],
+            &all[4..],
+            1,
+            1,
+            &base(),
+            &space,
+            &lim,
+            None,
+            &|_| {},
+        )
+        .unwrap();
+        assert!(!found.stopped_by_limit);
+        let screens: Vec<&Trial> = found
+            .trials
+            .iter()
+            .filter(|t| t.phase == Phase::Screen)
+            .collect();
+        assert_eq!(screens.len(), 4);
+        assert!(found.trials.iter().any(|t| t.bracket >= 1));
+        let mut pairs = BTreeSet::new();
+        for t in found.trials.iter().filter(|t| t.phase == Phase::Rung(0)) {
+            assert!(pairs.insert((t.structure, t.refinement)), "refined twice");
+        }
+        // 4 structures × 2 refinement settings.
+        assert_eq!(pairs.len(), 8);
     }
 
     /// A time limit too short for the plan stops the search with the best model so far.

@@ -100,6 +100,11 @@ impl Space {
         ]
     }
 
+    /// How many refinement settings there are (every combination).
+    pub fn refinements(&self) -> usize {
+        self.refinement_sizes().iter().product()
+    }
+
     /// The structure nearest to `cfg`'s settings (each setting its closest value): where the
     /// search starts, so that its result is never worse on validation than the defaults.
     pub fn nearest(&self, cfg: &Config) -> Structure {
