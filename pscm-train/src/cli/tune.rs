@@ -177,7 +177,12 @@ pub fn run(a: TuneCmdArgs) -> Result<()> {
             a.horizon
         )
     })?;
-    let bar = a.progress.bar(limits.planned() as u64);
+    // A bar over the planned trials; with a time limit (brackets until it), over its seconds.
+    let start = std::time::Instant::now();
+    let bar = match limits.time_limit {
+        Some(t) => a.progress.bar(t.as_secs()),
+        None => a.progress.bar(limits.planned() as u64),
+    };
     let outcome = tune::search(
         &train,
         &val,
@@ -188,10 +193,15 @@ pub fn run(a: TuneCmdArgs) -> Result<()> {
         &limits,
         target.as_ref(),
         &|p| {
-            bar.set_position(p.done as u64);
-            if let Some((v, id)) = p.best {
-                bar.set_message(format!("best validation MSE {v:.5} (trial {id})"));
-            }
+            bar.set_position(match limits.time_limit {
+                Some(_) => start.elapsed().as_secs(),
+                None => p.done as u64,
+            });
+            let best = p
+                .best
+                .map(|(v, id)| format!(", best validation MSE {v:.5} (trial {id})"))
+                .unwrap_or_default();
+            bar.set_message(format!("{} trials{best}", p.done));
         },
     )?;
     bar.finish_and_clear();
