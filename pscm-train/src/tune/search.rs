@@ -408,6 +408,22 @@ impl Ctx<'_> {
     }
 }
 
+/// The screened structures with a model for which `keep` holds, best validation MSE first
+/// (ties: the earlier trial).
+fn ranked(screened: &[(Trial, Option<Model>)], keep: impl Fn(usize) -> bool) -> Vec<usize> {
+    let mut r: Vec<usize> = (0..screened.len())
+        .filter(|&i| screened[i].1.is_some() && keep(i))
+        .collect();
+    r.sort_by(|&a, &b| {
+        screened[a]
+            .0
+            .val_mean
+            .total_cmp(&screened[b].0.val_mean)
+            .then(a.cmp(&b))
+    });
+    r
+}
+
 /// The structures to refine: the best by unrefined validation MSE, one per value of λ first
 /// (then the next best), because the unrefined ranking of λ does not survive refinement
 /// (README: on synth λ = 1e-3 screens best unrefined, λ = 0.1 refines best).
@@ -417,14 +433,7 @@ fn refine_candidates(
     n: usize,
     open: impl Fn(usize) -> bool,
 ) -> Vec<usize> {
-    let mut ranked: Vec<usize> = (0..screened.len())
-        .filter(|&i| screened[i].1.is_some() && open(i))
-        .collect();
-    ranked.sort_by(|&a, &b| {
-        (screened[a].0.val_mean, a)
-            .partial_cmp(&(screened[b].0.val_mean, b))
-            .expect("finite scores")
-    });
+    let ranked = ranked(screened, open);
     let mut picked: Vec<usize> = Vec::new();
     for &i in &ranked {
         let lambda = screened[i].0.config.lambda;
@@ -504,14 +513,11 @@ pub fn search(
         let first = screened.len();
         while screened.len() < target && (screened.len() == first || !screen_over()) {
             let n = BATCH.min(target - screened.len());
-            let mut ranked: Vec<&(Trial, Option<Model>)> =
-                screened.iter().filter(|(_, m)| m.is_some()).collect();
-            ranked.sort_by(|a, b| {
-                (a.0.val_mean, a.0.id)
-                    .partial_cmp(&(b.0.val_mean, b.0.id))
-                    .expect("finite scores")
-            });
-            let parents: Vec<Structure> = ranked.iter().take(3).map(|(t, _)| t.structure).collect();
+            let parents: Vec<Structure> = ranked(&screened, |_| true)
+                .into_iter()
+                .take(3)
+                .map(|i| screened[i].0.structure)
+                .collect();
             let mut batch = Vec::with_capacity(n);
             for i in 0..n {
                 let mut s = space.random_structure(&mut rng);
