@@ -115,7 +115,8 @@ impl Params {
         }
     }
 
-    fn zeros_like(&self) -> Params {
+    /// Zeros in the shapes of these parameters (a gradient to accumulate into).
+    pub fn zeros_like(&self) -> Params {
         Params {
             w_ex: vec![0.0; self.w_ex.len()],
             w_oo: vec![0.0; self.w_oo.len()],
@@ -452,7 +453,24 @@ pub fn loss_and_grad(
     p: &Params,
     seqs: &[&Sequence],
     cfg: &RefineConfig,
+    grad: Option<&mut Params>,
+) -> Result<f64, pscm_core::Error> {
+    loss_and_grad_with_state_adjoint(m, p, seqs, cfg, grad, None)
+}
+
+/// [`loss_and_grad`] for `L + L_x`, where `L_x` is a loss of the filter's states whose
+/// derivative the caller gives: `state_adjoint[i][t·p..(t+1)·p]` = ∂L_x/∂q_t along
+/// sequence `i` (q_t the state after t updates, q_0 = the model's q_0, the state a policy
+/// acts on at step t). The reverse sweep adds it to ∂L/∂q_t, so the gradient of `L_x`
+/// through the filter's recursion (into W_ex, W_oo and q_0) comes with the prediction
+/// loss's. The returned value is `L` alone (`L_x` is the caller's).
+pub fn loss_and_grad_with_state_adjoint(
+    m: &Model,
+    p: &Params,
+    seqs: &[&Sequence],
+    cfg: &RefineConfig,
     mut grad: Option<&mut Params>,
+    state_adjoint: Option<&[&[f64]]>,
 ) -> Result<f64, pscm_core::Error> {
     let f = Fixed::of(m, cfg);
     let d = f.d;
@@ -463,7 +481,8 @@ pub fn loss_and_grad(
         .sum();
     let scale = 1.0 / windows.max(1) as f64;
     let mut total = 0.0;
-    for s in seqs {
+    for (index, s) in seqs.iter().enumerate() {
+        let adjoint = state_adjoint.and_then(|a| a.get(index).copied());
         let mut q = p.q0.clone();
         let mut tapes: Vec<Tape> = Vec::with_capacity(s.len);
         let mut g_yhat: Vec<Option<Vec<f64>>> = vec![None; s.len];
@@ -550,6 +569,12 @@ pub fn loss_and_grad(
                         }
                         g_prev[si] += pa * acc;
                     }
+                }
+            }
+            // The caller's ∂L_x/∂q_t.
+            if let Some(row) = adjoint.and_then(|a| a.get(t * d.p..(t + 1) * d.p)) {
+                for (g, &x) in g_prev.iter_mut().zip(row) {
+                    *g += x;
                 }
             }
             if cfg.bptt > 0 && t % cfg.bptt == 0 && t > 0 {
@@ -948,6 +973,68 @@ mod tests {
                     names[b]
                 );
             }
+        }
+    }
+
+    /// A loss of the states, L_x = Σ_t c_t·q_t, given to the reverse sweep as ∂L_x/∂q_t = c_t:
+    /// the gradient of L + L_x against central finite differences of L + L_x, per block.
+    #[test]
+    fn a_state_adjoint_adds_the_gradient_of_a_loss_of_the_states() {
+        let (m, trajs) = small(2);
+        let d = m.dims;
+        let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, t)).collect();
+        let refs: Vec<&Sequence> = seqs.iter().collect();
+        let cfg = RefineConfig {
+            burn_in: 2,
+            ..RefineConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(41);
+        let weights: Vec<Vec<f64>> = seqs
+            .iter()
+            .map(|s| (0..s.len * d.p).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let adjoint: Vec<&[f64]> = weights.iter().map(|w| w.as_slice()).collect();
+        // L_x(params): the states by the tape's forward step.
+        let state_loss = |p: &Params| -> f64 {
+            let f = Fixed::of(&m, &cfg);
+            let mut total = 0.0;
+            for (s, c) in seqs.iter().zip(&weights) {
+                let mut q = p.q0.clone();
+                for t in 0..s.len {
+                    total += q.iter().zip(&c[t * d.p..]).map(|(a, b)| a * b).sum::<f64>();
+                    q = forward_step(
+                        &f,
+                        p,
+                        &q,
+                        &s.phi_a[t * d.p_a..(t + 1) * d.p_a],
+                        &s.phi_o[t * d.p_o..(t + 1) * d.p_o],
+                        &mut Tape::default(),
+                    )
+                    .unwrap();
+                }
+            }
+            total
+        };
+        let total = |p: &Params| loss_and_grad(&m, p, &refs, &cfg, None).unwrap() + state_loss(p);
+        let p = Params::of(&m);
+        let mut g = p.zeros_like();
+        let l = loss_and_grad_with_state_adjoint(&m, &p, &refs, &cfg, Some(&mut g), Some(&adjoint))
+            .unwrap();
+        assert_eq!(l, loss_and_grad(&m, &p, &refs, &cfg, None).unwrap());
+        for (b, name) in ["W_ex", "W_oo", "W_h", "q0"].iter().enumerate() {
+            let (mut diff2, mut norm2) = (0.0, 0.0);
+            for i in 0..p.blocks()[b].len() {
+                let h = 1e-5 * p.blocks()[b][i].abs().max(1e-2);
+                let mut plus = p.clone();
+                plus.blocks_mut()[b][i] += h;
+                let mut minus = p.clone();
+                minus.blocks_mut()[b][i] -= h;
+                let fd = (total(&plus) - total(&minus)) / (2.0 * h);
+                diff2 += (fd - g.blocks()[b][i]).powi(2);
+                norm2 += fd * fd;
+            }
+            let rel = (diff2 / norm2).sqrt();
+            assert!(rel < 1e-6, "{name}: relative error {rel:e}");
         }
     }
 

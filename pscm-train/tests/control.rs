@@ -147,11 +147,22 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     for (a, b) in methods.iter().zip(r2["methods"].as_array().unwrap()) {
         assert_eq!(a["mean_return"], b["mean_return"], "{}", a["name"]);
     }
+    // With the policy-gradient term in the PSCM update: the first batch (before any update)
+    // and the frozen PSCM are as before, the updated RPSP moves.
+    let mut weighted = args.clone();
+    weighted.extend(["--methods", "rpsp,rpsp-frozen", "--pscm-policy-weight", "10"]);
+    let w = run(&weighted);
+    assert!(w.status.success(), "{}", stderr(&w));
+    let r3: serde_json::Value = serde_json::from_slice(&w.stdout).unwrap();
+    let (rpsp, frozen) = (&r3["methods"][0]["mean_return"], &r3["methods"][1]["mean_return"]);
+    assert_eq!(rpsp[0], methods[0]["mean_return"][0]);
+    assert_ne!(rpsp[2], methods[0]["mean_return"][2]);
+    assert_eq!(frozen, &methods[1]["mean_return"]);
 }
 
 #[test]
 fn bad_settings_are_refused_before_any_work() {
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["--methods", "rpsp,ppo"], "unknown method `ppo`"),
         (&["--seed", "3"], "control takes --seeds"),
         (
@@ -159,6 +170,10 @@ fn bad_settings_are_refused_before_any_work() {
             "--iterations and --samples must be at least 1",
         ),
         (&["--max-kl", "-1"], "--max-kl must be a positive number"),
+        (
+            &["--pscm-policy-weight", "-1"],
+            "--pscm-policy-weight must be a number ≥ 0, found -1",
+        ),
         (
             &["--gamma", "1.5"],
             "--gamma and --gae-lambda must lie in [0, 1]",

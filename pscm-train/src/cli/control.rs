@@ -62,6 +62,10 @@ pub struct ControlArgs {
     /// Adam steps of the PSCM per iteration.
     #[arg(long, default_value_t = 1)]
     pscm_steps: usize,
+    /// Weight w of the policy-gradient loss in RPSP's PSCM update, L_pred + w·L_pg (0: the
+    /// prediction loss alone).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pscm_policy_weight: f64,
     /// The PSCM's two-stage settings (and `--refine N` to refine it after the fit).
     #[command(flatten)]
     hyper: HyperArgs,
@@ -121,6 +125,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
         },
         pscm_learning_rate: a.pscm_learning_rate,
         pscm_steps: a.pscm_steps,
+        pscm_policy_weight: a.pscm_policy_weight,
     };
     base.check().map_err(anyhow::Error::msg)?;
     let mut env = a.env.open()?;

@@ -221,6 +221,19 @@ impl MlpPolicy {
             }
         }
     }
+
+    /// `grad_x += w·∂ log π(a | x)/∂x`: with ∂ log π/∂μ = (a − μ) ⊙ e^{−2ℓ}, back through
+    /// the mean (ℓ does not depend on x). The derivative RPSP's PSCM update takes through
+    /// the filter for the policy-gradient loss.
+    pub fn log_prob_input_vjp(&self, x: &[f64], a: &[f64], w: f64, grad_x: &mut [f64]) {
+        let mut mean = vec![0.0; self.n_out];
+        self.mean(x, &mut mean);
+        let u: Vec<f64> = (0..self.n_out)
+            .map(|j| w * (a[j] - mean[j]) * (-2.0 * self.log_std()[j]).exp())
+            .collect();
+        let mut unused = vec![0.0; self.theta.len()];
+        self.mean_vjp_with_input(x, &u, &mut unused, Some(grad_x));
+    }
 }
 
 /// A feed-forward policy over a batch of recorded inputs (row-major `N×n_in`), for TRPO.
@@ -356,6 +369,32 @@ mod tests {
         let rhs: f64 = g.iter().zip(&v).map(|(a, b)| a * b).sum();
         assert!((lhs - rhs).abs() < 1e-10, "{lhs} vs {rhs}");
         assert!(g[p.log_std_range()].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn the_input_gradient_of_the_log_probability_matches_finite_differences() {
+        let (p, mut rng) = random_policy(5);
+        let x: Vec<f64> = (0..4).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let a = [0.4, -0.9];
+        let lp = |x: &[f64]| {
+            let mut m = [0.0; 2];
+            p.mean(x, &mut m);
+            log_prob(&a, &m, p.log_std())
+        };
+        let mut g = vec![0.0; 4];
+        p.log_prob_input_vjp(&x, &a, 2.0, &mut g);
+        for i in 0..4 {
+            let h = 1e-6;
+            let (mut plus, mut minus) = (x.clone(), x.clone());
+            plus[i] += h;
+            minus[i] -= h;
+            let fd = 2.0 * (lp(&plus) - lp(&minus)) / (2.0 * h);
+            assert!(
+                (fd - g[i]).abs() < 1e-7 * (1.0 + fd.abs()),
+                "input {i}: {fd} vs {}",
+                g[i]
+            );
+        }
     }
 
     #[test]

@@ -3,9 +3,10 @@
 //! Each iteration samples a batch with the current policy, fits the value baseline, takes
 //! one TRPO step on the policy and — RPSP only — Adam steps on the PSCM's W_ex, W_oo and q_0
 //! on the k-step prediction loss of the new batch by back-propagation through time (the
-//! refinement's gradient, `refine::loss_and_grad`). The next batch is filtered by the
-//! updated PSCM. The policy gradient uses the very states the policy acted on (recorded
-//! while sampling), not states re-filtered after the update.
+//! refinement's gradient, `refine::loss_and_grad`), optionally plus a weight on the
+//! policy-gradient loss through the filter ([`pscm_objective`]). The next batch is filtered
+//! by the updated PSCM. The policy gradient uses the very states the policy acted on
+//! (recorded while sampling), not states re-filtered after the update.
 //!
 //! Methods: `rpsp` (PSCM state, PSCM updated), `rpsp-frozen` (PSCM fixed after its
 //! initialisation), `fm1`, `fm2`, `fm5` (the last 1, 2, 5 observations), `gru` (a recurrent
@@ -115,6 +116,9 @@ pub struct ControlConfig {
     pub pscm_learning_rate: f64,
     /// Adam steps of the PSCM per iteration.
     pub pscm_steps: usize,
+    /// Weight w of the policy-gradient loss in the PSCM update's objective
+    /// L_pred + w·L_pg (0: the prediction loss alone).
+    pub pscm_policy_weight: f64,
 }
 
 impl ControlConfig {
@@ -153,6 +157,12 @@ impl ControlConfig {
             return Err(format!(
                 "--pscm-learning-rate must be a number ≥ 0, found {}",
                 self.pscm_learning_rate
+            ));
+        }
+        if !(self.pscm_policy_weight.is_finite() && self.pscm_policy_weight >= 0.0) {
+            return Err(format!(
+                "--pscm-policy-weight must be a number ≥ 0, found {}",
+                self.pscm_policy_weight
             ));
         }
         self.pscm.check().map_err(|e| e.to_string())
@@ -342,31 +352,95 @@ fn input_statistics(
     Ok((mean, scale))
 }
 
-/// One Adam step of the PSCM's W_ex, W_oo and q_0 on the k-step prediction loss of `batch`
-/// (ALGORITHM.md §7's loss and gradient); returns the loss before the step.
-fn update_pscm(
-    model: &mut Model,
-    batch: &[Trajectory],
-    stepper: &mut Stepper,
-    learning_rate: f64,
+/// What the PSCM update minimises besides the prediction loss: the policy-gradient loss
+/// of a batch, `L_pg = −(1/N)·Σ_t A_t·log π(a_t | x_t)`, whose inputs x_t begin with the
+/// filter's q_t (the policy and the advantages A_t held fixed).
+pub struct PolicyLoss<'a> {
+    /// The policy (after this iteration's TRPO step).
+    pub policy: &'a MlpPolicy,
+    /// The batch it was sampled in (its inputs are the acting states).
+    pub batch: &'a Batch,
+    /// A_t, one per sample.
+    pub advantages: &'a [f64],
+    /// Its weight w.
+    pub weight: f64,
+}
+
+impl PolicyLoss<'_> {
+    /// `w·∂L_pg/∂q_t` per episode, `len·p` each:
+    /// `−(w/N)·A_t·∂ log π(a_t | x_t)/∂x_t` restricted to the q_t part of x_t.
+    fn state_adjoint(&self, p: usize) -> Vec<Vec<f64>> {
+        let b = self.batch;
+        let (n_in, d_a) = (b.input_dim, self.policy.n_out);
+        let scale = -self.weight / b.rewards.len().max(1) as f64;
+        let mut gx = vec![0.0; n_in];
+        b.episodes
+            .iter()
+            .map(|range| {
+                let mut out = vec![0.0; range.len() * p];
+                for (t, r) in range.clone().enumerate() {
+                    gx.iter_mut().for_each(|g| *g = 0.0);
+                    self.policy.log_prob_input_vjp(
+                        &b.inputs[r * n_in..(r + 1) * n_in],
+                        &b.actions[r * d_a..(r + 1) * d_a],
+                        scale * self.advantages[r],
+                        &mut gx,
+                    );
+                    out[t * p..(t + 1) * p].copy_from_slice(&gx[..p]);
+                }
+                out
+            })
+            .collect()
+    }
+}
+
+/// The PSCM update's objective on `batch`, `L_pred + w·L_pg`, and its gradient in W_ex,
+/// W_oo and q_0 (W_h's is zero: the update moves the filter, as ALGORITHM.md §9 says).
+/// L_pred is the k-step prediction loss (ALGORITHM.md §7); L_pg ([`PolicyLoss`]) reaches
+/// the parameters through the states q_t, by the same back-propagation through time.
+/// Returns (L_pred, gradient).
+pub fn pscm_objective(
+    model: &Model,
+    trajectories: &[Trajectory],
+    policy_loss: Option<&PolicyLoss<'_>>,
     rcfg: &RefineConfig,
-) -> Result<f64, pscm_core::Error> {
+) -> Result<(f64, Params), pscm_core::Error> {
     let d_o = model.dims.d_o;
-    let seqs: Vec<Sequence> = batch
+    let seqs: Vec<Sequence> = trajectories
         .iter()
         .map(|t| Sequence::new(model, &t.filter_input(d_o, model.config.increments)))
         .collect();
     let refs: Vec<&Sequence> = seqs.iter().collect();
-    let mut params = Params::of(model);
-    let mut grad = Params {
-        w_ex: vec![0.0; params.w_ex.len()],
-        w_oo: vec![0.0; params.w_oo.len()],
-        w_h: vec![0.0; params.w_h.len()],
-        q0: vec![0.0; params.q0.len()],
-    };
-    let loss = refine::loss_and_grad(model, &params, &refs, rcfg, Some(&mut grad))?;
-    // W_h (the readout) stays: the update moves the filter, as ALGORITHM.md §9 says.
+    let params = Params::of(model);
+    let mut grad = params.zeros_like();
+    let adjoint = policy_loss.map(|l| l.state_adjoint(model.dims.p));
+    let views: Option<Vec<&[f64]>> = adjoint
+        .as_ref()
+        .map(|a| a.iter().map(|v| v.as_slice()).collect());
+    let loss = refine::loss_and_grad_with_state_adjoint(
+        model,
+        &params,
+        &refs,
+        rcfg,
+        Some(&mut grad),
+        views.as_deref(),
+    )?;
     grad.w_h.iter_mut().for_each(|g| *g = 0.0);
+    Ok((loss, grad))
+}
+
+/// One Adam step of the PSCM's W_ex, W_oo and q_0 on [`pscm_objective`]; returns the
+/// prediction loss before the step.
+fn update_pscm(
+    model: &mut Model,
+    batch: &[Trajectory],
+    policy_loss: Option<&PolicyLoss<'_>>,
+    stepper: &mut Stepper,
+    learning_rate: f64,
+    rcfg: &RefineConfig,
+) -> Result<f64, pscm_core::Error> {
+    let (loss, grad) = pscm_objective(model, batch, policy_loss, rcfg)?;
+    let mut params = Params::of(model);
     let scale = clip_scale(
         global_norm(grad.blocks().iter().map(|b| b.as_slice())),
         rcfg.clip_norm,
@@ -487,13 +561,20 @@ pub fn train(
                 trpo::step(&mut over, &batch.actions, &adv, &cfg.trpo)
             }
         };
-        let prediction_loss = match (&mut model, method) {
-            (Some(m), Method::Rpsp) => {
+        let prediction_loss = match (&mut model, method, &policy) {
+            (Some(m), Method::Rpsp, TrainedPolicy::Mlp(pi)) => {
+                let policy_loss = (cfg.pscm_policy_weight > 0.0).then_some(PolicyLoss {
+                    policy: pi,
+                    batch: &batch,
+                    advantages: &adv,
+                    weight: cfg.pscm_policy_weight,
+                });
                 let mut loss = None;
                 for _ in 0..cfg.pscm_steps {
                     let l = update_pscm(
                         m,
                         &batch.trajectories,
+                        policy_loss.as_ref(),
                         &mut stepper,
                         cfg.pscm_learning_rate,
                         &rcfg,
@@ -529,4 +610,109 @@ pub fn train(
         model,
         policy_input: cfg.policy_input,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::pendulum::Pendulum;
+    use crate::control::policy;
+    use rand::Rng;
+
+    /// The policy term of the PSCM update's gradient, w·∂L_pg, against central finite
+    /// differences, where L_pg is evaluated by re-filtering the batch with the perturbed PSCM (the core's
+    /// filter, as the policy acts) and scoring the recorded actions under the policy.
+    #[test]
+    fn the_policy_term_of_the_pscm_gradient_matches_finite_differences() {
+        let mut env = Env::new(Box::new(Pendulum::default()), None).unwrap();
+        let (d_o, d_a) = (env.spec().obs_dim, env.spec().act_dim);
+        let explored = explore::collect(
+            &mut env,
+            &CollectConfig {
+                trajectories: 6,
+                steps: 40,
+                policy: Exploration::Gaussian,
+                action_std: 1.0,
+                seed: 3,
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        let refs: Vec<&Trajectory> = explored.dataset.trajectories.iter().collect();
+        let pscm = Config {
+            num_freqs: 20,
+            p: 3,
+            past: 3,
+            horizon: 2,
+            seed: 3,
+            ..Config::default()
+        };
+        let model = learn::fit(&refs, d_o, d_a, &pscm, &|_| {}).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut obs = PscmState::new(&model, true).unwrap();
+        let n_in = obs.input_dim();
+        let mut policy = MlpPolicy::new(n_in, 5, d_a, vec![0.0; n_in], vec![1.0; n_in], || 0.0);
+        for t in &mut policy.theta {
+            *t = rng.random_range(-0.5..0.5);
+        }
+        let batch = rollout::sample(&mut env, &mut obs, &mut policy, 450, &mut rng, 3, 100).unwrap();
+        assert!(batch.episodes.len() >= 2, "the batch spans episodes");
+        let adv: Vec<f64> = (0..450).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let weight = 0.7;
+        let loss = PolicyLoss {
+            policy: &policy,
+            batch: &batch,
+            advantages: &adv,
+            weight,
+        };
+        let rcfg = RefineConfig {
+            burn_in: 1,
+            ..RefineConfig::default()
+        };
+        let (_, with) = pscm_objective(&model, &batch.trajectories, Some(&loss), &rcfg).unwrap();
+        let (_, without) = pscm_objective(&model, &batch.trajectories, None, &rcfg).unwrap();
+        assert!(with.w_h.iter().all(|&g| g == 0.0));
+        // The policy term's share: w·∂L_pg/∂(W_ex, W_oo, q_0). (L_pred's gradient is
+        // checked in `refine`.) L_pg = −(1/N)·Σ A_t·log π(a_t | x_t(model)).
+        let objective = |m: &Model| -> f64 {
+            let mut o = PscmState::new(m, true).unwrap();
+            let (mut x, mut mean) = (vec![0.0; n_in], vec![0.0; d_a]);
+            let mut pg = 0.0;
+            for (range, traj) in batch.episodes.iter().zip(&batch.trajectories) {
+                // The episode's reset observation: the policy input's o_t part at t = 0.
+                let r0 = range.start;
+                o.begin(&batch.inputs[r0 * n_in + m.dims.p..r0 * n_in + m.dims.p + d_o])
+                    .unwrap();
+                for (t, r) in range.clone().enumerate() {
+                    o.input(&mut x);
+                    policy.mean(&x, &mut mean);
+                    let a = &batch.actions[r * d_a..(r + 1) * d_a];
+                    pg -= adv[r] * policy::log_prob(a, &mean, policy.log_std());
+                    o.update(&traj.act[t * d_a..(t + 1) * d_a], &traj.obs[t * d_o..(t + 1) * d_o])
+                        .unwrap();
+                }
+            }
+            weight * pg / batch.rewards.len() as f64
+        };
+        let p0 = Params::of(&model);
+        for (b, name) in [(0, "W_ex"), (1, "W_oo"), (3, "q0")] {
+            let (mut diff2, mut norm2) = (0.0, 0.0);
+            for i in 0..p0.blocks()[b].len() {
+                let h = 1e-5 * p0.blocks()[b][i].abs().max(1e-2);
+                let at = |delta: f64| {
+                    let mut p = p0.clone();
+                    p.blocks_mut()[b][i] += delta;
+                    let mut m = model.clone();
+                    p.store(&mut m);
+                    objective(&m)
+                };
+                let fd = (at(h) - at(-h)) / (2.0 * h);
+                let g = with.blocks()[b][i] - without.blocks()[b][i];
+                diff2 += (fd - g).powi(2);
+                norm2 += fd * fd;
+            }
+            let rel = (diff2 / norm2).sqrt();
+            assert!(rel < 1e-5, "{name}: relative error {rel:e}");
+        }
+    }
 }
