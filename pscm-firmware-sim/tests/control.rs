@@ -59,6 +59,7 @@ fn fixture() -> &'static Fixture {
             discount: Default::default(),
             pscm_learning_rate: 1e-4,
             pscm_steps: 1,
+            pscm_policy_weight: 0.0,
         };
         let trained = rpsp::train(&mut env, Method::Rpsp, &cfg, &mut |_, _| {}).unwrap();
         let model = trained.model.clone().unwrap();

@@ -991,7 +991,11 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(41);
         let weights: Vec<Vec<f64>> = seqs
             .iter()
-            .map(|s| (0..s.len * d.p).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .map(|s| {
+                (0..s.len * d.p)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect()
+            })
             .collect();
         let adjoint: Vec<&[f64]> = weights.iter().map(|w| w.as_slice()).collect();
         // L_x(params): the states by the tape's forward step.

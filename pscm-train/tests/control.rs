@@ -150,11 +150,19 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     // With the policy-gradient term in the PSCM update: the first batch (before any update)
     // and the frozen PSCM are as before, the updated RPSP moves.
     let mut weighted = args.clone();
-    weighted.extend(["--methods", "rpsp,rpsp-frozen", "--pscm-policy-weight", "10"]);
+    weighted.extend([
+        "--methods",
+        "rpsp,rpsp-frozen",
+        "--pscm-policy-weight",
+        "10",
+    ]);
     let w = run(&weighted);
     assert!(w.status.success(), "{}", stderr(&w));
     let r3: serde_json::Value = serde_json::from_slice(&w.stdout).unwrap();
-    let (rpsp, frozen) = (&r3["methods"][0]["mean_return"], &r3["methods"][1]["mean_return"]);
+    let (rpsp, frozen) = (
+        &r3["methods"][0]["mean_return"],
+        &r3["methods"][1]["mean_return"],
+    );
     assert_eq!(rpsp[0], methods[0]["mean_return"][0]);
     assert_ne!(rpsp[2], methods[0]["mean_return"][2]);
     assert_eq!(frozen, &methods[1]["mean_return"]);

@@ -655,7 +655,8 @@ mod tests {
         for t in &mut policy.theta {
             *t = rng.random_range(-0.5..0.5);
         }
-        let batch = rollout::sample(&mut env, &mut obs, &mut policy, 450, &mut rng, 3, 100).unwrap();
+        let batch =
+            rollout::sample(&mut env, &mut obs, &mut policy, 450, &mut rng, 3, 100).unwrap();
         assert!(batch.episodes.len() >= 2, "the batch spans episodes");
         let adv: Vec<f64> = (0..450).map(|_| rng.random_range(-1.0..1.0)).collect();
         let weight = 0.7;
@@ -688,8 +689,11 @@ mod tests {
                     policy.mean(&x, &mut mean);
                     let a = &batch.actions[r * d_a..(r + 1) * d_a];
                     pg -= adv[r] * policy::log_prob(a, &mean, policy.log_std());
-                    o.update(&traj.act[t * d_a..(t + 1) * d_a], &traj.obs[t * d_o..(t + 1) * d_o])
-                        .unwrap();
+                    o.update(
+                        &traj.act[t * d_a..(t + 1) * d_a],
+                        &traj.obs[t * d_o..(t + 1) * d_o],
+                    )
+                    .unwrap();
                 }
             }
             weight * pg / batch.rewards.len() as f64
