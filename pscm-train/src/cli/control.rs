@@ -63,8 +63,9 @@ pub struct ControlArgs {
     #[arg(long, default_value_t = 1)]
     pscm_steps: usize,
     /// Weight w of the policy-gradient loss in RPSP's PSCM update, L_pred + w·L_pg (0: the
-    /// prediction loss alone).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    /// prediction loss alone). The default, with the default learning rate, is the setting
+    /// chosen on the pendulum (README "Control").
+    #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
     pscm_policy_weight: f64,
     /// The PSCM's two-stage settings (and `--refine N` to refine it after the fit).
     #[command(flatten)]
