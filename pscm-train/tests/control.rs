@@ -169,6 +169,29 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
 }
 
 #[test]
+fn a_policy_weight_that_overflows_the_update_is_an_error_in_words() {
+    let mut args = SHORT.to_vec();
+    args.extend([
+        "--samples",
+        "400",
+        "--methods",
+        "rpsp",
+        "--pscm-policy-weight",
+        "1e308",
+        "--quiet",
+    ]);
+    let o = run(&args);
+    assert!(!o.status.success());
+    let said = stderr(&o);
+    assert!(
+        said.contains("iteration 0: the PSCM update's gradient is not finite")
+            && said.contains("lower --pscm-policy-weight")
+            && !said.contains("panicked"),
+        "{said}"
+    );
+}
+
+#[test]
 fn bad_settings_are_refused_before_any_work() {
     let cases: [(&[&str], &str); 6] = [
         (&["--methods", "rpsp,ppo"], "unknown method `ppo`"),

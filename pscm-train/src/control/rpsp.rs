@@ -234,6 +234,19 @@ pub enum ControlError {
     /// The PSCM's filter or update failed.
     #[error("the PSCM")]
     Pscm(#[from] pscm_core::Error),
+    /// The PSCM update's gradient overflowed; the model is left as it was.
+    #[error(
+        "iteration {iteration}: the PSCM update's gradient is not finite (--pscm-policy-weight \
+         {weight:?}, --pscm-learning-rate {learning_rate:?}): lower --pscm-policy-weight"
+    )]
+    UpdateOverflow {
+        /// Iteration.
+        iteration: usize,
+        /// The policy-gradient weight w.
+        weight: f64,
+        /// The Adam step.
+        learning_rate: f64,
+    },
 }
 
 impl Actor for MlpPolicy {
@@ -356,7 +369,8 @@ fn input_statistics(
 /// of a batch, `L_pg = −(1/N)·Σ_t A_t·log π(a_t | x_t)`, whose inputs x_t begin with the
 /// filter's q_t (the policy and the advantages A_t held fixed).
 pub struct PolicyLoss<'a> {
-    /// The policy (after this iteration's TRPO step).
+    /// The policy (after this iteration's TRPO step; its log π is taken without the
+    /// importance ratio π_new/π_old, which the KL bound keeps near 1).
     pub policy: &'a MlpPolicy,
     /// The batch it was sampled in (its inputs are the acting states).
     pub batch: &'a Batch,
@@ -430,7 +444,8 @@ pub fn pscm_objective(
 }
 
 /// One Adam step of the PSCM's W_ex, W_oo and q_0 on [`pscm_objective`]; returns the
-/// prediction loss before the step.
+/// prediction loss before the step, or `None` (the model untouched) when the gradient is
+/// not finite — a policy weight so large that w·∂L_pg overflows.
 fn update_pscm(
     model: &mut Model,
     batch: &[Trajectory],
@@ -438,19 +453,20 @@ fn update_pscm(
     stepper: &mut Stepper,
     learning_rate: f64,
     rcfg: &RefineConfig,
-) -> Result<f64, pscm_core::Error> {
+) -> Result<Option<f64>, pscm_core::Error> {
     let (loss, grad) = pscm_objective(model, batch, policy_loss, rcfg)?;
+    let norm = global_norm(grad.blocks().iter().map(|b| b.as_slice()));
+    if !norm.is_finite() {
+        return Ok(None);
+    }
     let mut params = Params::of(model);
-    let scale = clip_scale(
-        global_norm(grad.blocks().iter().map(|b| b.as_slice())),
-        rcfg.clip_norm,
-    );
+    let scale = clip_scale(norm, rcfg.clip_norm);
     let grads: Vec<&[f64]> = grad.blocks().iter().map(|b| b.as_slice()).collect();
     let mut blocks = params.blocks_mut();
     let mut views: Vec<&mut [f64]> = blocks.iter_mut().map(|b| b.as_mut_slice()).collect();
     stepper.step(&mut views, &grads, learning_rate, scale, &[]);
     params.store(model);
-    Ok(loss)
+    Ok(Some(loss))
 }
 
 /// Trains `method` in `env`; `progress(iteration, stats)` after each iteration.
@@ -578,7 +594,12 @@ pub fn train(
                         &mut stepper,
                         cfg.pscm_learning_rate,
                         &rcfg,
-                    )?;
+                    )?
+                    .ok_or(ControlError::UpdateOverflow {
+                        iteration,
+                        weight: cfg.pscm_policy_weight,
+                        learning_rate: cfg.pscm_learning_rate,
+                    })?;
                     loss.get_or_insert(l);
                 }
                 loss
