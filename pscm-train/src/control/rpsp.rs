@@ -408,6 +408,32 @@ impl PolicyLoss<'_> {
     }
 }
 
+/// What every Adam step of one iteration's PSCM update reads, prepared once: the batch's
+/// featurised sequences (the feature maps are not updated) and, with a policy loss, its
+/// ∂(w·L_pg)/∂q_t (from the recorded acting inputs, so also fixed within the iteration).
+pub struct UpdateBatch {
+    seqs: Vec<Sequence>,
+    adjoint: Option<Vec<Vec<f64>>>,
+}
+
+impl UpdateBatch {
+    /// Featurises `trajectories` with `model`'s maps and takes `policy_loss`'s adjoint.
+    pub fn new(
+        model: &Model,
+        trajectories: &[Trajectory],
+        policy_loss: Option<&PolicyLoss<'_>>,
+    ) -> UpdateBatch {
+        let d_o = model.dims.d_o;
+        UpdateBatch {
+            seqs: trajectories
+                .iter()
+                .map(|t| Sequence::new(model, &t.filter_input(d_o, model.config.increments)))
+                .collect(),
+            adjoint: policy_loss.map(|l| l.state_adjoint(model.dims.p)),
+        }
+    }
+}
+
 /// The PSCM update's objective on `batch`, `L_pred + w·L_pg`, and its gradient in W_ex,
 /// W_oo and q_0 (W_h's is zero: the update moves the filter, as ALGORITHM.md §9 says).
 /// L_pred is the k-step prediction loss (ALGORITHM.md §7); L_pg ([`PolicyLoss`]) reaches
@@ -415,20 +441,14 @@ impl PolicyLoss<'_> {
 /// Returns (L_pred, gradient).
 pub fn pscm_objective(
     model: &Model,
-    trajectories: &[Trajectory],
-    policy_loss: Option<&PolicyLoss<'_>>,
+    batch: &UpdateBatch,
     rcfg: &RefineConfig,
 ) -> Result<(f64, Params), pscm_core::Error> {
-    let d_o = model.dims.d_o;
-    let seqs: Vec<Sequence> = trajectories
-        .iter()
-        .map(|t| Sequence::new(model, &t.filter_input(d_o, model.config.increments)))
-        .collect();
-    let refs: Vec<&Sequence> = seqs.iter().collect();
+    let refs: Vec<&Sequence> = batch.seqs.iter().collect();
     let params = Params::of(model);
     let mut grad = params.zeros_like();
-    let adjoint = policy_loss.map(|l| l.state_adjoint(model.dims.p));
-    let views: Option<Vec<&[f64]>> = adjoint
+    let views: Option<Vec<&[f64]>> = batch
+        .adjoint
         .as_ref()
         .map(|a| a.iter().map(|v| v.as_slice()).collect());
     let loss = refine::loss_and_grad_with_state_adjoint(
@@ -448,13 +468,12 @@ pub fn pscm_objective(
 /// not finite — a policy weight so large that w·∂L_pg overflows.
 fn update_pscm(
     model: &mut Model,
-    batch: &[Trajectory],
-    policy_loss: Option<&PolicyLoss<'_>>,
+    batch: &UpdateBatch,
     stepper: &mut Stepper,
     learning_rate: f64,
     rcfg: &RefineConfig,
 ) -> Result<Option<f64>, pscm_core::Error> {
-    let (loss, grad) = pscm_objective(model, batch, policy_loss, rcfg)?;
+    let (loss, grad) = pscm_objective(model, batch, rcfg)?;
     let norm = global_norm(grad.blocks().iter().map(|b| b.as_slice()));
     if !norm.is_finite() {
         return Ok(None);
@@ -585,21 +604,15 @@ pub fn train(
                     advantages: &adv,
                     weight: cfg.pscm_policy_weight,
                 });
+                let prepared = UpdateBatch::new(m, &batch.trajectories, policy_loss.as_ref());
                 let mut loss = None;
                 for _ in 0..cfg.pscm_steps {
-                    let l = update_pscm(
-                        m,
-                        &batch.trajectories,
-                        policy_loss.as_ref(),
-                        &mut stepper,
-                        cfg.pscm_learning_rate,
-                        &rcfg,
-                    )?
-                    .ok_or(ControlError::UpdateOverflow {
-                        iteration,
-                        weight: cfg.pscm_policy_weight,
-                        learning_rate: cfg.pscm_learning_rate,
-                    })?;
+                    let l = update_pscm(m, &prepared, &mut stepper, cfg.pscm_learning_rate, &rcfg)?
+                        .ok_or(ControlError::UpdateOverflow {
+                            iteration,
+                            weight: cfg.pscm_policy_weight,
+                            learning_rate: cfg.pscm_learning_rate,
+                        })?;
                     loss.get_or_insert(l);
                 }
                 loss
@@ -691,8 +704,9 @@ mod tests {
             burn_in: 1,
             ..RefineConfig::default()
         };
-        let (_, with) = pscm_objective(&model, &batch.trajectories, Some(&loss), &rcfg).unwrap();
-        let (_, without) = pscm_objective(&model, &batch.trajectories, None, &rcfg).unwrap();
+        let prepared = |l| UpdateBatch::new(&model, &batch.trajectories, l);
+        let (_, with) = pscm_objective(&model, &prepared(Some(&loss)), &rcfg).unwrap();
+        let (_, without) = pscm_objective(&model, &prepared(None), &rcfg).unwrap();
         assert!(with.w_h.iter().all(|&g| g == 0.0));
         // The policy term's share: w·∂L_pg/∂(W_ex, W_oo, q_0). (L_pred's gradient is
         // checked in `refine`.) L_pg = −(1/N)·Σ A_t·log π(a_t | x_t(model)).
