@@ -6,7 +6,7 @@
 //! `U_X` (2D×p) keeps the top-p left singular vectors of the training features.
 //! `z` is never stored: each frequency's cos/sin is folded into `φ` as soon as it is computed.
 
-use crate::{Error, Real, Tensor};
+use crate::{Error, Real, Storage, Tensor};
 
 /// Largest input dimension a feature map takes (the standardised input lives on the stack).
 pub const MAX_FEATURE_INPUT: usize = 128;
@@ -79,12 +79,116 @@ impl FeatureMapRef<'_> {
         out.iter_mut().for_each(|v| *v = S::ZERO);
         let n_freq = self.num_freqs();
         let r = S::ONE / S::from_f64(n_freq as f64).sqrt();
+        if let (Storage::F64(freqs), Storage::F64(proj)) = (self.freqs.storage, self.proj.storage)
+            && freqs.len() == self.freqs.len()
+            && proj.len() == self.proj.len()
+        {
+            apply_f64(
+                s,
+                freqs,
+                proj,
+                n_freq,
+                self.freqs.cols,
+                self.proj.cols,
+                r,
+                out,
+            );
+        } else {
+            self.accumulate(s, r, out);
+        }
+    }
+
+    /// `out += Σ_j r·(cos(ω_jᵀs)·U[j, :] + sin(ω_jᵀs)·U[D+j, :])` through the row kernels
+    /// of any storage.
+    fn accumulate<S: Real>(&self, s: &[S], r: S, out: &mut [S]) {
+        let n_freq = self.num_freqs();
         for j in 0..n_freq {
             // u_j = ω_jᵀ s;  φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :])
             let u = self.freqs.dot_row(j, 0, s);
             let (sin, cos) = u.sin_cos();
             self.proj.axpy_row(j, cos * r, out);
             self.proj.axpy_row(n_freq + j, sin * r, out);
+        }
+    }
+}
+
+/// [`FeatureMapRef::apply`]'s loop over frequencies for weights in host `f64` memory (the
+/// trainer's maps): the very operations of the generic loop, in the same order, so the same
+/// bits (tested), for tensors whose storage holds all their elements (a short one takes the
+/// generic loop), with the rows sliced once per frequency instead of matched per element
+/// kind in every row kernel — the features are most of the host filter's time.
+#[allow(clippy::too_many_arguments)]
+fn apply_f64<S: Real>(
+    s: &[S],
+    freqs: &[f64],
+    proj: &[f64],
+    n_freq: usize,
+    freq_cols: usize,
+    p: usize,
+    r: S,
+    out: &mut [S],
+) {
+    fn row(data: &[f64], r: usize, cols: usize, n: usize) -> &[f64] {
+        let start = r.saturating_mul(cols);
+        data.get(start..start.saturating_add(n)).unwrap_or(&[])
+    }
+    let n = s.len().min(freq_cols);
+    for j in 0..n_freq {
+        // u_j = ω_jᵀ s
+        let mut u = S::ZERO;
+        for (&sc, &w) in s.iter().zip(row(freqs, j, freq_cols, n)) {
+            u += sc * S::from_f64(w);
+        }
+        let (sin, cos) = u.sin_cos();
+        // φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :]), element by element.
+        let (a, b) = (cos * r, sin * r);
+        let (uc, us) = (row(proj, j, p, p), row(proj, n_freq + j, p, p));
+        for (o, (&wc, &ws)) in out.iter_mut().zip(uc.iter().zip(us)) {
+            *o += a * S::from_f64(wc);
+            *o += b * S::from_f64(ws);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::standard_normal;
+
+    const D_IN: usize = 3;
+    const N_FREQ: usize = 57;
+    const P: usize = 7;
+
+    fn draw<const N: usize>(stream: u64) -> [f64; N] {
+        core::array::from_fn(|i| standard_normal(3, stream, i as u64))
+    }
+
+    /// The f64 loop is a speed-up only: the same bits as the row kernels, in f64 and f32.
+    #[test]
+    fn the_f64_loop_has_the_bits_of_the_row_kernels() {
+        let (offset, inv_scale) = (draw::<D_IN>(1), draw::<D_IN>(2));
+        let freqs = draw::<{ N_FREQ * D_IN }>(3);
+        let proj = draw::<{ 2 * N_FREQ * P }>(4);
+        let map = FeatureMapRef {
+            offset: Tensor::vector(&offset),
+            inv_scale: Tensor::vector(&inv_scale),
+            freqs: Tensor::f64(&freqs, N_FREQ, D_IN),
+            proj: Tensor::f64(&proj, 2 * N_FREQ, P),
+        };
+        for k in 0..200u64 {
+            let x: [f64; D_IN] = core::array::from_fn(|i| 3.0 * standard_normal(5, k, i as u64));
+            let s: [f64; D_IN] = core::array::from_fn(|i| (x[i] - offset[i]) * inv_scale[i]);
+            let (mut fast, mut rows) = ([0.0f64; P], [0.0f64; P]);
+            map.apply(&x, &mut fast);
+            map.accumulate(&s, 1.0 / libm::sqrt(N_FREQ as f64), &mut rows);
+            assert_eq!(fast.map(f64::to_bits), rows.map(f64::to_bits), "x = {x:?}");
+            let x32 = x.map(|v| v as f32);
+            let s32: [f32; D_IN] =
+                core::array::from_fn(|i| (x32[i] - offset[i] as f32) * inv_scale[i] as f32);
+            let (mut fast, mut rows) = ([0.0f32; P], [0.0f32; P]);
+            map.apply(&x32, &mut fast);
+            map.accumulate(&s32, 1.0 / libm::sqrtf(N_FREQ as f32), &mut rows);
+            assert_eq!(fast.map(f32::to_bits), rows.map(f32::to_bits), "x = {x:?}");
         }
     }
 }

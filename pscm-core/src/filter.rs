@@ -96,12 +96,9 @@ impl<S: Real, const P: usize, const W: usize> State<S, P, W> {
     }
 }
 
-/// Checks an input vector's length and finiteness.
-pub(crate) fn check_input<S: Real>(
-    input: &'static str,
-    x: &[S],
-    expected: usize,
-) -> Result<(), Error> {
+/// Checks an input vector's length and finiteness (`input` names it in the error): what
+/// [`step`] checks of its action and observation.
+pub fn check_input<S: Real>(input: &'static str, x: &[S], expected: usize) -> Result<(), Error> {
     if x.len() != expected {
         return Err(Error::InputLength {
             input,
@@ -128,7 +125,8 @@ fn zero<S: Real>(x: &mut [S]) {
     x.iter_mut().for_each(|v| *v = S::ZERO);
 }
 
-/// One filter update `q ← f(q, a_t, o_t)` (ALGORITHM.md §5), in the precision `S`.
+/// One filter update `q ← f(q, a_t, o_t)` (ALGORITHM.md §5), in the precision `S`:
+/// the features φa = φ_a(a_t), φo = φ_o(o_t), then [`step_features`]'s update.
 ///
 /// On any error (bad input, singular solve, non-finite result) `q` is left exactly as it was.
 pub fn step<S: Real, const P: usize, const W: usize>(
@@ -141,33 +139,81 @@ pub fn step<S: Real, const P: usize, const W: usize>(
     let m = model.parts();
     check_input("action", action, d.d_a)?;
     check_input("observation", obs, d.d_o)?;
-    if state.len != d.p {
-        return Err(Error::InputLength {
-            input: "state",
-            expected: d.p,
-            found: state.len,
-        });
-    }
-    State::<S, P, W>::check_capacity(model)?;
+    check_state(model, state)?;
     let State {
         q: q_store,
         scratch,
         ..
     } = state;
-    let q = &q_store[..d.p];
-    let [r1, r2, r3] = d.step_regions();
     let mut buf = &mut scratch[..d.step_scratch()];
-    let (reg1, reg2, c) = (take(&mut buf, r1), take(&mut buf, r2), take(&mut buf, r3));
     let phi_a = take(&mut buf, d.p_a);
     let phi_o = take(&mut buf, d.p_o);
+    // φa = φ_a(a_t), φo = φ_o(o_t)
+    m.act_map.apply(action, phi_a);
+    m.obs_map.apply(obs, phi_o);
+    update(model, q_store, buf, phi_a, phi_o)
+}
+
+/// The filter update of [`step`] from features the caller has already computed,
+/// `phi_a = φ_a(a_t)` (length `p_a`) and `phi_o = φ_o(o_t)` (length `p_o`), with the
+/// model's own maps: the same bits as [`step`] on `(a_t, o_t)`. A host that keeps the
+/// features of what it filtered (RPSP's PSCM update re-reads them) computes them once.
+///
+/// On any error `q` is left exactly as it was.
+pub fn step_features<S: Real, const P: usize, const W: usize>(
+    model: &ModelRef<'_>,
+    state: &mut State<S, P, W>,
+    phi_a: &[S],
+    phi_o: &[S],
+) -> Result<(), Error> {
+    let d = model.dims();
+    check_input("action features", phi_a, d.p_a)?;
+    check_input("observation features", phi_o, d.p_o)?;
+    check_state(model, state)?;
+    let State {
+        q: q_store,
+        scratch,
+        ..
+    } = state;
+    let buf = &mut scratch[d.p_a + d.p_o..d.step_scratch()];
+    update(model, q_store, buf, phi_a, phi_o)
+}
+
+/// Errors unless `state` was made for `model` and `model` fits its capacities.
+fn check_state<S: Real, const P: usize, const W: usize>(
+    model: &ModelRef<'_>,
+    state: &State<S, P, W>,
+) -> Result<(), Error> {
+    let p = model.dims().p;
+    if state.len != p {
+        return Err(Error::InputLength {
+            input: "state",
+            expected: p,
+            found: state.len,
+        });
+    }
+    State::<S, P, W>::check_capacity(model)
+}
+
+/// Steps 1–6 of §5 on `q_store[..p]` given φa and φo; `scratch` holds the three regions and
+/// the vectors c, v, one row of A·C and q' (`step_scratch() − p_a − p_o` elements).
+fn update<S: Real>(
+    model: &ModelRef<'_>,
+    q_store: &mut [S],
+    scratch: &mut [S],
+    phi_a: &[S],
+    phi_o: &[S],
+) -> Result<(), Error> {
+    let d = model.dims();
+    let m = model.parts();
+    let q = &q_store[..d.p];
+    let [r1, r2, r3] = d.step_regions();
+    let mut buf = scratch;
+    let (reg1, reg2, c) = (take(&mut buf, r1), take(&mut buf, r2), take(&mut buf, r3));
     let c_vec = take(&mut buf, d.p_oo);
     let v = take(&mut buf, d.p_o);
     let ac_row = take(&mut buf, d.p_fa);
     let q_next = take(&mut buf, d.p);
-
-    // φa = φ_a(a_t), φo = φ_o(o_t)
-    m.act_map.apply(action, phi_a);
-    m.obs_map.apply(obs, phi_o);
 
     // 1. C_ξ = mat(W_exᵀq) ∈ R^{p_ξo×p_ξa}                                      [R1]
     let c_xi = &mut reg1[..d.p_xo * d.p_xa];

@@ -38,7 +38,7 @@ pub use error::Error;
 pub use features::FeatureMapRef;
 #[cfg(feature = "host")]
 pub use filter::HostState;
-pub use filter::{State, step};
+pub use filter::{State, step, step_features};
 pub use forecast::forecast;
 pub use model::{Dims, ModelRef};
 pub use policy::{PolicyRef, act, act_sampled};

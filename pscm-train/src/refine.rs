@@ -145,6 +145,7 @@ impl Params {
 }
 
 /// One trajectory, featurised once: the fixed inputs of every step and loss term.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Sequence {
     len: usize,
     /// φ_a(a_t), `T×p_a`.
@@ -160,26 +161,53 @@ pub struct Sequence {
 impl Sequence {
     /// Featurises a trajectory with the model's (fixed) feature maps.
     pub fn new(m: &Model, t: &Trajectory) -> Sequence {
+        Self::with_filter_features(m, t, None)
+    }
+
+    /// [`Sequence::new`] given the features the model's filter already took along `t`,
+    /// `φ_a(a_t)` (`T×p_a`) and `φ_o(o_t)` (`T×p_o`), as a recording filter keeps them:
+    /// only ψa and the targets are computed. Features of other lengths than `t`'s are not
+    /// these, and are computed afresh.
+    pub fn with_features(m: &Model, t: &Trajectory, phi_a: Vec<f64>, phi_o: Vec<f64>) -> Sequence {
+        Self::with_filter_features(m, t, Some((phi_a, phi_o)))
+    }
+
+    /// The filter's features φ_a(a_t), φ_o(o_t), row-major.
+    pub fn filter_features(&self) -> (&[f64], &[f64]) {
+        (&self.phi_a, &self.phi_o)
+    }
+
+    fn with_filter_features(
+        m: &Model,
+        t: &Trajectory,
+        features: Option<(Vec<f64>, Vec<f64>)>,
+    ) -> Sequence {
         let d = m.dims;
         let len = t.len(d.d_o);
         let core = m.as_core().expect("a trained model is consistent");
         let parts = core.parts();
+        let given = features.filter(|(a, o)| a.len() == len * d.p_a && o.len() == len * d.p_o);
+        let computed = given.is_none();
+        let (phi_a, phi_o) =
+            given.unwrap_or_else(|| (vec![0.0; len * d.p_a], vec![0.0; len * d.p_o]));
         let mut s = Sequence {
             len,
-            phi_a: vec![0.0; len * d.p_a],
-            phi_o: vec![0.0; len * d.p_o],
+            phi_a,
+            phi_o,
             psi_a: vec![0.0; len * d.p_fa],
             target: vec![0.0; len * d.k * d.d_o],
         };
         for i in 0..len {
-            parts.act_map.apply(
-                &t.act[i * d.d_a..(i + 1) * d.d_a],
-                &mut s.phi_a[i * d.p_a..(i + 1) * d.p_a],
-            );
-            parts.obs_map.apply(
-                &t.obs[i * d.d_o..(i + 1) * d.d_o],
-                &mut s.phi_o[i * d.p_o..(i + 1) * d.p_o],
-            );
+            if computed {
+                parts.act_map.apply(
+                    &t.act[i * d.d_a..(i + 1) * d.d_a],
+                    &mut s.phi_a[i * d.p_a..(i + 1) * d.p_a],
+                );
+                parts.obs_map.apply(
+                    &t.obs[i * d.d_o..(i + 1) * d.d_o],
+                    &mut s.phi_o[i * d.p_o..(i + 1) * d.p_o],
+                );
+            }
             if i + d.k <= len {
                 parts.fut_act_map.apply(
                     &t.act[i * d.d_a..(i + d.k) * d.d_a],

@@ -1,7 +1,7 @@
 //! Train on the host, filter and forecast on the core: quality on the paper's benchmark and
 //! on generated data, exact save/load, and the core's refusal of bad samples.
 
-use pscm_core::{Error, State, forecast, step};
+use pscm_core::{Error, State, forecast, step, step_features};
 use pscm_train::baselines::LastObs;
 use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::Dataset;
@@ -184,6 +184,46 @@ fn core_rejects_bad_samples_and_keeps_the_state() {
             ..
         })
     ));
+}
+
+#[test]
+fn step_from_features_is_step_bit_for_bit_and_refuses_bad_features() {
+    // The host filters with features it keeps (RPSP's update re-reads them): step_features
+    // on φ_a(a_t), φ_o(o_t) must be step on (a_t, o_t), to the bit.
+    let (ds, m) = small_model();
+    let core = m.as_core().unwrap();
+    let d = core.dims();
+    let mut whole: SmallState<f64> = State::initial(&core).unwrap();
+    let mut split: SmallState<f64> = State::initial(&core).unwrap();
+    let (mut phi_a, mut phi_o) = (vec![0.0; d.p_a], vec![0.0; d.p_o]);
+    let t = &ds.trajectories[3];
+    for i in 0..t.obs.len() {
+        step(&core, &mut whole, &t.act[i..i + 1], &t.obs[i..i + 1]).unwrap();
+        core.parts().act_map.apply(&t.act[i..i + 1], &mut phi_a);
+        core.parts().obs_map.apply(&t.obs[i..i + 1], &mut phi_o);
+        step_features(&core, &mut split, &phi_a, &phi_o).unwrap();
+        let bits =
+            |s: &SmallState<f64>| s.as_slice().iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&whole), bits(&split), "step {i}");
+    }
+    let q_before = split.as_slice().to_vec();
+    assert_eq!(
+        step_features(&core, &mut split, &phi_a[1..], &phi_o),
+        Err(Error::InputLength {
+            input: "action features",
+            expected: d.p_a,
+            found: d.p_a - 1
+        })
+    );
+    phi_o[2] = f64::NAN;
+    assert_eq!(
+        step_features(&core, &mut split, &phi_a, &phi_o),
+        Err(Error::NonFinite {
+            input: "observation features",
+            index: 2
+        })
+    );
+    assert_eq!(split.as_slice(), &q_before[..]);
 }
 
 #[test]

@@ -9,6 +9,7 @@
 //!   recurrent policy.
 
 use crate::model::Model;
+use pscm_core::filter::check_input;
 use pscm_core::{HostState, ModelRef};
 
 /// Turns the history of an episode into policy inputs.
@@ -117,6 +118,10 @@ impl Observer for Recent {
 /// The PSCM's predictive state, `q_{t+1} = f(q_t, a_t, o_t)` by `pscm_core::step` in f64
 /// (ALGORITHM.md §5), from q_0 at each episode start. A model of increments is fed
 /// `o_t − o_{t−1}` (0 at the first step, as [`crate::data::Trajectory::increments`]).
+///
+/// It computes the features φ_a(a_t), φ_o(o_t) itself and updates by
+/// `pscm_core::step_features` (the same bits as `step`), so that a [`PscmState::recording`]
+/// filter can keep them for the PSCM update, which would otherwise compute them again.
 pub struct PscmState<'a> {
     core: ModelRef<'a>,
     state: Box<HostState>,
@@ -126,6 +131,21 @@ pub struct PscmState<'a> {
     last: Vec<f64>,
     delta: Vec<f64>,
     first: bool,
+    /// φ_a(a_t), φ_o(o_t) of the current step.
+    phi_a: Vec<f64>,
+    phi_o: Vec<f64>,
+    /// The features of every step, one entry per episode begun (when recording).
+    recorded: Option<Vec<FilterFeatures>>,
+}
+
+/// The features one episode's filter took: φ_a(a_t) (`T×p_a`) and φ_o(o_t) (`T×p_o`, of
+/// the increments for a model of increments), row t for the update by (a_t, o_t).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FilterFeatures {
+    /// φ_a(a_t), row-major.
+    pub phi_a: Vec<f64>,
+    /// φ_o(o_t), row-major.
+    pub phi_o: Vec<f64>,
 }
 
 impl<'a> PscmState<'a> {
@@ -142,7 +162,25 @@ impl<'a> PscmState<'a> {
             last: vec![0.0; 2 * d_o],
             delta: vec![0.0; d_o],
             first: true,
+            phi_a: vec![0.0; core.dims().p_a],
+            phi_o: vec![0.0; core.dims().p_o],
+            recorded: None,
         })
+    }
+
+    /// The same filter, keeping the features of every step it takes ([`Self::take_recorded`]).
+    pub fn recording(mut self) -> Self {
+        self.recorded = Some(Vec::new());
+        self
+    }
+
+    /// The features recorded since the last call, one entry per episode begun, in order
+    /// (empty when not recording).
+    pub fn take_recorded(&mut self) -> Vec<FilterFeatures> {
+        self.recorded
+            .as_mut()
+            .map(std::mem::take)
+            .unwrap_or_default()
     }
 
     fn d_o(&self) -> usize {
@@ -178,6 +216,9 @@ impl Observer for PscmState<'_> {
         self.last[..d_o].copy_from_slice(o);
         self.last[d_o..].copy_from_slice(o);
         self.first = true;
+        if let Some(r) = &mut self.recorded {
+            r.push(FilterFeatures::default());
+        }
         Ok(())
     }
     fn input(&self, out: &mut [f64]) {
@@ -193,7 +234,10 @@ impl Observer for PscmState<'_> {
         out[p..].copy_from_slice(&self.last[..self.d_o()]);
     }
     fn update(&mut self, a: &[f64], o: &[f64]) -> Result<(), pscm_core::Error> {
-        let d_o = self.d_o();
+        let d = self.core.dims();
+        let d_o = d.d_o;
+        check_input("action", a, d.d_a)?;
+        check_input("observation", o, d_o)?;
         let fed = if self.core.parts().increments {
             if self.first {
                 self.delta.iter_mut().for_each(|x| *x = 0.0);
@@ -206,7 +250,15 @@ impl Observer for PscmState<'_> {
         } else {
             o
         };
-        pscm_core::step(&self.core, &mut *self.state, a, fed)?;
+        // φa = φ_a(a_t), φo = φ_o(o_t), then the update: `pscm_core::step`, in two parts.
+        let parts = self.core.parts();
+        parts.act_map.apply(a, &mut self.phi_a);
+        parts.obs_map.apply(fed, &mut self.phi_o);
+        pscm_core::step_features(&self.core, &mut *self.state, &self.phi_a, &self.phi_o)?;
+        if let Some(episode) = self.recorded.as_mut().and_then(|r| r.last_mut()) {
+            episode.phi_a.extend_from_slice(&self.phi_a);
+            episode.phi_o.extend_from_slice(&self.phi_o);
+        }
         self.first = false;
         self.last.copy_within(0..d_o, d_o);
         self.last[..d_o].copy_from_slice(o);

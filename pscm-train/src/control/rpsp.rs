@@ -16,7 +16,7 @@ use super::advantage::{Discount, LinearBaseline, gae, returns_to_go};
 use super::env::Env;
 use super::explore::{self, CollectConfig, CollectError, Exploration};
 use super::gru_policy::GruPolicy;
-use super::observe::{Observer, PscmState, Recent, Window};
+use super::observe::{FilterFeatures, Observer, PscmState, Recent, Window};
 use super::policy::MlpPolicy;
 use super::rollout::{self, Actor, Batch, RolloutError};
 use super::trpo::{self, TrpoConfig};
@@ -417,17 +417,29 @@ pub struct UpdateBatch {
 }
 
 impl UpdateBatch {
-    /// Featurises `trajectories` with `model`'s maps and takes `policy_loss`'s adjoint.
+    /// Featurises `trajectories` with `model`'s maps — reusing `filtered`, the features
+    /// `model`'s filter took along them while acting (one entry per trajectory), where given —
+    /// and takes `policy_loss`'s adjoint.
     pub fn new(
         model: &Model,
         trajectories: &[Trajectory],
+        filtered: Option<Vec<FilterFeatures>>,
         policy_loss: Option<&PolicyLoss<'_>>,
     ) -> UpdateBatch {
         let d_o = model.dims.d_o;
+        let mut filtered = filtered
+            .filter(|f| f.len() == trajectories.len())
+            .map(Vec::into_iter);
         UpdateBatch {
             seqs: trajectories
                 .iter()
-                .map(|t| Sequence::new(model, &t.filter_input(d_o, model.config.increments)))
+                .map(|t| {
+                    let fed = t.filter_input(d_o, model.config.increments);
+                    match filtered.as_mut().and_then(Iterator::next) {
+                        Some(f) => Sequence::with_features(model, &fed, f.phi_a, f.phi_o),
+                        None => Sequence::new(model, &fed),
+                    }
+                })
                 .collect(),
             adjoint: policy_loss.map(|l| l.state_adjoint(model.dims.p)),
         }
@@ -564,22 +576,37 @@ pub fn train(
     let mut range = model.as_ref().map(ObservedRange::of);
     let iterations_start = Instant::now();
     for iteration in 0..cfg.iterations {
-        let batch: Batch = {
-            let mut obs = observer(method, model.as_ref(), cfg.policy_input, d_o, d_a)?;
+        // RPSP's filter keeps the features it takes, for the PSCM update.
+        let (batch, filtered): (Batch, Option<Vec<FilterFeatures>>) = {
+            let mut recording = match (method, &model) {
+                (Method::Rpsp, Some(m)) => {
+                    Some(PscmState::new(m, cfg.policy_input == PolicyInput::StateObs)?.recording())
+                }
+                _ => None,
+            };
+            let mut other: Box<dyn Observer>;
+            let obs: &mut dyn Observer = match &mut recording {
+                Some(r) => r,
+                None => {
+                    other = observer(method, model.as_ref(), cfg.policy_input, d_o, d_a)?;
+                    &mut *other
+                }
+            };
             let actor: &mut dyn Actor = match &mut policy {
                 TrainedPolicy::Mlp(p) => p,
                 TrainedPolicy::Gru(p) => p,
             };
-            rollout::sample(
+            let batch = rollout::sample(
                 env,
-                &mut *obs,
+                obs,
                 actor,
                 cfg.samples,
                 &mut act_rng,
                 cfg.seed,
                 episode,
             )
-            .map_err(|source| ControlError::Rollout { iteration, source })?
+            .map_err(|source| ControlError::Rollout { iteration, source })?;
+            (batch, recording.map(|mut r| r.take_recorded()))
         };
         episode += batch.episodes.len() as u64;
         let values = baseline.predict(&batch.values, batch.value_dim, &batch.tau);
@@ -604,7 +631,8 @@ pub fn train(
                     advantages: &adv,
                     weight: cfg.pscm_policy_weight,
                 });
-                let prepared = UpdateBatch::new(m, &batch.trajectories, policy_loss.as_ref());
+                let prepared =
+                    UpdateBatch::new(m, &batch.trajectories, filtered, policy_loss.as_ref());
                 let mut loss = None;
                 for _ in 0..cfg.pscm_steps {
                     let l = update_pscm(m, &prepared, &mut stepper, cfg.pscm_learning_rate, &rcfg)?
@@ -656,8 +684,8 @@ mod tests {
     /// The policy term of the PSCM update's gradient, w·∂L_pg, against central finite
     /// differences, where L_pg is evaluated by re-filtering the batch with the perturbed PSCM (the core's
     /// filter, as the policy acts) and scoring the recorded actions under the policy.
-    #[test]
-    fn the_policy_term_of_the_pscm_gradient_matches_finite_differences() {
+    /// A pendulum and a small PSCM of it (of increments or not) from a short exploration.
+    fn small_pendulum_model(increments: bool) -> (Env, Model) {
         let mut env = Env::new(Box::new(Pendulum::default()), None).unwrap();
         let (d_o, d_a) = (env.spec().obs_dim, env.spec().act_dim);
         let explored = explore::collect(
@@ -679,9 +707,50 @@ mod tests {
             past: 3,
             horizon: 2,
             seed: 3,
+            increments,
             ..Config::default()
         };
         let model = learn::fit(&refs, d_o, d_a, &pscm, &|_| {}).unwrap();
+        (env, model)
+    }
+
+    /// The PSCM update reuses the features its filter took while acting: the sequences it
+    /// builds from them are the ones it would featurise afresh, to the bit, for a model of
+    /// observations and one of increments, across episodes and the batch's cut last one.
+    #[test]
+    fn the_update_reuses_the_acting_filter_s_features_bit_for_bit() {
+        for increments in [false, true] {
+            let (mut env, model) = small_pendulum_model(increments);
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            let mut obs = PscmState::new(&model, false).unwrap().recording();
+            let n_in = obs.input_dim();
+            let mut policy = MlpPolicy::new(n_in, 4, 1, vec![0.0; n_in], vec![1.0; n_in], || 0.1);
+            let batch =
+                rollout::sample(&mut env, &mut obs, &mut policy, 450, &mut rng, 3, 100).unwrap();
+            let recorded = obs.take_recorded();
+            assert_eq!(recorded.len(), batch.trajectories.len());
+            assert!(batch.trajectories.len() >= 2, "the batch spans episodes");
+            assert!(obs.take_recorded().is_empty(), "taken once");
+            let reused = UpdateBatch::new(&model, &batch.trajectories, Some(recorded), None);
+            let fresh = UpdateBatch::new(&model, &batch.trajectories, None, None);
+            let bits = |u: &UpdateBatch| -> Vec<Vec<u64>> {
+                u.seqs
+                    .iter()
+                    .map(|s| {
+                        let (a, o) = s.filter_features();
+                        a.iter().chain(o).map(|x| x.to_bits()).collect()
+                    })
+                    .collect()
+            };
+            assert_eq!(bits(&reused), bits(&fresh), "increments: {increments}");
+            assert_eq!(reused.seqs, fresh.seqs);
+        }
+    }
+
+    #[test]
+    fn the_policy_term_of_the_pscm_gradient_matches_finite_differences() {
+        let (mut env, model) = small_pendulum_model(false);
+        let (d_o, d_a) = (env.spec().obs_dim, env.spec().act_dim);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let mut obs = PscmState::new(&model, true).unwrap();
         let n_in = obs.input_dim();
@@ -704,7 +773,7 @@ mod tests {
             burn_in: 1,
             ..RefineConfig::default()
         };
-        let prepared = |l| UpdateBatch::new(&model, &batch.trajectories, l);
+        let prepared = |l| UpdateBatch::new(&model, &batch.trajectories, None, l);
         let (_, with) = pscm_objective(&model, &prepared(Some(&loss)), &rcfg).unwrap();
         let (_, without) = pscm_objective(&model, &prepared(None), &rcfg).unwrap();
         assert!(with.w_h.iter().all(|&g| g == 0.0));
