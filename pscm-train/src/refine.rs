@@ -271,7 +271,14 @@ struct Tape {
     a: Vec<f64>,
 }
 
+/// `v` as `n` zeros, reusing its allocation.
+fn zeroed(v: &mut Vec<f64>, n: usize) {
+    v.clear();
+    v.resize(n, 0.0);
+}
+
 /// One step of the filter (ALGORITHM.md §5) keeping its intermediates; returns q_{t+1}.
+#[cfg(test)]
 fn forward_step(
     f: &Fixed<'_>,
     p: &Params,
@@ -280,18 +287,37 @@ fn forward_step(
     phi_o: &[f64],
     tape: &mut Tape,
 ) -> Result<Vec<f64>, pscm_core::Error> {
+    let mut q_next = Vec::new();
+    forward_step_into(f, p, q, phi_a, phi_o, tape, &mut Vec::new(), &mut q_next)?;
+    Ok(q_next)
+}
+
+/// [`forward_step`] into buffers the caller keeps (`c_vec` is scratch), so a sweep over a
+/// batch allocates nothing per step: q_{t+1} into `q_next`.
+#[allow(clippy::too_many_arguments)]
+fn forward_step_into(
+    f: &Fixed<'_>,
+    p: &Params,
+    q: &[f64],
+    phi_a: &[f64],
+    phi_o: &[f64],
+    tape: &mut Tape,
+    c_vec: &mut Vec<f64>,
+    q_next: &mut Vec<f64>,
+) -> Result<(), pscm_core::Error> {
     let d = f.d;
-    tape.q = q.to_vec();
+    tape.q.clear();
+    tape.q.extend_from_slice(q);
     // 1. C_ξ = mat(W_exᵀq)
     let n_ex = d.p_xo * d.p_xa;
-    tape.c_xi = vec![0.0; n_ex];
+    zeroed(&mut tape.c_xi, n_ex);
     for (s, &qs) in q.iter().enumerate() {
         for (x, &w) in tape.c_xi.iter_mut().zip(&p.w_ex[s * n_ex..(s + 1) * n_ex]) {
             *x += qs * w;
         }
     }
     // 2. B[e, j] = Σ_i φa_i·U_ξa[(i, j), e];  C = C_ξ·B
-    tape.b = vec![0.0; d.p_xa * d.p_fa];
+    zeroed(&mut tape.b, d.p_xa * d.p_fa);
     for i in 0..d.p_a {
         for j in 0..d.p_fa {
             let row = &f.u_xa[(i * d.p_fa + j) * d.p_xa..(i * d.p_fa + j + 1) * d.p_xa];
@@ -300,7 +326,7 @@ fn forward_step(
             }
         }
     }
-    tape.c = vec![0.0; d.p_xo * d.p_fa];
+    zeroed(&mut tape.c, d.p_xo * d.p_fa);
     for r in 0..d.p_xo {
         for e in 0..d.p_xa {
             let w = tape.c_xi[r * d.p_xa + e];
@@ -311,7 +337,7 @@ fn forward_step(
     }
     // 3. c_r = Σ_s q_s·(W_oo[s, (r, :)]·φa);  C_oo = mat(U_oo·c)
     let n_oo = d.p_oo * d.p_a;
-    let mut c_vec = vec![0.0; d.p_oo];
+    zeroed(c_vec, d.p_oo);
     for (s, &qs) in q.iter().enumerate() {
         let row = &p.w_oo[s * n_oo..(s + 1) * n_oo];
         for r in 0..d.p_oo {
@@ -320,35 +346,31 @@ fn forward_step(
         }
     }
     let n = d.p_o;
-    tape.c_oo = (0..n * n)
-        .map(|jl| {
-            (0..d.p_oo)
-                .map(|r| f.u_oo[jl * d.p_oo + r] * c_vec[r])
-                .sum()
-        })
-        .collect();
+    zeroed(&mut tape.c_oo, n * n);
+    for (jl, x) in tape.c_oo.iter_mut().enumerate() {
+        *x = (0..d.p_oo)
+            .map(|r| f.u_oo[jl * d.p_oo + r] * c_vec[r])
+            .sum();
+    }
     // 4. v = (C_ooᵀC_oo + λI)⁻¹·C_ooᵀφo
-    let mut g = vec![0.0; n * n];
-    let mut v = vec![0.0; n];
+    let (g, v, c_oo) = (&mut tape.chol, &mut tape.v, &tape.c_oo);
+    zeroed(g, n * n);
+    zeroed(v, n);
     for i in 0..n {
         for j in 0..=i {
-            let mut acc: f64 = (0..n)
-                .map(|r| tape.c_oo[r * n + i] * tape.c_oo[r * n + j])
-                .sum();
+            let mut acc: f64 = (0..n).map(|r| c_oo[r * n + i] * c_oo[r * n + j]).sum();
             if i == j {
                 acc += f.lambda;
             }
             g[i * n + j] = acc;
             g[j * n + i] = acc;
         }
-        v[i] = (0..n).map(|r| tape.c_oo[r * n + i] * phi_o[r]).sum();
+        v[i] = (0..n).map(|r| c_oo[r * n + i] * phi_o[r]).sum();
     }
-    cholesky_in_place(&mut g, n)?;
-    cholesky_solve_in_place(&g, n, &mut v)?;
-    tape.chol = g;
-    tape.v = v;
+    cholesky_in_place(g, n)?;
+    cholesky_solve_in_place(g, n, v)?;
     // 5. A[i, m] = Σ_j v_j·U_ξo[(i, j), m]
-    tape.a = vec![0.0; d.p_fo * d.p_xo];
+    zeroed(&mut tape.a, d.p_fo * d.p_xo);
     for i in 0..d.p_fo {
         for j in 0..d.p_o {
             let row = &f.u_xo[(i * d.p_o + j) * d.p_xo..(i * d.p_o + j + 1) * d.p_xo];
@@ -358,7 +380,7 @@ fn forward_step(
         }
     }
     // 6. q' = U_stᵀ vec(A·C)
-    let mut q_next = vec![0.0; d.p];
+    zeroed(q_next, d.p);
     for i in 0..d.p_fo {
         for j in 0..d.p_fa {
             let ac: f64 = (0..d.p_xo)
@@ -370,11 +392,24 @@ fn forward_step(
             }
         }
     }
-    Ok(q_next)
+    Ok(())
+}
+
+/// The buffers of one reverse step, kept across the steps of a sweep.
+#[derive(Default)]
+struct Reverse {
+    g_ac: Vec<f64>,
+    g_a: Vec<f64>,
+    g_c: Vec<f64>,
+    g_r: Vec<f64>,
+    g_coo: Vec<f64>,
+    g_cvec: Vec<f64>,
+    g_cxi: Vec<f64>,
 }
 
 /// Reverse of [`forward_step`]: given ∂L/∂q_{t+1}, accumulates ∂L/∂W_ex, ∂L/∂W_oo into `grad`
-/// and returns ∂L/∂q_t (the part through this step).
+/// and writes ∂L/∂q_t (the part through this step) into `g_q`.
+#[allow(clippy::too_many_arguments)]
 fn backward_step(
     f: &Fixed<'_>,
     p: &Params,
@@ -383,16 +418,27 @@ fn backward_step(
     phi_o: &[f64],
     g_next: &[f64],
     grad: &mut Params,
-) -> Result<Vec<f64>, pscm_core::Error> {
+    work: &mut Reverse,
+    g_q: &mut Vec<f64>,
+) -> Result<(), pscm_core::Error> {
     let d = f.d;
     let n = d.p_o;
+    let Reverse {
+        g_ac,
+        g_a,
+        g_c,
+        g_r,
+        g_coo,
+        g_cvec,
+        g_cxi,
+    } = work;
     // 6. gAC[i, j] = U_st[(i, j), :]·g;  gA = gAC·Cᵀ;  gC = Aᵀ·gAC
-    let mut g_ac = vec![0.0; d.p_fo * d.p_fa];
+    zeroed(g_ac, d.p_fo * d.p_fa);
     for (ij, x) in g_ac.iter_mut().enumerate() {
         *x = (0..d.p).map(|s| f.u_st[ij * d.p + s] * g_next[s]).sum();
     }
-    let mut g_a = vec![0.0; d.p_fo * d.p_xo];
-    let mut g_c = vec![0.0; d.p_xo * d.p_fa];
+    zeroed(g_a, d.p_fo * d.p_xo);
+    zeroed(g_c, d.p_xo * d.p_fa);
     for i in 0..d.p_fo {
         for m in 0..d.p_xo {
             let mut acc = 0.0;
@@ -404,20 +450,19 @@ fn backward_step(
         }
     }
     // 5. gv_j = Σ_{i,m} gA[i, m]·U_ξo[(i, j), m]
-    let mut g_v = vec![0.0; n];
+    zeroed(g_r, n);
     for i in 0..d.p_fo {
         for j in 0..n {
             let row = &f.u_xo[(i * n + j) * d.p_xo..(i * n + j + 1) * d.p_xo];
-            g_v[j] += (0..d.p_xo)
+            g_r[j] += (0..d.p_xo)
                 .map(|m| g_a[i * d.p_xo + m] * row[m])
                 .sum::<f64>();
         }
     }
     // 4. v = G⁻¹r: gr = G⁻¹gv; gG = −gr·vᵀ;  r = C_ooᵀφo: gC_oo += φo·grᵀ;
     //    G = C_ooᵀC_oo + λI: gC_oo += C_oo·(gG + gGᵀ)
-    let mut g_r = g_v;
-    cholesky_solve_in_place(&tape.chol, n, &mut g_r)?;
-    let mut g_coo = vec![0.0; n * n];
+    cholesky_solve_in_place(&tape.chol, n, g_r)?;
+    zeroed(g_coo, n * n);
     for j in 0..n {
         for l in 0..n {
             let mut acc = phi_o[j] * g_r[l];
@@ -429,14 +474,14 @@ fn backward_step(
         }
     }
     // 3. gc_r = Σ_jl U_oo[jl, r]·gC_oo[jl];  gM[r, i] = gc_r·φa_i;  M = mat(W_ooᵀq)
-    let mut g_cvec = vec![0.0; d.p_oo];
+    zeroed(g_cvec, d.p_oo);
     for (jl, &gx) in g_coo.iter().enumerate() {
         for r in 0..d.p_oo {
             g_cvec[r] += f.u_oo[jl * d.p_oo + r] * gx;
         }
     }
     let n_oo = d.p_oo * d.p_a;
-    let mut g_q = vec![0.0; d.p];
+    zeroed(g_q, d.p);
     for s in 0..d.p {
         let (qs, row) = (tape.q[s], &p.w_oo[s * n_oo..(s + 1) * n_oo]);
         let grow = &mut grad.w_oo[s * n_oo..(s + 1) * n_oo];
@@ -451,7 +496,7 @@ fn backward_step(
         g_q[s] += acc;
     }
     // 2. gC_ξ = gC·Bᵀ;  1. C_ξ = mat(W_exᵀq): gW_ex += q⊗gC_ξ, gq += W_ex·gC_ξ
-    let mut g_cxi = vec![0.0; d.p_xo * d.p_xa];
+    zeroed(g_cxi, d.p_xo * d.p_xa);
     for m in 0..d.p_xo {
         for e in 0..d.p_xa {
             g_cxi[m * d.p_xa + e] = (0..d.p_fa)
@@ -470,7 +515,7 @@ fn backward_step(
         }
         g_q[s] += acc;
     }
-    Ok(g_q)
+    Ok(())
 }
 
 /// Loss over `seqs` (mean over all loss windows) and, if `grad` is given, its gradient.
@@ -509,16 +554,30 @@ pub fn loss_and_grad_with_state_adjoint(
         .sum();
     let scale = 1.0 / windows.max(1) as f64;
     let mut total = 0.0;
+    // Buffers of the sweeps, kept across steps and sequences: a batch allocates per
+    // sequence at most (the tapes grow to the longest sequence).
+    let mut tapes: Vec<Tape> = Vec::new();
+    let (mut c_vec, mut next) = (Vec::new(), Vec::new());
+    let mut reverse = Reverse::default();
+    let (mut g_q, mut g_prev) = (Vec::new(), Vec::new());
+    let (mut y, mut cum) = (vec![0.0; n_out], vec![0.0; n_out]);
+    // ∂L/∂ŷ_t, row t, where step t has a loss window.
+    let (mut g_yhat, mut has_window): (Vec<f64>, Vec<bool>) = (Vec::new(), Vec::new());
     for (index, s) in seqs.iter().enumerate() {
         let adjoint = state_adjoint.and_then(|a| a.get(index).copied());
         let mut q = p.q0.clone();
-        let mut tapes: Vec<Tape> = Vec::with_capacity(s.len);
-        let mut g_yhat: Vec<Option<Vec<f64>>> = vec![None; s.len];
+        zeroed(&mut g_yhat, s.len * n_out);
+        has_window.clear();
+        has_window.resize(s.len, false);
+        let keep = grad.is_some();
+        if tapes.len() < if keep { s.len } else { 1 } {
+            tapes.resize_with(if keep { s.len } else { 1 }, Tape::default);
+        }
         for t in 0..s.len {
             if t >= cfg.burn_in && t + k <= s.len {
                 // ŷ = W_hᵀ(q ⊗ ψa_t)
                 let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
-                let mut y = vec![0.0; n_out];
+                y.iter_mut().for_each(|v| *v = 0.0);
                 for (si, &qs) in q.iter().enumerate() {
                     for (j, &pa) in psi.iter().enumerate() {
                         let x = qs * pa;
@@ -529,13 +588,13 @@ pub fn loss_and_grad_with_state_adjoint(
                     }
                 }
                 let target = &s.target[t * n_out..(t + 1) * n_out];
-                let mut gy = vec![0.0; n_out];
+                let gy = &mut g_yhat[t * n_out..(t + 1) * n_out];
                 if f.integrate {
                     // Forecasts of increments: the observation error at horizon h is
                     // s_c·E_{h,c}, E_{h,c} = Σ_{j≤h} (ŷ_{j,c} − Δō_{j,c}) (standardised units);
                     // L += Σ w_{h,c}·E_{h,c}², ∂L/∂ŷ_{j,c} = Σ_{h≥j} 2·w_{h,c}·E_{h,c}.
                     let d_o = d.d_o;
-                    let mut cum = vec![0.0; n_out];
+                    cum.iter_mut().for_each(|v| *v = 0.0);
                     for c in 0..n_out {
                         let before = if c >= d_o { cum[c - d_o] } else { 0.0 };
                         cum[c] = before + y[c] - target[c];
@@ -553,22 +612,20 @@ pub fn loss_and_grad_with_state_adjoint(
                         gy[c] = 2.0 * scale * w * e;
                     }
                 }
-                g_yhat[t] = Some(gy);
+                has_window[t] = true;
             }
-            let mut tape = Tape::default();
-            let next = forward_step(
+            let tape = &mut tapes[if keep { t } else { 0 }];
+            forward_step_into(
                 &f,
                 p,
                 &q,
                 &s.phi_a[t * d.p_a..(t + 1) * d.p_a],
                 &s.phi_o[t * d.p_o..(t + 1) * d.p_o],
-                &mut tape,
+                tape,
+                &mut c_vec,
+                &mut next,
             )?;
-            if grad.is_some() {
-                tape.q = q.clone();
-                tapes.push(tape);
-            }
-            q = next;
+            std::mem::swap(&mut q, &mut next);
             if q.iter().any(|x| !x.is_finite()) {
                 return Err(pscm_core::Error::Diverged);
             }
@@ -577,14 +634,25 @@ pub fn loss_and_grad_with_state_adjoint(
             continue;
         };
         // Reverse sweep: gq holds ∂L/∂q_t, t from T−1 down to 0.
-        let mut g_q = vec![0.0; d.p];
+        zeroed(&mut g_q, d.p);
         for t in (0..s.len).rev() {
             // q_{t+1} = f(q_t): the incoming g_q is ∂L/∂q_{t+1}.
             let phi_a = &s.phi_a[t * d.p_a..(t + 1) * d.p_a];
             let phi_o = &s.phi_o[t * d.p_o..(t + 1) * d.p_o];
-            let mut g_prev = backward_step(&f, p, &tapes[t], phi_a, phi_o, &g_q, g)?;
+            backward_step(
+                &f,
+                p,
+                &tapes[t],
+                phi_a,
+                phi_o,
+                &g_q,
+                g,
+                &mut reverse,
+                &mut g_prev,
+            )?;
             // Loss term at t (uses q_t).
-            if let Some(gy) = &g_yhat[t] {
+            if has_window[t] {
+                let gy = &g_yhat[t * n_out..(t + 1) * n_out];
                 let q_t = &tapes[t].q;
                 let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
                 for (si, &qs) in q_t.iter().enumerate() {
@@ -608,7 +676,7 @@ pub fn loss_and_grad_with_state_adjoint(
             if cfg.bptt > 0 && t % cfg.bptt == 0 && t > 0 {
                 g_prev.iter_mut().for_each(|x| *x = 0.0);
             }
-            g_q = g_prev;
+            std::mem::swap(&mut g_q, &mut g_prev);
         }
         for (gq0, &x) in g.q0.iter_mut().zip(&g_q) {
             *gq0 += x;

@@ -76,6 +76,15 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
         assert!((auc - mean).abs() < 1e-9 * mean.abs());
         assert!(m["final_return"].as_f64().is_some());
         assert_eq!(m["seconds"].as_array().unwrap().len(), 2);
+        // Where an iteration's time goes: three non-negative parts within its whole; only
+        // RPSP updates a PSCM.
+        let phases = &m["phase_seconds_per_iteration"];
+        let part = |k: &str| phases[k].as_f64().unwrap_or_else(|| panic!("{k} in {m}"));
+        let (sampling, policy, pscm) =
+            (part("sampling"), part("policy_update"), part("pscm_update"));
+        assert!(sampling > 0.0 && policy > 0.0 && pscm >= 0.0, "{phases}");
+        assert!(sampling + policy + pscm <= m["seconds_per_iteration"].as_f64().unwrap());
+        assert_eq!(pscm > 0.0, m["name"] == "rpsp", "{phases}");
     }
     // Agents: the PSCM as `train` writes it for RPSP, and the policy for every method.
     for name in names {

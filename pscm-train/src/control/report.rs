@@ -1,9 +1,9 @@
 //! The figures of a `control` run: per method, the mean return per iteration over seeds (each
 //! seed's value the mean return of the episodes finished in that iteration), its area under
 //! the curve (the mean over iterations), the final return (the mean of the last 10
-//! iterations) and the seconds per seed.
+//! iterations), the seconds per seed and where an iteration's time goes.
 
-use super::rpsp::Trained;
+use super::rpsp::{PhaseSeconds, Trained};
 use serde::Serialize;
 
 /// One method over its seeds.
@@ -25,6 +25,9 @@ pub struct MethodReport {
     pub seconds: Vec<f64>,
     /// Seconds per iteration, mean over seeds (iterations alone).
     pub seconds_per_iteration: f64,
+    /// `seconds_per_iteration` split into sampling, the policy's update and the PSCM's
+    /// (mean over seeds; the rest is bookkeeping).
+    pub phase_seconds_per_iteration: PhaseSeconds,
 }
 
 /// A whole run, as `control --json` prints it.
@@ -73,6 +76,16 @@ pub fn summarise(name: &str, runs: &[Trained], iterations: usize) -> MethodRepor
                 .map(|r| r.iteration_seconds / iterations.max(1) as f64),
         )
         .unwrap_or(0.0),
+        phase_seconds_per_iteration: {
+            let per = |f: fn(&PhaseSeconds) -> f64| {
+                mean(runs.iter().map(|r| f(&r.phases) / iterations.max(1) as f64)).unwrap_or(0.0)
+            };
+            PhaseSeconds {
+                sampling: per(|p| p.sampling),
+                policy_update: per(|p| p.policy_update),
+                pscm_update: per(|p| p.pscm_update),
+            }
+        },
     }
 }
 
@@ -80,7 +93,7 @@ impl ControlReport {
     /// The table `control` prints.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{}: {} iterations × {} samples, seeds {:?}\n{:<14} {:>12} {:>12} {:>10} {:>12}\n",
+            "{}: {} iterations × {} samples, seeds {:?}\n{:<14} {:>12} {:>12} {:>10} {:>12} {:>34}\n",
             self.env,
             self.iterations,
             self.samples_per_iteration,
@@ -89,18 +102,26 @@ impl ControlReport {
             "AUC",
             "final",
             "s/seed",
-            "s/iteration"
+            "s/iteration",
+            "of which sampling / policy / PSCM"
         );
         let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
         for m in &self.methods {
             let secs = mean(m.seconds.iter().copied()).unwrap_or(0.0);
             s.push_str(&format!(
-                "{:<14} {:>12} {:>12} {:>10.1} {:>12.4}\n",
+                "{:<14} {:>12} {:>12} {:>10.1} {:>12.4} {:>34}\n",
                 m.name,
                 f(m.auc),
                 f(m.final_return),
                 secs,
-                m.seconds_per_iteration
+                m.seconds_per_iteration,
+                {
+                    let p = &m.phase_seconds_per_iteration;
+                    format!(
+                        "{:.4} / {:.4} / {:.4}",
+                        p.sampling, p.policy_update, p.pscm_update
+                    )
+                }
             ));
         }
         s

@@ -203,12 +203,26 @@ pub struct Trained {
     pub seconds: f64,
     /// Seconds of the iterations alone.
     pub iteration_seconds: f64,
+    /// The same, split by what an iteration does (summed over the iterations).
+    pub phases: PhaseSeconds,
     /// The policy.
     pub policy: TrainedPolicy,
     /// The PSCM (RPSP methods).
     pub model: Option<Model>,
     /// RPSP's policy input.
     pub policy_input: PolicyInput,
+}
+
+/// Where an iteration's time goes: the three things it does, one after the other.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct PhaseSeconds {
+    /// Sampling the batch: the environment, the observer (RPSP: the filter) and the policy
+    /// acting.
+    pub sampling: f64,
+    /// The value baseline, the advantages and the TRPO step.
+    pub policy_update: f64,
+    /// RPSP's PSCM update (preparing the batch and the Adam steps); 0 for the other methods.
+    pub pscm_update: f64,
 }
 
 /// Why a run failed.
@@ -574,8 +588,10 @@ pub fn train(
     let mut episode = cfg.explore_trajectories as u64;
     let mut curve = Vec::with_capacity(cfg.iterations);
     let mut range = model.as_ref().map(ObservedRange::of);
+    let mut phases = PhaseSeconds::default();
     let iterations_start = Instant::now();
     for iteration in 0..cfg.iterations {
+        let sampling_start = Instant::now();
         // RPSP's filter keeps the features it takes, for the PSCM update.
         let (batch, filtered): (Batch, Option<Vec<FilterFeatures>>) = {
             let mut recording = match (method, &model) {
@@ -609,6 +625,8 @@ pub fn train(
             (batch, recording.map(|mut r| r.take_recorded()))
         };
         episode += batch.episodes.len() as u64;
+        let policy_start = Instant::now();
+        phases.sampling += (policy_start - sampling_start).as_secs_f64();
         let values = baseline.predict(&batch.values, batch.value_dim, &batch.tau);
         let adv = gae(&batch.rewards, &values, &batch.episodes, cfg.discount);
         let targets = returns_to_go(&batch.rewards, &batch.episodes, cfg.discount.gamma);
@@ -623,6 +641,8 @@ pub fn train(
                 trpo::step(&mut over, &batch.actions, &adv, &cfg.trpo)
             }
         };
+        let pscm_start = Instant::now();
+        phases.policy_update += (pscm_start - policy_start).as_secs_f64();
         let prediction_loss = match (&mut model, method, &policy) {
             (Some(m), Method::Rpsp, TrainedPolicy::Mlp(pi)) => {
                 let policy_loss = (cfg.pscm_policy_weight > 0.0).then_some(PolicyLoss {
@@ -647,6 +667,9 @@ pub fn train(
             }
             _ => None,
         };
+        if prediction_loss.is_some() {
+            phases.pscm_update += pscm_start.elapsed().as_secs_f64();
+        }
         if let Some(r) = &mut range {
             r.widen(&batch.trajectories);
         }
@@ -668,6 +691,7 @@ pub fn train(
         curve,
         seconds: start.elapsed().as_secs_f64(),
         iteration_seconds: iterations_start.elapsed().as_secs_f64(),
+        phases,
         policy,
         model,
         policy_input: cfg.policy_input,
