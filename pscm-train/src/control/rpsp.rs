@@ -595,7 +595,7 @@ pub fn train(
         // RPSP's filter keeps the features it takes, for the PSCM update.
         let (batch, filtered): (Batch, Option<Vec<FilterFeatures>>) = {
             let mut recording = match (method, &model) {
-                (Method::Rpsp, Some(m)) => {
+                (Method::Rpsp, Some(m)) if cfg.pscm_steps > 0 => {
                     Some(PscmState::new(m, cfg.policy_input == PolicyInput::StateObs)?.recording())
                 }
                 _ => None,
@@ -644,7 +644,7 @@ pub fn train(
         let pscm_start = Instant::now();
         phases.policy_update += (pscm_start - policy_start).as_secs_f64();
         let prediction_loss = match (&mut model, method, &policy) {
-            (Some(m), Method::Rpsp, TrainedPolicy::Mlp(pi)) => {
+            (Some(m), Method::Rpsp, TrainedPolicy::Mlp(pi)) if cfg.pscm_steps > 0 => {
                 let policy_loss = (cfg.pscm_policy_weight > 0.0).then_some(PolicyLoss {
                     policy: pi,
                     batch: &batch,
