@@ -294,3 +294,35 @@ fn budget_counts_act_with_step_per_tick() {
         "{text}"
     );
 }
+
+#[test]
+fn an_agent_file_one_parameter_short_is_refused_in_words() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("agent");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::copy(f.agent.join("model.json"), bad.join("model.json")).unwrap();
+    let mut pf: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(f.agent.join(POLICY_FILE)).unwrap()).unwrap();
+    let theta = pf["policy"]["Mlp"]["theta"].as_array_mut().unwrap();
+    let n = theta.len();
+    theta.pop();
+    std::fs::write(bad.join(POLICY_FILE), pf.to_string()).unwrap();
+    let o = run(&[
+        "control",
+        "--quiet",
+        "--blob",
+        p(&f.f32),
+        "--env",
+        "pendulum",
+        "--model",
+        p(&bad),
+    ]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    let want = format!(
+        "policy.json: policy.Mlp.theta has {} elements, expected {n} (too short)",
+        n - 1
+    );
+    assert!(e.contains(&want) && !e.contains("panicked"), "{e}");
+}

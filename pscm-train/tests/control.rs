@@ -259,3 +259,100 @@ fn trpo_learns_to_swing_the_pendulum_with_five_observations() {
     let last5 = curve[25..].iter().sum::<f64>() / 5.0;
     assert!(last5 > curve[0] + 250.0, "{curve:?}");
 }
+
+/// Edits `policy.json` of a copy of `agent` with `edit`; returns the copy.
+fn edited_agent(
+    agent: &std::path::Path,
+    root: &std::path::Path,
+    name: &str,
+    edit: impl FnOnce(&mut serde_json::Value),
+) -> std::path::PathBuf {
+    let copy = root.join(name);
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in ["model.json", "config.json"] {
+        std::fs::copy(agent.join(f), copy.join(f)).unwrap();
+    }
+    let mut pf: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(agent.join("policy.json")).unwrap()).unwrap();
+    edit(&mut pf);
+    std::fs::write(copy.join("policy.json"), pf.to_string()).unwrap();
+    copy
+}
+
+#[test]
+fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agents");
+    let mut args = SHORT.to_vec();
+    args.extend(["--samples", "400", "--methods", "rpsp"]);
+    args.extend(["--quiet", "--out", out.to_str().unwrap()]);
+    let o = run(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let agent = out.join("rpsp/seed-0");
+    let theta = |pf: &mut serde_json::Value| -> Vec<serde_json::Value> {
+        pf["policy"]["Mlp"]["theta"].as_array().unwrap().clone()
+    };
+    // p = 8 inputs, 16 hidden units, 1 action: 16·8 + 16 + 16 + 2 = 162 parameters.
+    let cases: Vec<(&str, Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+        (
+            "short",
+            Box::new(|pf| {
+                let mut t = theta(pf);
+                t.pop();
+                pf["policy"]["Mlp"]["theta"] = t.into();
+            }),
+            "policy.Mlp.theta has 161 elements, expected 162 (too short)",
+        ),
+        (
+            "long",
+            Box::new(|pf| {
+                let mut t = theta(pf);
+                t.push(0.5.into());
+                pf["policy"]["Mlp"]["theta"] = t.into();
+            }),
+            "policy.Mlp.theta has 163 elements, expected 162 (too long)",
+        ),
+        (
+            "log-std",
+            Box::new(|pf| {
+                let mut t = theta(pf);
+                *t.last_mut().unwrap() = 1e10.into();
+                pf["policy"]["Mlp"]["theta"] = t.into();
+            }),
+            "the log-std ℓ[0] is 1e10, outside the range [-20, 20]",
+        ),
+        (
+            "bound",
+            Box::new(|pf| pf["act_high"] = serde_json::json!([1e38])),
+            "act_high[0] is 1e38, outside the range [-1e6, 1e6]",
+        ),
+        (
+            "scale",
+            Box::new(|pf| pf["policy"]["Mlp"]["in_scale"][3] = (-1.0).into()),
+            "policy.Mlp.in_scale[3] is -1, expected a positive scale",
+        ),
+        (
+            "bounds",
+            Box::new(|pf| pf["act_low"] = serde_json::json!([-2.0, -2.0])),
+            "act_low has 2 entries, expected 1",
+        ),
+    ];
+    for (name, edit, want) in cases {
+        let bad = edited_agent(&agent, dir.path(), name, edit);
+        let blob = dir.path().join(format!("{name}.pscm"));
+        let o = run(&[
+            "export",
+            "--model",
+            bad.to_str().unwrap(),
+            "--out",
+            blob.to_str().unwrap(),
+        ]);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{name}: {e}");
+        assert!(
+            e.contains("policy.json: ") && e.contains(want),
+            "{name}: {e}"
+        );
+        assert!(!blob.exists(), "{name}");
+    }
+}

@@ -7,7 +7,7 @@
 //! matrices `input × output`, the input scaling as an inverse), which `export` writes into the
 //! blob and the f64 reference acts with through the same core code.
 
-use super::policy::{LEAK, MlpPolicy};
+use super::policy::{LEAK, MlpPolicy, shown};
 use super::rpsp::{PolicyInput, TrainedPolicy};
 use crate::model::{Model, ModelError};
 use pscm_core::policy::{InputLayout, PolicyRef};
@@ -39,6 +39,58 @@ pub struct AgentFile {
     pub policy: TrainedPolicy,
 }
 
+/// The largest finite action bound a policy file may give (`null` is an unbounded side).
+pub const MAX_ACTION_BOUND: f64 = 1e6;
+
+impl AgentFile {
+    /// The action dimension the policy writes.
+    pub fn act_dim(&self) -> usize {
+        match &self.policy {
+            TrainedPolicy::Mlp(p) => p.n_out,
+            TrainedPolicy::Gru(p) => p.head.n_out,
+        }
+    }
+
+    /// Checks every vector against the shape the file declares and every bound against its
+    /// range: the policy's (see `MlpPolicy::check_shape`), and `act_low`/`act_high` of one
+    /// entry per action, `null` or finite within ±[`MAX_ACTION_BOUND`], low below high.
+    pub fn check(&self) -> Result<(), String> {
+        match &self.policy {
+            TrainedPolicy::Mlp(p) => p.check_shape("policy.Mlp")?,
+            TrainedPolicy::Gru(p) => p.check_shape("policy.Gru")?,
+        }
+        let d_a = self.act_dim();
+        for (name, bounds) in [("act_low", &self.act_low), ("act_high", &self.act_high)] {
+            if bounds.len() != d_a {
+                return Err(format!(
+                    "{name} has {} entries, expected {d_a} (one per action the policy writes)",
+                    bounds.len()
+                ));
+            }
+            for (i, b) in bounds.iter().enumerate() {
+                if let Some(b) = b {
+                    if !(b.is_finite() && b.abs() <= MAX_ACTION_BOUND) {
+                        return Err(format!(
+                            "{name}[{i}] is {}, outside the range [-{MAX_ACTION_BOUND:e}, {MAX_ACTION_BOUND:e}] a bound may take (null for an unbounded side)",
+                            shown(*b)
+                        ));
+                    }
+                }
+            }
+        }
+        for i in 0..d_a {
+            if let (Some(lo), Some(hi)) = (self.act_low[i], self.act_high[i]) {
+                if lo >= hi {
+                    return Err(format!(
+                        "act_low[{i}] = {lo} is not below act_high[{i}] = {hi}"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Why an agent directory cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
@@ -58,6 +110,14 @@ pub enum AgentError {
         /// The file.
         path: String,
         /// What serde said.
+        message: String,
+    },
+    /// A field of the policy file has the wrong length or an out-of-range value.
+    #[error("{path}: {message}")]
+    Field {
+        /// The file.
+        path: String,
+        /// Which field, what was expected and what was found.
         message: String,
     },
     /// The PSCM does not load.
@@ -99,9 +159,11 @@ impl Agent {
             source,
         })?;
         let file: AgentFile = serde_json::from_str(&text).map_err(|e| AgentError::Format {
-            path: p,
+            path: p.clone(),
             message: e.to_string(),
         })?;
+        file.check()
+            .map_err(|message| AgentError::Field { path: p, message })?;
         let model_path = dir.join("model.json");
         let model = if model_path.is_file() {
             Some(Model::load(&model_path)?)

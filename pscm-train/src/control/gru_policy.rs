@@ -96,7 +96,7 @@ impl GruPolicy {
         in_scale: Vec<f64>,
         draw: &mut impl FnMut() -> f64,
     ) -> GruPolicy {
-        let mut cell = vec![0.0; 3 * hidden * n_in + 3 * hidden * hidden + 4 * hidden];
+        let mut cell = vec![0.0; Self::cell_len(n_in, hidden)];
         let (sw, su) = ((1.0 / n_in as f64).sqrt(), (1.0 / hidden as f64).sqrt());
         for w in &mut cell[..3 * hidden * n_in] {
             *w = sw * draw();
@@ -124,6 +124,49 @@ impl GruPolicy {
         };
         p.sync_flat();
         p
+    }
+
+    /// Length of the cell's parameters: W (3H × n_in), U (3H × H), b (3H) and b_hn (H).
+    pub fn cell_len(n_in: usize, hidden: usize) -> usize {
+        3 * hidden * n_in + 3 * hidden * hidden + 4 * hidden
+    }
+
+    /// Checks a policy read from a file against its declared shape (the cell's vectors, and
+    /// the head over h as [`MlpPolicy::check_shape`] does); `field` prefixes the names.
+    pub fn check_shape(&self, field: &str) -> Result<(), String> {
+        use super::policy::check_vector;
+        if self.n_in == 0 || self.hidden == 0 {
+            return Err(format!(
+                "{field}: n_in and hidden must be at least 1, found {} and {}",
+                self.n_in, self.hidden
+            ));
+        }
+        check_vector(&format!("{field}.in_mean"), &self.in_mean, self.n_in)?;
+        check_vector(&format!("{field}.in_scale"), &self.in_scale, self.n_in)?;
+        if let Some(i) = self.in_scale.iter().position(|&s| s <= 0.0) {
+            return Err(format!(
+                "{field}.in_scale[{i}] is {}, expected a positive scale",
+                super::policy::shown(self.in_scale[i])
+            ));
+        }
+        check_vector(
+            &format!("{field}.cell"),
+            &self.cell,
+            Self::cell_len(self.n_in, self.hidden),
+        )
+        .map_err(|e| {
+            format!(
+                "{e} (3H·n_in + 3H² + 4H with n_in = {}, H = {})",
+                self.n_in, self.hidden
+            )
+        })?;
+        if self.head.n_in != self.hidden {
+            return Err(format!(
+                "{field}.head.n_in is {}, expected the cell size {}",
+                self.head.n_in, self.hidden
+            ));
+        }
+        self.head.check_shape(&format!("{field}.head"))
     }
 
     fn sync_flat(&mut self) {

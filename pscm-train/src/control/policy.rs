@@ -18,6 +18,37 @@ pub const LEAK: f64 = 0.01;
 /// Hidden units (ALGORITHM.md §9).
 pub const DEFAULT_HIDDEN: usize = 16;
 
+/// The log-std ℓ a policy file may hold: σ = e^ℓ stays a normal f32 and e^{−2ℓ} (in
+/// log π) finite in f32 on the device.
+pub const LOG_STD_RANGE: (f64, f64) = (-20.0, 20.0);
+
+/// A number as an error message shows it: plain where that is short, else `1e38`.
+pub fn shown(x: f64) -> String {
+    if x != 0.0 && x.is_finite() && !(1e-4..1e6).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
+/// Checks that `v`, the file's field `field`, has `len` finite elements.
+pub fn check_vector(field: &str, v: &[f64], len: usize) -> Result<(), String> {
+    if v.len() != len {
+        let how = if v.len() < len { "short" } else { "long" };
+        return Err(format!(
+            "{field} has {} elements, expected {len} (too {how})",
+            v.len()
+        ));
+    }
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(format!(
+            "{field}[{i}] is {}, expected a finite number",
+            shown(v[i])
+        )),
+        None => Ok(()),
+    }
+}
+
 /// The leaky ReLU and its derivative.
 fn lrelu(x: f64) -> (f64, f64) {
     if x > 0.0 { (x, 1.0) } else { (LEAK * x, LEAK) }
@@ -60,7 +91,7 @@ impl MlpPolicy {
         in_scale: Vec<f64>,
         mut draw: impl FnMut() -> f64,
     ) -> MlpPolicy {
-        let mut theta = vec![0.0; hidden * n_in + hidden + n_out * hidden + 2 * n_out];
+        let mut theta = vec![0.0; Self::theta_len(n_in, hidden, n_out)];
         let std = (1.0 / n_in.max(1) as f64).sqrt();
         for w in &mut theta[..hidden * n_in] {
             *w = std * draw();
@@ -73,6 +104,49 @@ impl MlpPolicy {
             in_scale,
             theta,
         }
+    }
+
+    /// Length of θ for these dimensions: `H·n_in + H + n_out·H + 2·n_out`.
+    pub fn theta_len(n_in: usize, hidden: usize, n_out: usize) -> usize {
+        hidden * n_in + hidden + n_out * hidden + 2 * n_out
+    }
+
+    /// Checks a policy read from a file against its declared shape: `in_mean`, `in_scale`
+    /// and `theta` of the lengths `n_in`, `hidden` and `n_out` give, every number finite,
+    /// every scale positive and ℓ inside [`LOG_STD_RANGE`]. `field` prefixes the names in
+    /// the error (`policy.Mlp`, `policy.Gru.head`).
+    pub fn check_shape(&self, field: &str) -> Result<(), String> {
+        if self.n_in == 0 || self.hidden == 0 || self.n_out == 0 {
+            return Err(format!(
+                "{field}: n_in, hidden and n_out must be at least 1, found {}, {} and {}",
+                self.n_in, self.hidden, self.n_out
+            ));
+        }
+        let want = Self::theta_len(self.n_in, self.hidden, self.n_out);
+        check_vector(&format!("{field}.in_mean"), &self.in_mean, self.n_in)?;
+        check_vector(&format!("{field}.in_scale"), &self.in_scale, self.n_in)?;
+        if let Some(i) = self.in_scale.iter().position(|&s| s <= 0.0) {
+            return Err(format!(
+                "{field}.in_scale[{i}] is {}, expected a positive scale",
+                shown(self.in_scale[i])
+            ));
+        }
+        check_vector(&format!("{field}.theta"), &self.theta, want).map_err(|e| {
+            format!(
+                "{e} (H·n_in + H + n_out·H + 2·n_out with n_in = {}, H = {}, n_out = {})",
+                self.n_in, self.hidden, self.n_out
+            )
+        })?;
+        let (lo, hi) = LOG_STD_RANGE;
+        for (j, &l) in self.log_std().iter().enumerate() {
+            if !(lo..=hi).contains(&l) {
+                return Err(format!(
+                    "{field}.theta: the log-std ℓ[{j}] is {}, outside the range [{lo}, {hi}] a policy may take (σ = e^ℓ from 2e-9 to 5e8)",
+                    shown(l)
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Offsets of W₁, b₁, W₂, b₂, ℓ in θ.
