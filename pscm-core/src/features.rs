@@ -79,22 +79,24 @@ impl FeatureMapRef<'_> {
         out.iter_mut().for_each(|v| *v = S::ZERO);
         let n_freq = self.num_freqs();
         let r = S::ONE / S::from_f64(n_freq as f64).sqrt();
-        if let (Storage::F64(freqs), Storage::F64(proj)) = (self.freqs.storage, self.proj.storage)
-            && freqs.len() == self.freqs.len()
-            && proj.len() == self.proj.len()
-        {
-            apply_f64(
-                s,
-                freqs,
-                proj,
-                n_freq,
-                self.freqs.cols,
-                self.proj.cols,
-                r,
-                out,
-            );
-        } else {
-            self.accumulate(s, r, out);
+        // A `match`, not a `let` chain: the core builds with its declared rust-version (1.85),
+        // and `let` chains are stable only from 1.88.
+        match (self.freqs.storage, self.proj.storage) {
+            (Storage::F64(freqs), Storage::F64(proj))
+                if freqs.len() == self.freqs.len() && proj.len() == self.proj.len() =>
+            {
+                apply_f64(
+                    s,
+                    freqs,
+                    proj,
+                    n_freq,
+                    self.freqs.cols,
+                    self.proj.cols,
+                    r,
+                    out,
+                )
+            }
+            _ => self.accumulate(s, r, out),
         }
     }
 

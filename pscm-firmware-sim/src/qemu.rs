@@ -329,6 +329,7 @@ impl Toolchain {
                     rustc.display()
                 )
             })?;
+        check_rustc_version(&rustc)?;
         let sysroot = PathBuf::from(String::from_utf8_lossy(&sysroot.stdout).trim());
         let src = sysroot.join("lib/rustlib/src/rust/library/core");
         if !src.is_dir() {
@@ -367,6 +368,40 @@ impl Toolchain {
             bail!("`qemu-system-arm` does not run; {INSTALL_HINT}");
         }
         Ok(Toolchain { rustc, lld, qemu })
+    }
+}
+
+/// The oldest compiler the firmware builds with: the workspace's `rust-version`, which the
+/// firmware's lock is resolved for (`cortex-m/Cargo.toml`).
+pub const MIN_RUSTC: &str = env!("CARGO_PKG_RUST_VERSION");
+
+/// `(major, minor)` of a version such as `1.85` or `rustc 1.85.0 (4d91de4e4 2025-02-17)`.
+pub fn rustc_version(text: &str) -> Option<(u32, u32)> {
+    let v = text.strip_prefix("rustc ").unwrap_or(text);
+    let mut parts = v.split(|c: char| c == '.' || c == '-' || c == ' ');
+    let major = parts.next()?.parse().ok()?;
+    let minor = parts.next()?.parse().ok()?;
+    Some((major, minor))
+}
+
+/// Refuses a firmware compiler older than [`MIN_RUSTC`], in words, before any build.
+fn check_rustc_version(rustc: &Path) -> Result<()> {
+    let out = Command::new(rustc)
+        .arg("--version")
+        .output()
+        .with_context(|| format!("the firmware compiler `{}` does not run", rustc.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    let need = rustc_version(MIN_RUSTC).expect("the workspace's rust-version is a version");
+    match rustc_version(&text) {
+        Some(found) if found >= need => Ok(()),
+        Some(_) => bail!(
+            "the firmware needs rustc {MIN_RUSTC} or newer (the workspace's rust-version, which its Cargo.lock is resolved for); `{}` is {text}; {INSTALL_HINT}, or set PSCM_FIRMWARE_RUSTC",
+            rustc.display()
+        ),
+        None => bail!(
+            "`{} --version` printed `{text}`, not a rustc version",
+            rustc.display()
+        ),
     }
 }
 
@@ -639,6 +674,39 @@ mod tests {
                 .contains("before its report")
         );
         assert!(parse("q 0 zz\ndone\n").is_err());
+    }
+
+    #[test]
+    fn an_old_firmware_compiler_is_refused_with_the_version_it_needs() {
+        assert_eq!(rustc_version("1.85"), Some((1, 85)));
+        assert_eq!(
+            rustc_version("rustc 1.96.0 (ac68faa20 2026-05-25) (built from a source tarball)"),
+            Some((1, 96))
+        );
+        assert_eq!(rustc_version("rustc 1.88.0-nightly"), Some((1, 88)));
+        assert_eq!(rustc_version("cargo"), None);
+        // A stand-in compiler that says it is 1.63 (Debian 12's plain `rustc`).
+        let dir = tempfile::tempdir().unwrap();
+        let fake = dir.path().join("rustc");
+        // Written by a `sh` child, so no fork of this multi-threaded process holds it open
+        // (executing it would fail with "Text file busy").
+        let status = Command::new("sh")
+            .args([
+                "-c",
+                "printf '%s' \"$1\" > \"$2\" && chmod 755 \"$2\"",
+                "sh",
+            ])
+            .arg("#!/bin/sh\necho 'rustc 1.63.0 (4b91a6ea7 2022-08-08)'\n")
+            .arg(&fake)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let e = format!("{:#}", check_rustc_version(&fake).unwrap_err());
+        assert!(
+            e.contains(&format!("the firmware needs rustc {MIN_RUSTC} or newer"))
+                && e.contains("is rustc 1.63.0"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -216,3 +216,139 @@ fn a_model_too_large_for_the_board_is_refused_before_building() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown board `esp32`"));
 }
+
+/// `1.85`, `1.85.0` → (1, 85, 0).
+fn version(v: &str) -> (u32, u32, u32) {
+    let mut n = v
+        .split('.')
+        .map(|x| x.parse::<u32>().expect("a version number"));
+    let mut next = || n.next().unwrap_or(0);
+    (next(), next(), next())
+}
+
+/// Every package in the firmware's locks (the Cortex-M firmware's and the smoke firmware's)
+/// builds with the compiler the workspace declares: no locked crate asks for a newer rustc.
+/// Reads the locks with `cargo metadata --locked`, so it needs no firmware tools and cannot
+/// skip.
+#[test]
+fn every_locked_firmware_crate_builds_with_the_declared_rust_version() {
+    let declared = env!("CARGO_PKG_RUST_VERSION");
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    for firmware in ["cortex-m", "smoke"] {
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(firmware)
+            .join("Cargo.toml");
+        let o = Command::new(&cargo)
+            .args([
+                "metadata",
+                "--format-version",
+                "1",
+                "--locked",
+                "--manifest-path",
+            ])
+            .arg(&manifest)
+            .output()
+            .expect("cargo runs");
+        assert!(
+            o.status.success(),
+            "{firmware}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let meta: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let packages = meta["packages"].as_array().unwrap();
+        assert!(
+            packages.iter().any(|p| p["name"] == "postcard"),
+            "{firmware}"
+        );
+        let newer: Vec<String> = packages
+            .iter()
+            .filter_map(|p| {
+                let v = p["rust_version"].as_str()?;
+                let (name, at) = (p["name"].as_str()?, p["version"].as_str()?);
+                (version(v) > version(declared)).then(|| format!("{name} {at} needs rustc {v}"))
+            })
+            .collect();
+        assert!(
+            newer.is_empty(),
+            "{firmware}/Cargo.lock: the workspace declares rust-version {declared}, but {newer:?}"
+        );
+        let own = packages
+            .iter()
+            .find(|p| p["manifest_path"].as_str() == manifest.to_str())
+            .unwrap();
+        assert_eq!(
+            own["rust_version"], declared,
+            "{firmware}'s own rust-version"
+        );
+    }
+}
+
+/// The compiler of the workspace's `rust-version` that `scripts/test-tools` unpacks (Debian's
+/// rustc-web of that version), or `PSCM_MSRV_RUSTC`.
+fn declared_rustc() -> Option<PathBuf> {
+    let path = std::env::var_os("PSCM_MSRV_RUSTC")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            let target = std::env::var_os("CARGO_TARGET_DIR")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
+            target
+                .join(format!("rustc-{}", env!("CARGO_PKG_RUST_VERSION")))
+                .join("rustc")
+        });
+    let runs = Command::new(&path)
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    match runs {
+        true => Some(path),
+        false if std::env::var("CI").as_deref() == Ok("true") => panic!(
+            "CI=true and {} does not run: scripts/test-tools unpacks rustc {} there",
+            path.display(),
+            env!("CARGO_PKG_RUST_VERSION")
+        ),
+        false => {
+            eprintln!(
+                "skipping the build with rustc {}: {} does not run (scripts/test-tools unpacks it on Debian)",
+                env!("CARGO_PKG_RUST_VERSION"),
+                path.display()
+            );
+            None
+        }
+    }
+}
+
+/// The firmware builds with the oldest compiler the workspace declares, and runs bit for
+/// bit on a Cortex-M4F and a Cortex-M0 (both instruction sets) for a model and an agent.
+#[test]
+fn the_firmware_builds_with_the_declared_rust_version_and_stays_bit_exact() {
+    if !tools_present() {
+        return;
+    }
+    let Some(rustc) = declared_rustc() else {
+        return;
+    };
+    let f = fixture();
+    let build = f.dir.path().join("build-declared-rustc");
+    for board in ["stm32f405", "nrf51"] {
+        for blob in [&f.blobs[0].1, &f.agent] {
+            let o = Command::new(env!("CARGO_BIN_EXE_pscm-firmware-sim"))
+                .args([
+                    "qemu", "--board", board, "--test", "5", "--steps", "30", "--json",
+                ])
+                .arg("--blob")
+                .arg(blob)
+                .arg("--data")
+                .arg(&f.data)
+                .arg("--build-dir")
+                .arg(&build)
+                .env("PSCM_FIRMWARE_RUSTC", &rustc)
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(o.status.success(), "{board}, {}: {err}", rustc.display());
+            let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+            assert_eq!(r["bit_exact"], true, "{board}: {r}");
+        }
+    }
+}
