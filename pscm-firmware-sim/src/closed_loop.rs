@@ -299,6 +299,8 @@ pub struct ControlReport {
     pub random_returns: Vec<f64>,
     /// Device ticks by status (`ok`, or the fault kind that skipped the tick).
     pub ticks_by_status: BTreeMap<String, u64>,
+    /// The share of the device's ticks that were skipped (not `ok`), in [0, 1].
+    pub fault_share: f64,
 }
 
 fn mean(xs: &[f64]) -> f64 {
@@ -322,7 +324,10 @@ pub fn report(
 ) -> ControlReport {
     let [device, reference_returns, random] = returns;
     let (d, r, z) = (mean(&device), mean(&reference_returns), mean(&random));
+    let ticks: u64 = ticks_by_status.values().sum();
+    let faults = ticks - ticks_by_status.get("ok").copied().unwrap_or(0);
     ControlReport {
+        fault_share: faults as f64 / ticks.max(1) as f64,
         env: env.to_string(),
         episodes: device.len(),
         seed,

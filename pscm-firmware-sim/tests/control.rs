@@ -110,6 +110,12 @@ fn p(path: &Path) -> &str {
 }
 
 fn control_json(blob: &Path, extra: &[&str]) -> serde_json::Value {
+    let o = control_output(blob, extra);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_slice(&o.stdout).expect("one JSON object")
+}
+
+fn control_output(blob: &Path, extra: &[&str]) -> Output {
     let mut args = vec![
         "control",
         "--blob",
@@ -124,9 +130,7 @@ fn control_json(blob: &Path, extra: &[&str]) -> serde_json::Value {
         "--quiet",
     ];
     args.extend_from_slice(extra);
-    let o = run(&args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_slice(&o.stdout).expect("one JSON object")
+    run(&args)
 }
 
 #[test]
@@ -192,8 +196,18 @@ fn the_device_closes_the_loop_like_its_f64_reference() {
 #[test]
 fn a_skipped_tick_holds_the_state_and_repeats_the_action() {
     let f = fixture();
-    let r = control_json(&f.f32, &["--inject", "drop:1"]);
+    // Every tick dropped: the report is printed, and the run fails — a device that took no
+    // observation did not control, whatever its return.
+    let o = control_output(&f.f32, &["--inject", "drop:1", "--min-ratio", "0.95"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("FAIL: 597 of 597 ticks faulted (100.000 %; allowed 50.000 %)"),
+        "{}",
+        stderr(&o)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(r["ticks_by_status"], serde_json::json!({"dropped": 597}));
+    assert_eq!(r["fault_share"], 1.0);
     // Every tick dropped: the device applies its first action a_0 = clip(μ(q_0, o_0, o_0))
     // for the whole episode, which differs from the reference's.
     assert_ne!(r["return_mean"], r["reference_return_mean"]);
@@ -207,12 +221,21 @@ fn a_skipped_tick_holds_the_state_and_repeats_the_action() {
         counts.values().map(|v| v.as_u64().unwrap()).sum::<u64>(),
         597
     );
+    let ok = counts["ok"].as_u64().unwrap() as f64;
+    assert!((some["fault_share"].as_f64().unwrap() - (1.0 - ok / 597.0)).abs() < 1e-12);
+    // A fifth of the ticks faulting passes the default bound (half), not a bound of 10 %.
+    let o = control_output(
+        &f.f32,
+        &["--inject", "nan:0.2,stuck:0.05", "--max-fault-share", "0.1"],
+    );
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("allowed 10.000 %"), "{}", stderr(&o));
 }
 
 #[test]
 fn blobs_and_environments_that_do_not_go_together_are_refused() {
     let f = fixture();
-    let cases: [(Vec<&str>, &str); 5] = [
+    let cases: [(Vec<&str>, &str); 7] = [
         (
             vec!["--blob", p(&f.plain), "--env", "pendulum"],
             "has no policy",
@@ -249,6 +272,28 @@ fn blobs_and_environments_that_do_not_go_together_are_refused() {
             ],
             // Below 2, or undefined: either way the requirement fails.
             "--min-ratio 2",
+        ),
+        (
+            vec![
+                "--blob",
+                p(&f.f32),
+                "--env",
+                "pendulum",
+                "--min-ratio",
+                "NaN",
+            ],
+            "--min-ratio NaN: expected a finite number",
+        ),
+        (
+            vec![
+                "--blob",
+                p(&f.f32),
+                "--env",
+                "pendulum",
+                "--max-fault-share",
+                "2",
+            ],
+            "--max-fault-share 2: must be a share of ticks in [0, 1]",
         ),
     ];
     for (args, want) in cases {

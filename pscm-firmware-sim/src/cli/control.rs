@@ -2,7 +2,7 @@
 //! next to the f64 reference agent and a random policy on the same episodes; report the mean
 //! returns.
 
-use super::{outln, parse_faults, read};
+use super::{check_share, outln, parse_faults, read};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_firmware_sim::closed_loop;
@@ -40,6 +40,10 @@ pub struct ControlArgs {
     /// Exit non-zero when the ratio is below this (or undefined).
     #[arg(long, allow_negative_numbers = true)]
     min_ratio: Option<f64>,
+    /// Exit non-zero when more than this share of the device's ticks fault (or when every
+    /// tick does), as `run` does: a device that skips its ticks is not controlling.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+    max_fault_share: f64,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -52,6 +56,12 @@ pub struct ControlArgs {
 pub fn run(a: ControlArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    check_share(a.max_fault_share)?;
+    if let Some(min) = a.min_ratio {
+        if !min.is_finite() {
+            bail!("--min-ratio {min}: expected a finite number (1 = as good as the reference)");
+        }
     }
     let rates = parse_faults(a.inject.as_deref())?;
     let bytes = read(&a.blob)?;
@@ -184,6 +194,9 @@ pub fn run(a: ControlArgs) -> Result<()> {
         [device_returns, reference_returns, random_returns],
         status,
     );
+    let ticks: u64 = report.ticks_by_status.values().sum();
+    let faults = ticks - report.ticks_by_status.get("ok").copied().unwrap_or(0);
+    let faulted = pscm_firmware_sim::sim::fault_verdict(faults, ticks, a.max_fault_share);
     if a.json {
         outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -212,14 +225,21 @@ pub fn run(a: ControlArgs) -> Result<()> {
             )
         )?;
         outln!(
-            "device ticks by status: {}",
+            "device ticks by status: {} (faulted: {:.1} %)",
             report
                 .ticks_by_status
                 .iter()
                 .map(|(k, v)| format!("{k} {v}"))
                 .collect::<Vec<_>>()
-                .join(", ")
+                .join(", "),
+            100.0 * report.fault_share
         )?;
+    }
+    // Faults first: a ratio over ticks the device skipped measures the held action, not
+    // the controller.
+    match faulted {
+        Ok(line) => eprintln!("{line}"),
+        Err(line) => bail!("{line}; the device's returns are those of skipped ticks"),
     }
     if let Some(min) = a.min_ratio {
         match report.ratio {
