@@ -98,10 +98,10 @@ pub enum AdapterError {
         /// `ExceptionType: text` as Python put it.
         message: String,
     },
-    /// No reply in time; the child was stopped.
+    /// No reply in time; the child and its process group were stopped.
     #[error(
-        "the adapter (`{python}`) sent no reply to `{op}` within {seconds} s and was stopped; \
-         raise --adapter-timeout if the environment is that slow"
+        "the adapter (`{python}`) sent no reply to `{op}` within {seconds} s and was stopped \
+         after {waited:.1} s; raise --adapter-timeout if the environment is that slow"
     )]
     Timeout {
         /// The interpreter.
@@ -110,6 +110,8 @@ pub enum AdapterError {
         op: String,
         /// The timeout.
         seconds: f64,
+        /// Seconds from the request to the child's end, as measured.
+        waited: f64,
     },
     /// The child ended (crashed, was killed) before replying.
     #[error("the adapter (`{python}`) {status} while `{op}` waited for its reply{stderr}")]
@@ -206,8 +208,10 @@ impl Watchdog {
                 let due = *lock(&d);
                 if due.is_some_and(|due| Instant::now() >= due) {
                     f.store(true, Ordering::SeqCst);
-                    // The blocked read on the caller's thread then sees the end of stdout.
-                    let _ = lock(&child).kill();
+                    // The whole group: a grandchild that holds stdout open would keep the
+                    // blocked read on the caller's thread waiting. With it gone, the read
+                    // sees the end of stdout.
+                    kill_group(&mut lock(&child));
                     return;
                 }
             }
@@ -232,6 +236,18 @@ impl Drop for Watchdog {
     fn drop(&mut self) {
         self.retired.store(true, Ordering::Relaxed);
     }
+}
+
+/// Kills the adapter's process group (it leads one: see [`Adapter::start`]), so that no
+/// process it forked outlives it holding its pipes, then the child itself. Called before the
+/// child is reaped: while the group has a member, its id is not given to another process.
+fn kill_group(child: &mut Child) {
+    #[cfg(unix)]
+    if let Some(pid) = rustix::process::Pid::from_raw(child.id() as i32) {
+        // ESRCH (the group is empty) is the expected answer once everything has ended.
+        let _ = rustix::process::kill_process_group(pid, rustix::process::Signal::KILL);
+    }
+    let _ = child.kill();
 }
 
 /// A lock that survives a panicked holder (the data are plain values).
@@ -262,22 +278,26 @@ impl Adapter {
     pub fn start(options: &AdapterOptions) -> Result<Adapter, AdapterError> {
         let interpreter = options.interpreter();
         let python = interpreter.display().to_string();
-        let mut child = Command::new(&interpreter)
+        let mut command = Command::new(&interpreter);
+        command
             .arg("-u")
             .arg("-c")
             .arg(ADAPTER_SOURCE)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|error| AdapterError::Spawn {
-                python: python.clone(),
-                error,
-            })?;
+            .stderr(Stdio::piped());
+        // Its own process group (pgid = its pid), which a timeout or a stop kills whole:
+        // an interpreter that forks (a wrapper script, a simulator's worker) leaves nothing.
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::process_group(&mut command, 0);
+        let mut child = command.spawn().map_err(|error| AdapterError::Spawn {
+            python: python.clone(),
+            error,
+        })?;
         let (stdin, stdout, stderr) =
             (child.stdin.take(), child.stdout.take(), child.stderr.take());
         let Some(stdout) = stdout else {
-            let _ = child.kill();
+            kill_group(&mut child);
             let _ = child.wait();
             return Err(AdapterError::Protocol {
                 python,
@@ -398,6 +418,7 @@ impl Adapter {
 
     fn receive(&mut self, op: &str, timeout: Duration) -> Result<Reply, AdapterError> {
         self.line.clear();
+        let waiting = Instant::now();
         self.watchdog.arm(timeout);
         let read = self.stdout.read_line(&mut self.line);
         self.watchdog.disarm();
@@ -407,6 +428,7 @@ impl Adapter {
                 python: self.python.clone(),
                 op: op.into(),
                 seconds: timeout.as_secs_f64(),
+                waited: waiting.elapsed().as_secs_f64(),
             });
         }
         match read {
@@ -470,9 +492,8 @@ impl Adapter {
         self.stopped = true;
         self.stdin = None;
         let mut child = lock(&self.child);
-        if matches!(child.try_wait(), Ok(None)) {
-            let _ = child.kill();
-        }
+        // The group even when the child itself has ended: what it forked may still run.
+        kill_group(&mut child);
         let _ = child.wait();
     }
 }
@@ -689,6 +710,63 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("had already stopped"), "{e}");
+    }
+
+    /// True while process `pid` runs (a zombie has ended; only its parent's reaping is left).
+    fn running(pid: u32) -> bool {
+        match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+            // `pid (comm) S …`: the state follows the command's closing parenthesis.
+            Ok(stat) => stat
+                .rsplit_once(')')
+                .is_some_and(|(_, rest)| !rest.trim_start().starts_with('Z')),
+            Err(_) => false,
+        }
+    }
+
+    #[test]
+    fn a_timeout_stops_what_the_interpreter_forked_and_says_how_long_it_waited() {
+        let dir = tempfile::tempdir().unwrap();
+        let marker = dir.path().join("grandchild");
+        // The interpreter is a shell that forks a `sleep` holding its stdout, as a wrapper
+        // script would; killing the shell alone left the read blocked for the whole sleep.
+        let python = fake_python(
+            dir.path(),
+            &format!(
+                "echo '{{\"pscm_adapter\": 1}}'\nsleep 20 &\necho $! > '{}'\nwait",
+                marker.display()
+            ),
+        );
+        let mut adapter = Adapter::start(&options(python, 0.5)).unwrap();
+        let pid = adapter.pid();
+        let start = Instant::now();
+        let e = adapter
+            .request(&Request::Reset { seed: 0 }, adapter.timeout, "gym:X")
+            .err()
+            .unwrap();
+        let elapsed = start.elapsed();
+        let AdapterError::Timeout { waited, .. } = e else {
+            panic!("{e}")
+        };
+        assert!(elapsed < Duration::from_secs(5), "blocked {elapsed:?}");
+        assert!(
+            (0.5..elapsed.as_secs_f64() + 1e-3).contains(&waited),
+            "{waited} of {elapsed:?}"
+        );
+        assert!(e.to_string().contains("stopped after"), "{e}");
+        let grandchild: u32 = std::fs::read_to_string(&marker)
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        let until = Instant::now() + Duration::from_secs(2);
+        while running(grandchild) && Instant::now() < until {
+            thread::sleep(Duration::from_millis(10));
+        }
+        assert!(
+            !running(grandchild),
+            "the forked sleep {grandchild} still runs"
+        );
+        assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists());
     }
 
     #[test]
