@@ -23,8 +23,16 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
             .set_permissions(std::fs::Permissions::from_mode(0o644))
             .with_context(|| format!("{}: cannot set permissions", path.display()))?;
     }
-    tmp.persist(path)
-        .with_context(|| format!("{}: cannot move the file into place", path.display()))?;
+    // A failed rename hands the temporary file back inside the error: drop it here, so that
+    // it is deleted now and not left behind by a process that exits without unwinding.
+    tmp.persist(path).map_err(|e| {
+        let tempfile::PersistError { error, file } = e;
+        drop(file);
+        anyhow::Error::new(error).context(format!(
+            "{}: cannot move the file into place",
+            path.display()
+        ))
+    })?;
     Ok(())
 }
 
@@ -44,6 +52,61 @@ pub fn check_out_dir(dir: &Path) -> Result<()> {
         anyhow::bail!("{}: exists and is not a folder", dir.display());
     }
     check_ancestor(dir)
+}
+
+/// Checks, before any work, that the files `names` (paths relative to `dir`) can be written
+/// into the output folder `dir`: `dir` as [`check_out_dir`] checks it, no folder on the way
+/// to a file is an existing regular file, no file is an existing folder, and the nearest
+/// existing folder takes new files. A command calls it with every file it will write, so
+/// that a bad `--out` fails before the work, not after it.
+pub fn check_out_files<P: AsRef<Path>>(dir: &Path, names: &[P]) -> Result<()> {
+    check_out_dir(dir)?;
+    for name in names {
+        let full = dir.join(name.as_ref());
+        let mut on_the_way = dir.to_path_buf();
+        let parts: Vec<_> = name.as_ref().components().collect();
+        for part in &parts[..parts.len().saturating_sub(1)] {
+            on_the_way.push(part);
+            if on_the_way.exists() && !on_the_way.is_dir() {
+                anyhow::bail!(
+                    "{}: exists and is not a folder, so {} cannot be written",
+                    on_the_way.display(),
+                    full.display()
+                );
+            }
+        }
+        if full.is_dir() {
+            anyhow::bail!("{}: is a folder, expected a file name", full.display());
+        }
+    }
+    let mut existing = dir;
+    while !existing.exists() {
+        existing = parent_of(existing);
+    }
+    tempfile::Builder::new()
+        .prefix(".pscm-probe-")
+        .tempfile_in(existing)
+        .map(drop)
+        .with_context(|| format!("{}: cannot write into this folder", existing.display()))
+}
+
+/// Writes each `(dir, files)` as [`write_dir`] does; when one fails, the folders this call
+/// created anew are removed again, so that a failure leaves none of the outputs behind.
+pub fn write_dirs(outputs: &[(&Path, &[(std::path::PathBuf, Vec<u8>)])]) -> Result<()> {
+    let mut created: Vec<&Path> = Vec::new();
+    for &(dir, files) in outputs {
+        let new = !dir.exists();
+        if let Err(e) = write_dir(dir, files) {
+            for d in created {
+                let _ = std::fs::remove_dir_all(d);
+            }
+            return Err(e);
+        }
+        if new {
+            created.push(dir);
+        }
+    }
+    Ok(())
 }
 
 /// Checks, before any work, that `path` can become an output file: it is not a folder, and
@@ -180,5 +243,40 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn a_file_that_cannot_be_moved_into_place_leaves_no_temporary_file() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = root.path().join("out");
+        std::fs::create_dir_all(dir.join("model.json")).unwrap();
+        // The check says so before any work …
+        let e = check_out_files(&dir, &["config.json", "model.json"]).unwrap_err();
+        assert!(e.to_string().contains("model.json: is a folder"), "{e}");
+        let e = check_out_files(&dir, &["model.json/x", "sub/y"]);
+        assert!(e.is_ok(), "a folder on the way is fine: {e:?}");
+        std::fs::write(dir.join("file"), b"").unwrap();
+        let e = check_out_files(&dir, &["file/y.json"]).unwrap_err();
+        assert!(e.to_string().contains("exists and is not a folder"), "{e}");
+        std::fs::remove_file(dir.join("file")).unwrap();
+        // … and a write that fails all the same (the rename onto a folder) cleans up.
+        assert!(write_dir(&dir, &[("model.json".into(), b"{}".to_vec())]).is_err());
+        let names: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["model.json"], "temporary files left: {names:?}");
+    }
+
+    #[test]
+    fn a_failed_second_output_removes_the_first_new_one() {
+        let root = tempfile::tempdir().unwrap();
+        let (a, b) = (root.path().join("a"), root.path().join("b"));
+        std::fs::create_dir_all(b.join("x")).unwrap();
+        let fa = vec![("f".into(), b"1".to_vec())];
+        let fb = vec![("x".into(), b"2".to_vec())];
+        assert!(write_dirs(&[(&a, &fa[..]), (&b, &fb[..])]).is_err());
+        assert!(!a.exists(), "the first, new folder is removed again");
+        assert!(b.join("x").is_dir());
     }
 }

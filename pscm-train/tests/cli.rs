@@ -732,3 +732,42 @@ fn mismatched_overlapping_and_out_of_range_inputs_are_refused_before_any_output(
     assert_ne!(o.status.code(), Some(101), "{}", stderr(&o));
     assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
 }
+
+/// `train --out DIR` whose `model.json` is a folder: refused before the fit, and nothing
+/// (no temporary file holding the model) is left in DIR.
+#[test]
+fn train_refuses_an_output_file_that_is_a_folder_before_fitting() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 4, 60, 2);
+    let out = dir.path().join("m");
+    std::fs::create_dir_all(out.join("model.json")).unwrap();
+    let o = run(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-3",
+        "--num-freqs",
+        "40",
+        "--p",
+        "4",
+        "--past",
+        "5",
+        "--horizon",
+        "3",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("model.json: is a folder, expected a file name"),
+        "{e}"
+    );
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, ["model.json"], "{left:?}");
+}

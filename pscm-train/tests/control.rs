@@ -204,7 +204,7 @@ fn a_policy_weight_that_overflows_the_update_is_an_error_in_words() {
 fn bad_settings_are_refused_before_any_work() {
     let cases: [(&[&str], &str); 6] = [
         (&["--methods", "rpsp,ppo"], "unknown method `ppo`"),
-        (&["--seed", "3"], "control takes --seeds"),
+        (&["--seed", "3"], "a similar argument exists: '--seeds'"),
         (
             &["--samples", "0"],
             "--iterations and --samples must be at least 1",
@@ -225,6 +225,123 @@ fn bad_settings_are_refused_before_any_work() {
         assert!(stderr(&o).contains(expected), "{extra:?}: {}", stderr(&o));
         assert!(!stderr(&o).contains("panicked"));
     }
+    // Settings control would accept and ignore are refused: a method twice, and the flags of
+    // a single fit that control does not take (it fits once per seed of --seeds).
+    let cases: [(&[&str], &str); 3] = [
+        (
+            &["--methods", "fm1,rpsp,fm1"],
+            "--methods lists `fm1` twice",
+        ),
+        (&["--restarts", "2"], "unexpected argument '--restarts'"),
+        (&["--restarts", "0"], "unexpected argument '--restarts'"),
+    ];
+    for (extra, expected) in cases {
+        let o = run(&[&SHORT[..], extra].concat());
+        assert!(!o.status.success(), "{extra:?}");
+        assert!(stderr(&o).contains(expected), "{extra:?}: {}", stderr(&o));
+    }
+    let help = String::from_utf8(run(&["control", "--help"]).stdout).unwrap();
+    assert!(help.contains("--seeds"), "{help}");
+    assert!(
+        !help.contains("--seed ") && !help.contains("--restarts"),
+        "control --help lists flags control refuses: {help}"
+    );
+}
+
+/// A PSCM that cannot be fitted on the exploration is said before any method trains; a
+/// batch shorter than an episode is said too, with the numbers.
+#[test]
+fn what_the_exploration_cannot_give_is_said_first() {
+    let base = [
+        "control",
+        "--env",
+        "pendulum",
+        "--iterations",
+        "2",
+        "--explore",
+        "4",
+        "--num-freqs",
+        "40",
+        "--p",
+        "4",
+        "--quiet",
+    ];
+    // Pendulum episodes last 200 steps: L + k + 1 = 251 cannot be had.
+    let o = run(&[&base[..], &["--methods", "fm1,rpsp", "--past", "240"]].concat());
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("every one of the 4 exploration trajectories of seed 0 in pendulum is shorter than the L + k + 1 = 251 steps")
+            && e.contains("the longest has 200 steps"),
+        "{e}"
+    );
+    // 100 samples never finish a 200-step episode: warned before and counted after.
+    let o = run(&[&base[..], &["--methods", "fm1", "--samples", "100"]].concat());
+    let e = stderr(&o);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains("--samples 100 is below the 200 steps of a pendulum episode")
+            && e.contains("fm1: 2 of 2 iterations finished no episode"),
+        "{e}"
+    );
+}
+
+/// Every output path is checked before training, and a failure leaves nothing behind.
+#[test]
+fn a_bad_output_path_fails_before_training_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agents");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("fm1"), b"not a folder").unwrap();
+    let plot = dir.path().join("plot");
+    let o = run(&[
+        &SHORT[..],
+        &[
+            "--methods",
+            "rpsp,fm1",
+            "--samples",
+            "400",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+            "--plot",
+            plot.to_str().unwrap(),
+        ],
+    ]
+    .concat());
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("fm1: exists and is not a folder, so")
+            && e.contains("fm1/seed-0/policy.json cannot be written"),
+        "{e}"
+    );
+    let names: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, ["fm1"], "nothing but what was there");
+    assert!(!plot.exists());
+    // An agent's model.json that is a folder: refused up front too, no temporary file left.
+    let out2 = dir.path().join("agents2");
+    std::fs::create_dir_all(out2.join("rpsp/seed-0/model.json")).unwrap();
+    let o = run(&[
+        &SHORT[..],
+        &["--methods", "rpsp", "--samples", "400", "--quiet"],
+        &["--out", out2.to_str().unwrap()],
+    ]
+    .concat());
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("model.json: is a folder, expected a file name"),
+        "{e}"
+    );
+    let left: Vec<_> = std::fs::read_dir(out2.join("rpsp/seed-0"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, ["model.json"]);
 }
 
 #[test]

@@ -1,15 +1,17 @@
 //! `pscm-train bench`: train every known model (or those named) on one split, over one seed
 //! or several, and print the MSE table.
 
-use super::plot::bench_plot_files;
+use super::plot::{BENCH_PLOT_FILES, bench_plot_files};
 use super::tune::TuneArgs;
-use super::{DataArgs, GruArgs, HyperArgs, ProgressArgs, load, print_or_json, split_label};
+use super::{
+    DataArgs, GruArgs, HyperArgs, ProgressArgs, SeedArgs, load, print_or_json, split_label,
+};
 use anyhow::Result;
 use clap::Args;
 use pscm_train::bench::{self, Split};
 use pscm_train::config::Config;
 use pscm_train::data::parse_id_ranges;
-use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::report::Report;
 use std::path::PathBuf;
 
@@ -50,6 +52,8 @@ pub struct BenchArgs {
     #[command(flatten)]
     hyper: HyperArgs,
     #[command(flatten)]
+    seed: SeedArgs,
+    #[command(flatten)]
     gru: GruArgs,
     #[command(flatten)]
     tune: TuneArgs,
@@ -62,12 +66,12 @@ pub struct BenchArgs {
 
 /// Runs `bench`.
 pub fn run(a: BenchArgs) -> Result<()> {
-    let cfg = a.hyper.config()?;
+    let cfg = a.hyper.config(a.seed.seed)?;
     let gru = a.gru.config()?;
     let tune = a.tune.limits()?;
     let models = bench::parse_models(a.models.as_deref(), cfg.refine.is_some())?;
     if let Some(dir) = &a.plot {
-        check_out_dir(dir)?;
+        check_out_files(dir, &BENCH_PLOT_FILES)?;
     }
     let seed_list: Vec<u64> = match &a.seeds {
         Some(spec) => parse_id_ranges(spec)?.into_iter().collect(),
@@ -120,7 +124,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             seed,
             ..cfg.clone()
         };
-        let run = bench::run(&split, &models, &cfg, a.hyper.restarts, &gru, &tune, &|s| {
+        let run = bench::run(&split, &models, &cfg, a.seed.restarts, &gru, &tune, &|s| {
             if let Some(m) = models.iter().position(|m| m == s) {
                 bar.set_position((n * models.len() + m) as u64);
             }

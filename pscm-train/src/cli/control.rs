@@ -2,7 +2,7 @@
 //! finite-memory and GRU baselines with TRPO in an environment, over seeds; print the table
 //! or JSON, draw the returns, write the agents.
 
-use super::{EnvArgs, HyperArgs, ProgressArgs, model_files, out, outln};
+use super::{EnvArgs, HyperArgs, MODEL_FILES, ProgressArgs, model_files, out, outln};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_train::control::advantage::Discount;
@@ -11,7 +11,7 @@ use pscm_train::control::report::{self, ControlReport};
 use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput, Trained};
 use pscm_train::control::trpo::TrpoConfig;
 use pscm_train::data::parse_id_ranges;
-use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::output::{check_out_files, write_dirs};
 use pscm_train::plot::{ReturnCurve, returns_png};
 use std::path::PathBuf;
 
@@ -85,26 +85,52 @@ pub struct ControlArgs {
     progress: ProgressArgs,
 }
 
+/// The files of one agent folder: the PSCM's for RPSP methods, and the policy.
+fn agent_file_names(method: Method) -> Vec<&'static str> {
+    let mut names = if method.uses_pscm() {
+        MODEL_FILES.to_vec()
+    } else {
+        Vec::new()
+    };
+    names.push(POLICY_FILE);
+    names
+}
+
+/// What `--plot` writes.
+const PLOT_FILES: [&str; 2] = ["returns.png", "returns.csv"];
+
 /// Runs `control`.
 pub fn run(a: ControlArgs) -> Result<()> {
-    if a.hyper.seed != 0 {
-        bail!("control takes --seeds (e.g. --seeds 3 or --seeds 0-9), not --seed");
+    let mut methods: Vec<Method> = Vec::new();
+    for m in &a.methods {
+        let method = Method::parse(m).with_context(|| {
+            format!("unknown method `{m}`: expected {}", Method::ALL.join(", "))
+        })?;
+        if methods.contains(&method) {
+            bail!("--methods lists `{m}` twice: each method trains once per seed");
+        }
+        methods.push(method);
     }
-    let methods: Vec<Method> = a
-        .methods
-        .iter()
-        .map(|m| {
-            Method::parse(m).with_context(|| {
-                format!("unknown method `{m}`: expected {}", Method::ALL.join(", "))
-            })
-        })
-        .collect::<Result<_>>()?;
     let seeds: Vec<u64> = parse_id_ranges(&a.seeds)
         .with_context(|| format!("--seeds {}", a.seeds))?
         .into_iter()
         .collect();
-    for dir in [&a.plot, &a.out].into_iter().flatten() {
-        check_out_dir(dir)?;
+    // Every output path, before any work.
+    let agent_dir =
+        |method: Method, seed: u64| PathBuf::from(method.name()).join(format!("seed-{seed}"));
+    if let Some(dir) = &a.out {
+        let names: Vec<PathBuf> = methods
+            .iter()
+            .flat_map(|&m| seeds.iter().map(move |&s| (m, s)))
+            .flat_map(|(m, s)| {
+                let d = agent_dir(m, s);
+                agent_file_names(m).into_iter().map(move |f| d.join(f))
+            })
+            .collect();
+        check_out_files(dir, &names)?;
+    }
+    if let Some(dir) = &a.plot {
+        check_out_files(dir, &PLOT_FILES)?;
     }
     let base = ControlConfig {
         iterations: a.iterations,
@@ -112,7 +138,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
         seed: 0,
         explore_trajectories: a.explore,
         explore_std: a.explore_std,
-        pscm: a.hyper.config()?,
+        pscm: a.hyper.config(0)?,
         policy_input: a.policy_input,
         hidden: a.hidden,
         gru_hidden: a.gru_hidden,
@@ -129,26 +155,56 @@ pub fn run(a: ControlArgs) -> Result<()> {
         pscm_policy_weight: a.pscm_policy_weight,
     };
     base.check().map_err(anyhow::Error::msg)?;
+    let config_of = |seed: u64| ControlConfig {
+        seed,
+        pscm: pscm_train::config::Config {
+            seed,
+            ..base.pscm.clone()
+        },
+        ..base.clone()
+    };
     let mut env = a.env.open()?;
     let env_name = env.spec().name.clone();
+    let episode_len = env.spec().max_steps;
+    if let Some(len) = episode_len.filter(|&len| a.samples < len) {
+        eprintln!(
+            "warning: --samples {} is below the {len} steps of a {env_name} episode: an \
+             iteration has a return only when an episode ends early within it",
+            a.samples
+        );
+    }
     let total = (methods.len() * seeds.len() * a.iterations) as u64;
     let bar = a.progress.bar(total);
+    // Each seed's exploration, once for all its methods and before any training, so that a
+    // PSCM that cannot be fitted on it is said first.
+    let mut explorations = Vec::with_capacity(seeds.len());
+    for &seed in &seeds {
+        bar.set_message(format!("seed {seed}: exploring"));
+        let cfg = config_of(seed);
+        let explored =
+            rpsp::explore(&mut env, &cfg).with_context(|| format!("seed {seed}, in {env_name}"))?;
+        if methods.iter().any(|m| m.uses_pscm()) {
+            let short = explored.check_windows(&cfg)?;
+            if short > 0 {
+                eprintln!(
+                    "note: seed {seed}: {short} of {} exploration trajectories are shorter than \
+                     the L + k + 1 = {} steps of a window and do not enter the PSCM's fit",
+                    explored.collected.dataset.trajectories.len(),
+                    cfg.pscm.min_train_len()
+                );
+            }
+        }
+        explorations.push(explored);
+    }
     let mut reports = Vec::new();
     let mut agents: Vec<(PathBuf, Vec<u8>)> = Vec::new();
     for &method in &methods {
         let mut runs: Vec<Trained> = Vec::new();
-        for &seed in &seeds {
-            let cfg = ControlConfig {
-                seed,
-                pscm: pscm_train::config::Config {
-                    seed,
-                    ..base.pscm.clone()
-                },
-                ..base.clone()
-            };
+        for (&seed, explored) in seeds.iter().zip(&explorations) {
+            let cfg = config_of(seed);
             let name = method.name();
-            bar.set_message(format!("{name} seed {seed}: exploring and initialising"));
-            let trained = rpsp::train(&mut env, method, &cfg, &mut |i, s| {
+            bar.set_message(format!("{name} seed {seed}: initialising"));
+            let trained = rpsp::train_explored(&mut env, method, &cfg, explored, &mut |i, s| {
                 bar.inc(1);
                 let ret = s.mean_return.map_or("-".into(), |r| format!("{r:.1}"));
                 bar.set_message(format!(
@@ -159,7 +215,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
             })
             .with_context(|| format!("{name}, seed {seed}, in {env_name}"))?;
             if a.out.is_some() {
-                let dir = PathBuf::from(&name).join(format!("seed-{seed}"));
+                let dir = agent_dir(method, seed);
                 if let Some(m) = &trained.model {
                     for (f, bytes) in model_files(m)? {
                         agents.push((dir.join(f), bytes));
@@ -187,6 +243,19 @@ pub fn run(a: ControlArgs) -> Result<()> {
         reports.push(report::summarise(&method.name(), &runs, a.iterations));
     }
     bar.finish_and_clear();
+    for m in &reports {
+        let empty = m.mean_return.iter().filter(|r| r.is_none()).count();
+        if empty > 0 {
+            let len = episode_len.map_or(String::new(), |n| {
+                format!("; a {env_name} episode lasts up to {n} steps")
+            });
+            eprintln!(
+                "warning: {}: {empty} of {} iterations finished no episode in any seed \
+                 (--samples {}{len}): they have no return, and the AUC is over the others",
+                m.name, a.iterations, a.samples
+            );
+        }
+    }
     let report = ControlReport {
         env: env_name.clone(),
         iterations: a.iterations,
@@ -194,6 +263,10 @@ pub fn run(a: ControlArgs) -> Result<()> {
         seeds: seeds.clone(),
         methods: reports,
     };
+    let mut outputs: Vec<(&std::path::Path, Vec<(PathBuf, Vec<u8>)>)> = Vec::new();
+    if let Some(dir) = &a.out {
+        outputs.push((dir, std::mem::take(&mut agents)));
+    }
     if let Some(dir) = &a.plot {
         let curves: Vec<ReturnCurve> = report
             .methods
@@ -224,17 +297,16 @@ pub fn run(a: ControlArgs) -> Result<()> {
                 ));
             }
         }
-        write_dir(
+        outputs.push((
             dir,
-            &[
-                ("returns.png".into(), png),
-                ("returns.csv".into(), csv.into_bytes()),
+            vec![
+                (PLOT_FILES[0].into(), png),
+                (PLOT_FILES[1].into(), csv.into_bytes()),
             ],
-        )?;
+        ));
     }
-    if let Some(dir) = &a.out {
-        write_dir(dir, &agents)?;
-    }
+    let views: Vec<_> = outputs.iter().map(|(d, f)| (*d, &f[..])).collect();
+    write_dirs(&views)?;
     if a.json {
         outln!("{}", serde_json::to_string(&report)?)?;
     } else {

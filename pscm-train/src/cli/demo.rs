@@ -1,14 +1,14 @@
 //! `pscm-train demo`: the synthetic benchmark end to end — data, the paper's split, joint
 //! and conditional PSCMs next to every reference, the table, plots, report and models.
 
-use super::plot::bench_plot_files;
-use super::{ProgressArgs, model_files, out, outln};
+use super::plot::{BENCH_PLOT_FILES, bench_plot_files};
+use super::{MODEL_FILES, ProgressArgs, model_files, out, outln};
 use anyhow::Result;
 use clap::Args;
 use pscm_train::baselines::{GruConfig, Readout};
 use pscm_train::bench::{self, Split};
 use pscm_train::config::Config;
-use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::synth::{self, SynthConfig};
 use pscm_train::tune::Limits;
 use std::path::PathBuf;
@@ -29,7 +29,14 @@ pub struct DemoArgs {
 
 /// Runs `demo`.
 pub fn run(a: DemoArgs) -> Result<()> {
-    check_out_dir(&a.out)?;
+    let models = bench::parse_models(None, false)?;
+    // What the demo writes: the plots, report.md, and each PSCM's model folder.
+    let mut names: Vec<PathBuf> = BENCH_PLOT_FILES.iter().map(PathBuf::from).collect();
+    names.push("report.md".into());
+    for m in models.iter().filter(|m| m.starts_with("pscm")) {
+        names.extend(MODEL_FILES.iter().map(|f| PathBuf::from(m).join(f)));
+    }
+    check_out_files(&a.out, &names)?;
     let seed = a.seed;
     let ds = synth::generate(&SynthConfig {
         seed,
@@ -47,7 +54,6 @@ pub fn run(a: DemoArgs) -> Result<()> {
         d_o: 1,
         d_a: 1,
     };
-    let models = bench::parse_models(None, false)?;
     let bar = a.progress.bar(models.len() as u64);
     // The readout `bench` chooses on this system's validation set (the observation; the
     // change scores 12× worse at h = 10), fixed so that the demo trains one GRU, not two.

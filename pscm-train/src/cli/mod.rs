@@ -181,9 +181,6 @@ pub struct HyperArgs {
     /// Bound on the state norm ‖q‖ in the filter.
     #[arg(long, allow_negative_numbers = true)]
     pub state_norm_clamp: Option<f64>,
-    /// Seed of every random choice.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     /// Refine by back-propagation through time for this many epochs (0 = no refinement).
     #[arg(long, default_value_t = 0)]
     pub refine: usize,
@@ -228,6 +225,15 @@ pub struct HyperArgs {
     /// trainer only, the device is unchanged).
     #[arg(long)]
     pub history_linear: bool,
+}
+
+/// The seed of a fit and its restarts (`train`, `bench`; `control` takes `--seeds` and fits
+/// once per seed, so it has neither).
+#[derive(Args, Debug, Clone)]
+pub struct SeedArgs {
+    /// Seed of every random choice.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Fit (and refine) this many models from different feature seeds and keep the one of
     /// lowest mean validation MSE (needs validation trajectories when above 1).
     #[arg(long, default_value_t = 1)]
@@ -235,8 +241,8 @@ pub struct HyperArgs {
 }
 
 impl HyperArgs {
-    /// The checked configuration.
-    pub fn config(&self) -> Result<Config> {
+    /// The checked configuration, every random choice drawn from `seed`.
+    pub fn config(&self, seed: u64) -> Result<Config> {
         let cfg = Config {
             past: self.past,
             horizon: self.horizon,
@@ -251,7 +257,7 @@ impl HyperArgs {
             method: self.method,
             standardize: !self.no_standardize,
             state_norm_clamp: self.state_norm_clamp,
-            seed: self.seed,
+            seed,
             increments: self.increments,
             history_linear: self.history_linear,
             refine: (self.refine > 0).then_some(RefineConfig {
@@ -267,7 +273,7 @@ impl HyperArgs {
                 patience: self.patience,
                 weight_decay: self.weight_decay,
                 horizon_weight_power: self.horizon_weight_power,
-                seed: self.seed,
+                seed,
             }),
         };
         cfg.check()?;
@@ -300,6 +306,12 @@ pub fn model_files(model: &Model) -> Result<Vec<(PathBuf, Vec<u8>)>> {
         ),
     ])
 }
+
+/// The names [`model_files`] writes.
+pub const MODEL_FILES: [&str; 2] = ["model.json", "config.json"];
+
+/// The names [`learning_curve_files`] writes.
+pub const LEARNING_CURVE_FILES: [&str; 2] = ["learning_curve.csv", "learning_curve.svg"];
 
 /// `learning_curve.csv` and `learning_curve.svg` of a refinement (`train` and `tune`).
 pub fn learning_curve_files(

@@ -35,6 +35,15 @@ pub fn run(a: PlotArgs) -> Result<()> {
     Ok(())
 }
 
+/// The names [`bench_plot_files`] writes.
+pub const BENCH_PLOT_FILES: [&str; 5] = [
+    "mse.png",
+    "mse.csv",
+    "report.json",
+    "traces.png",
+    "traces.csv",
+];
+
 /// The benchmark's plots and their data: `mse.png`, `mse.csv`, `report.json`, `traces.png`,
 /// `traces.csv`.
 pub fn bench_plot_files(report: &Report, panels: &[TracePanel]) -> Result<Vec<(PathBuf, Vec<u8>)>> {

@@ -2,12 +2,13 @@
 //! write its model folder; with `--val`, print its validation table.
 
 use super::{
-    DataArgs, HyperArgs, ProgressArgs, learning_curve_files, load, model_files, out, outln,
+    DataArgs, HyperArgs, LEARNING_CURVE_FILES, MODEL_FILES, ProgressArgs, SeedArgs,
+    learning_curve_files, load, model_files, out, outln,
 };
 use anyhow::Result;
 use clap::Args;
 use pscm_train::eval::{Protocol, test_variance};
-use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::report::{ModelScore, Report};
 use pscm_train::restarts;
 use std::path::PathBuf;
@@ -29,6 +30,8 @@ pub struct TrainArgs {
     allow_overlap: bool,
     #[command(flatten)]
     hyper: HyperArgs,
+    #[command(flatten)]
+    seed: SeedArgs,
     /// Output folder for the model.
     #[arg(long)]
     out: PathBuf,
@@ -38,9 +41,16 @@ pub struct TrainArgs {
 
 /// Runs `train`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    let cfg = a.hyper.config()?;
-    check_out_dir(&a.out)?;
-    let restarts = a.hyper.restarts;
+    let cfg = a.hyper.config(a.seed.seed)?;
+    let restarts = a.seed.restarts;
+    let mut names = MODEL_FILES.to_vec();
+    if restarts > 1 {
+        names.push("restarts.csv");
+    }
+    if cfg.refine.is_some() {
+        names.extend(LEARNING_CURVE_FILES);
+    }
+    check_out_files(&a.out, &names)?;
     let ds = load(&a.data.data)?;
     let train_set = ds.select(&a.train)?;
     ds.check_min_len(

@@ -2,13 +2,16 @@
 //! those that fit a device) and write the best model like `train`, with `tune.csv`.
 
 use super::export::WeightArg;
-use super::{DataArgs, ProgressArgs, learning_curve_files, load, model_files, out, outln};
+use super::{
+    DataArgs, LEARNING_CURVE_FILES, MODEL_FILES, ProgressArgs, learning_curve_files, load,
+    model_files, out, outln,
+};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_train::config::Config;
 use pscm_train::device::profiles::{self, Profile};
 use pscm_train::eval::test_variance;
-use pscm_train::output::{check_out_dir, write_dir};
+use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::report::{ModelScore, Report};
 use pscm_train::tune::{self, DeviceTarget, Limits, Phase, Space, Status};
 use std::path::PathBuf;
@@ -150,7 +153,8 @@ fn target(a: &TuneCmdArgs) -> Result<Option<DeviceTarget>> {
 pub fn run(a: TuneCmdArgs) -> Result<()> {
     let limits = a.limits.limits()?;
     let target = target(&a)?;
-    check_out_dir(&a.out)?;
+    let names = [&MODEL_FILES[..], &["tune.csv"], &LEARNING_CURVE_FILES[..]].concat();
+    check_out_files(&a.out, &names)?;
     let base = Config {
         horizon: a.horizon,
         seed: a.seed,

@@ -14,7 +14,7 @@
 
 use super::advantage::{Discount, LinearBaseline, gae, returns_to_go};
 use super::env::Env;
-use super::explore::{self, CollectConfig, CollectError, Exploration};
+use super::explore::{self, CollectConfig, CollectError, Collected, Exploration};
 use super::gru_policy::GruPolicy;
 use super::observe::{FilterFeatures, Observer, PscmState, Recent, Window};
 use super::policy::MlpPolicy;
@@ -72,7 +72,8 @@ impl Method {
         }
     }
 
-    fn uses_pscm(self) -> bool {
+    /// True for the methods whose policy reads a PSCM's state (they fit one).
+    pub fn uses_pscm(self) -> bool {
         matches!(self, Method::Rpsp | Method::RpspFrozen)
     }
 }
@@ -514,6 +515,63 @@ fn update_pscm(
     Ok(Some(loss))
 }
 
+/// The exploration of one seed: the trajectories every method of that seed starts from (they
+/// fit RPSP's PSCM and every method's input normalisation), and the seconds they took.
+#[derive(Clone, Debug)]
+pub struct Explored {
+    /// The trajectories.
+    pub collected: Collected,
+    /// Wall-clock seconds of the exploration.
+    pub seconds: f64,
+}
+
+impl Explored {
+    /// How many exploration trajectories are too short for one window of the PSCM's fit
+    /// (L + k + 1 steps); an error in words when every one is.
+    pub fn check_windows(&self, cfg: &ControlConfig) -> Result<usize, ControlError> {
+        let needed = cfg.pscm.min_train_len();
+        let d = &self.collected.dataset;
+        let lens: Vec<usize> = d.trajectories.iter().map(|t| t.len(d.d_o)).collect();
+        let short = lens.iter().filter(|&&n| n < needed).count();
+        if short == lens.len() {
+            return Err(ControlError::Config(format!(
+                "every one of the {} exploration trajectories of seed {} in {} is shorter than \
+                 the L + k + 1 = {needed} steps of one window of the PSCM's fit (--past {}, \
+                 --horizon {}; the longest has {} steps): lower --past or --horizon",
+                lens.len(),
+                cfg.seed,
+                d.source,
+                cfg.pscm.past,
+                cfg.pscm.horizon,
+                lens.iter().max().copied().unwrap_or(0)
+            )));
+        }
+        Ok(short)
+    }
+}
+
+/// Explores `env` with the seed and settings of `cfg` (Gaussian actions, episodes of the
+/// environment's length or 1,000 steps).
+pub fn explore(env: &mut Env, cfg: &ControlConfig) -> Result<Explored, ControlError> {
+    cfg.check().map_err(ControlError::Config)?;
+    let start = Instant::now();
+    let collected = explore::collect(
+        env,
+        &CollectConfig {
+            trajectories: cfg.explore_trajectories,
+            steps: env.spec().max_steps.unwrap_or(1000),
+            policy: Exploration::Gaussian,
+            action_std: cfg.explore_std,
+            seed: cfg.seed,
+        },
+        |_, _| {},
+    )?;
+    Ok(Explored {
+        collected,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
 /// Trains `method` in `env`; `progress(iteration, stats)` after each iteration.
 pub fn train(
     env: &mut Env,
@@ -521,24 +579,24 @@ pub fn train(
     cfg: &ControlConfig,
     progress: &mut dyn FnMut(usize, &IterationStats),
 ) -> Result<Trained, ControlError> {
+    let explored = explore(env, cfg)?;
+    train_explored(env, method, cfg, &explored, progress)
+}
+
+/// Trains `method` in `env` from `explored`, the exploration of `cfg`'s seed ([`explore`]):
+/// what [`train`] does after exploring, so that the methods of one seed share one.
+pub fn train_explored(
+    env: &mut Env,
+    method: Method,
+    cfg: &ControlConfig,
+    explored: &Explored,
+    progress: &mut dyn FnMut(usize, &IterationStats),
+) -> Result<Trained, ControlError> {
     cfg.check().map_err(ControlError::Config)?;
     let start = Instant::now();
     let spec = env.spec().clone();
     let (d_o, d_a) = (spec.obs_dim, spec.act_dim);
-    // Exploration: the same trajectories for every method (they fit RPSP's PSCM and every
-    // method's input normalisation).
-    let explored = explore::collect(
-        env,
-        &CollectConfig {
-            trajectories: cfg.explore_trajectories,
-            steps: spec.max_steps.unwrap_or(1000),
-            policy: Exploration::Gaussian,
-            action_std: cfg.explore_std,
-            seed: cfg.seed,
-        },
-        |_, _| {},
-    )?;
-    let trajectories = &explored.dataset.trajectories;
+    let trajectories = &explored.collected.dataset.trajectories;
     let mut model = if method.uses_pscm() {
         let refs: Vec<&Trajectory> = trajectories.iter().collect();
         let mut m = learn::fit(&refs, d_o, d_a, &cfg.pscm, &|_| {})?;
@@ -689,7 +747,7 @@ pub fn train(
     Ok(Trained {
         method,
         curve,
-        seconds: start.elapsed().as_secs_f64(),
+        seconds: explored.seconds + start.elapsed().as_secs_f64(),
         iteration_seconds: iterations_start.elapsed().as_secs_f64(),
         phases,
         policy,
