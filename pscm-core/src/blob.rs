@@ -38,8 +38,10 @@ pub const HEADER_LEN: usize = 12;
 /// Bytes after the payload (the CRC).
 pub const TRAILER_LEN: usize = 4;
 /// Largest dimension (and number of frequencies) a blob may declare: far beyond any MCU
-/// model; products of dimensions are computed saturating, so no declared size can overflow.
-pub const MAX_DIM: u32 = 4096;
+/// model, and above every D the trainer takes (the authors' D = 5000 among them; `train`
+/// refuses more); products of dimensions are computed saturating, so no declared size can
+/// overflow.
+pub const MAX_DIM: u32 = 65_536;
 /// Flag bit: frequencies are regenerated from the seed instead of stored.
 pub const FLAG_REGENERATED: u16 = 1 << 2;
 /// Flag bit: the model filters and forecasts observation increments.

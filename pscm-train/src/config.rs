@@ -129,6 +129,13 @@ impl Config {
                 return fail(field, v.to_string(), "must be at least 1");
             }
         }
+        if self.num_freqs > pscm_core::blob::MAX_DIM as usize {
+            return fail(
+                "num_freqs",
+                self.num_freqs.to_string(),
+                "must be at most 65536 (the most frequencies a model blob may declare, so that every model exports)",
+            );
+        }
         if self.p > pscm_core::filter::HOST_STATE_CAPACITY {
             return fail(
                 "p",

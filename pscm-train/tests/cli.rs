@@ -771,3 +771,56 @@ fn train_refuses_an_output_file_that_is_a_folder_before_fitting() {
         .collect();
     assert_eq!(left, ["model.json"], "{left:?}");
 }
+
+/// Every D `train` takes exports: the authors' D = 5000 (above the core's former bound of
+/// 4096, which `export` then refused) trains, exports and loads in the core; a D above the
+/// blob's bound is refused before the fit, with the limit and why.
+#[test]
+fn every_number_of_frequencies_train_takes_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 4, 40, 5);
+    let train = |d: &str, out: &Path| {
+        run(&[
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--train",
+            "0-3",
+            "--num-freqs",
+            d,
+            "--p",
+            "3",
+            "--past",
+            "4",
+            "--horizon",
+            "2",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let model = dir.path().join("d5000");
+    let o = train("5000", &model);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let blob = dir.path().join("d5000.pscm");
+    let o = run(&[
+        "export",
+        "--model",
+        model.to_str().unwrap(),
+        "--out",
+        blob.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&blob).unwrap();
+    let loaded = pscm_core::blob::load(&bytes).unwrap();
+    assert_eq!(loaded.parts().obs_map.num_freqs(), 5000);
+    let too_many = dir.path().join("too-many");
+    let o = train("65537", &too_many);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("num_freqs") && e.contains("must be at most 65536"),
+        "{e}"
+    );
+    assert!(!too_many.exists());
+}
