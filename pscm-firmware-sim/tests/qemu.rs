@@ -9,6 +9,7 @@ use pscm_core::blob::WeightType;
 use pscm_train::config::Config;
 use pscm_train::export::to_blob;
 use pscm_train::synth::{SynthConfig, generate};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -29,7 +30,8 @@ fn tools_present() -> bool {
             panic!("CI=true and the Cortex-M tools are missing: {e:#}")
         }
         Err(e) => {
-            eprintln!("skipping the QEMU conformance: {e:#}");
+            // Straight to stderr: the harness would capture `eprintln!` of a passing test.
+            let _ = writeln!(std::io::stderr(), "skipping the QEMU conformance: {e:#}");
             false
         }
     }
@@ -308,7 +310,8 @@ fn declared_rustc() -> Option<PathBuf> {
             env!("CARGO_PKG_RUST_VERSION")
         ),
         false => {
-            eprintln!(
+            let _ = writeln!(
+                std::io::stderr(),
                 "skipping the build with rustc {}: {} does not run (scripts/test-tools unpacks it on Debian)",
                 env!("CARGO_PKG_RUST_VERSION"),
                 path.display()

@@ -45,7 +45,8 @@ fn python() -> Option<PathBuf> {
     if std::env::var("CI").is_ok_and(|v| v == "true") {
         panic!("{msg} (CI=true: the adapter tests may not skip)");
     }
-    eprintln!("skipped: {msg}");
+    // Straight to stderr: the harness would capture `eprintln!` of a passing test.
+    let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!("skipped: {msg}\n"));
     None
 }
 

@@ -2,12 +2,11 @@
 //! benchmark splits: k-step MSE within the named tolerance per weight type, states close.
 
 use pscm_core::blob::WeightType;
+use pscm_tests::benchmark::benchmark;
 use pscm_train::config::Config;
-use pscm_train::data::Dataset;
 use pscm_train::eval::{DeviceModel, Protocol, state_error};
 use pscm_train::export::to_blob;
 use pscm_train::learn;
-use std::path::Path;
 
 /// The named tolerances of the firmware conformance check, per weight type: relative MSE
 /// change (0.1 % f32, 1 % i16; i8 is measured, bounded at 5 % as a regression guard) and mean
@@ -20,11 +19,13 @@ fn tolerances() -> [(WeightType, f64, f64); 3] {
 }
 
 fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str, cfg: &Config) {
-    let data = |f: &str| {
-        Dataset::load(&Path::new("../../shared/data").join(f))
-            .expect("shared data beside the repository")
+    let what = format!(
+        "the device path on {train_file} (increments: {})",
+        cfg.increments
+    );
+    let Some([train_ds, test_ds]) = benchmark(&what, [train_file, test_file]) else {
+        return;
     };
-    let (train_ds, test_ds) = (data(train_file), data(test_file));
     let train = train_ds.select(train_ids).unwrap();
     let test = test_ds.select(test_ids).unwrap();
     let model = learn::fit(&train, train_ds.d_o, train_ds.d_a, cfg, &|_| {}).unwrap();

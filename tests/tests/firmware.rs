@@ -6,13 +6,13 @@ use pscm_core::blob::WeightType;
 use pscm_firmware_sim::counted::{Counted, counts};
 use pscm_firmware_sim::firmware::{BootError, Fault, Firmware, Flash, STUCK_TICKS};
 use pscm_firmware_sim::sim;
+use pscm_tests::benchmark::benchmark;
 use pscm_train::config::Config;
 use pscm_train::data::Dataset;
 use pscm_train::export::to_blob;
 use pscm_train::learn;
 use pscm_train::model::Model;
 use pscm_train::synth::{SynthConfig, generate};
-use std::path::Path;
 
 const KINDS: [WeightType; 3] = [WeightType::F32, WeightType::I16, WeightType::I8];
 
@@ -67,9 +67,16 @@ fn generated_data_conforms_in_f32_and_i16_and_the_check_catches_i8() {
 
 #[test]
 fn paper_data_conforms_at_every_weight_type() {
-    let data = |f: &str| {
-        Dataset::load(&Path::new("../../shared/data").join(f))
-            .expect("shared data beside the repository")
+    let Some([synth, swimmer_train, swimmer_test]) = benchmark(
+        "paper_data_conforms_at_every_weight_type",
+        ["synth.csv", "swimmer_blind1.0.csv", "swimmer_blind0.8.csv"],
+    ) else {
+        return;
+    };
+    let data = |f: &str| match f {
+        "synth.csv" => &synth,
+        "swimmer_blind1.0.csv" => &swimmer_train,
+        _ => &swimmer_test,
     };
     // (train, ids, test, ids, model of increments)
     for (train_file, train_ids, test_file, test_ids, increments) in [

@@ -2,6 +2,7 @@
 //! on generated data, exact save/load, and the core's refusal of bad samples.
 
 use pscm_core::{Error, State, forecast, step, step_features};
+use pscm_tests::benchmark::benchmark;
 use pscm_train::baselines::LastObs;
 use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::Dataset;
@@ -9,7 +10,6 @@ use pscm_train::eval::Protocol;
 use pscm_train::learn;
 use pscm_train::model::Model;
 use pscm_train::synth::{SynthConfig, generate};
-use std::path::Path;
 
 fn fit(ds: &Dataset, ids: &str, cfg: &Config) -> Model {
     learn::fit(&ds.select(ids).unwrap(), ds.d_o, ds.d_a, cfg, &|_| {}).unwrap()
@@ -18,8 +18,12 @@ fn fit(ds: &Dataset, ids: &str, cfg: &Config) -> Model {
 /// The paper's protocol on the authors' synth data, paper defaults, joint, no refinement.
 #[test]
 fn paper_synth_joint_meets_the_published_accuracy() {
-    let ds = Dataset::load(Path::new("../../shared/data/synth.csv"))
-        .expect("shared data beside the repository");
+    let Some([ds]) = benchmark(
+        "paper_synth_joint_meets_the_published_accuracy",
+        ["synth.csv"],
+    ) else {
+        return;
+    };
     let train = ds.select("0-9").unwrap();
     let test = ds.select("15-24").unwrap();
     let model = fit(&ds, "0-9", &Config::default());
