@@ -13,9 +13,11 @@
 //! and not run again.
 //!
 //! Without a time limit the search is a function of its seed and limits (same bits on any
-//! number of threads). With one, the screen stops at 35 % of it (after its first batch), refinements stop at it
+//! number of threads). With one, no new unrefined fit starts after 35 % of it (once a model
+//! has been found: the search always returns one when a trial fits), refinements stop at it
 //! (keeping their best epoch, recorded as the epochs run, so the row still reproduces), and
-//! the best trial found is kept; a two-stage fit under way finishes first.
+//! the best trial found is kept; the fits under way finish first, so the limit holds to
+//! within one fit.
 
 use super::device::{DeviceFigures, DeviceTarget};
 use super::space::{REFINEMENT_AXES, Refinement, Space, Structure};
@@ -214,6 +216,14 @@ struct Book<'a> {
 impl Book<'_> {
     fn past_deadline(&self) -> bool {
         self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
+    /// A trial has given a model (the search has something to return).
+    fn has_best(&self) -> bool {
+        self.best
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_some()
     }
 
     /// Records a trial (ids are given in record order within a batch by the caller).
@@ -543,11 +553,28 @@ pub fn search(
             }
             let first_id = book.next_id.fetch_add(batch.len(), Ordering::Relaxed);
             let results = parallel(limits.jobs, &batch, |i, &s| {
+                // Past the deadline (or the screen's share of it) no new fit starts, so the
+                // limit holds to within the fits under way — unless no model has been found
+                // yet: a time limit still leaves the search with one.
+                if (book.past_deadline() || screen_over()) && book.has_best() {
+                    return None;
+                }
                 let (trial, model) = ctx.screen(first_id + i, bracket, s);
                 book.record(trial.clone(), model.as_ref().map(|m| (m, None)));
-                (trial, model)
+                Some((trial, model))
             });
-            screened.extend(results);
+            for (s, r) in batch.iter().zip(results) {
+                match r {
+                    Some(done) => screened.push(done),
+                    // Not screened: a later bracket may draw it again.
+                    None => {
+                        seen.remove(s);
+                    }
+                }
+            }
+            if book.past_deadline() {
+                break;
+            }
         }
 
         // Successive halving over refinement epochs; each arm's refinement continues from rung
@@ -994,8 +1021,27 @@ mod tests {
         )
         .unwrap();
         assert!(found.stopped_by_limit);
-        assert!(found.trials.len() < 1000);
+        // Past the limit no new fit starts once one gave a model: on one thread, the first
+        // fit (the paper's settings) is the only trial (the whole first batch of four ran).
+        assert_eq!(found.trials.len(), 1, "{:?}", found.trials);
         assert!(found.trials[found.best].val_mean.is_finite());
+        // On two threads, the two fits started together.
+        let two = search(
+            &all[..4],
+            &all[4..],
+            1,
+            1,
+            &base(),
+            &small_space(),
+            &Limits {
+                jobs: 2,
+                ..lim.clone()
+            },
+            None,
+            &|_| {},
+        )
+        .unwrap();
+        assert!(two.trials.len() <= 2, "{:?}", two.trials);
         let e = search(
             &all[..4],
             &[],
