@@ -28,8 +28,13 @@ use serde::{Deserialize, Serialize};
 
 /// First four bytes of every blob.
 pub const MAGIC: [u8; 4] = *b"PSCM";
-/// The newest format version this build reads and writes (it reads every one from 1).
-pub const FORMAT_VERSION: u16 = 2;
+/// The newest format version this build reads and writes (it reads every one from 1): an
+/// agent whose policy section is followed by the environment it was trained on.
+pub const FORMAT_VERSION: u16 = 3;
+/// The version of an agent without an environment record (the policy section alone).
+pub const POLICY_ONLY_VERSION: u16 = 2;
+/// Longest environment name an agent's blob may hold, in bytes (UTF-8).
+pub const MAX_ENVIRONMENT_NAME: usize = 64;
 /// The version of a blob without a policy section: [`encode`] writes it so, byte for byte
 /// the blob of format 1, which every reader of format 1 still loads.
 pub const MODEL_ONLY_VERSION: u16 = 1;
@@ -178,6 +183,53 @@ pub struct PolicyWire<'a> {
     pub vectors: [&'a [u8]; 7],
 }
 
+/// The environment an agent was trained on (format 3, after the policy section), so that a
+/// device or a simulator refuses to run it on another: its name and the indices of the full
+/// observation it sees. Its observation and action dimensions are the model's d_o and d_a,
+/// its action bounds the policy's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EnvironmentWire<'a> {
+    /// The name it is selected by (`pendulum`, `gym:Swimmer-v5`): UTF-8, 1 to
+    /// [`MAX_ENVIRONMENT_NAME`] bytes.
+    #[serde(borrow)]
+    pub name: &'a str,
+    /// The observed indices of the environment's full observation, u16 LE, d_o of them.
+    #[serde(borrow)]
+    pub observe: &'a [u8],
+}
+
+impl EnvironmentWire<'_> {
+    /// The `i`-th observed index.
+    pub fn observed(&self, i: usize) -> Option<u16> {
+        let b = self.observe.get(2 * i..2 * i + 2)?;
+        Some(u16::from_le_bytes([b[0], b[1]]))
+    }
+
+    /// How many indices it holds.
+    pub fn observed_len(&self) -> usize {
+        self.observe.len() / 2
+    }
+
+    /// Checks the record against the model's observation dimension.
+    fn validate(&self, d_o: usize) -> Result<(), Error> {
+        if self.name.is_empty() || self.name.len() > MAX_ENVIRONMENT_NAME {
+            return Err(Error::Dimension {
+                tensor: "environment name",
+                expected: MAX_ENVIRONMENT_NAME,
+                found: self.name.len(),
+            });
+        }
+        if self.observe.len() != 2 * d_o {
+            return Err(Error::Dimension {
+                tensor: "environment observe",
+                expected: 2 * d_o,
+                found: self.observe.len(),
+            });
+        }
+        Ok(())
+    }
+}
+
 fn u16_at(b: &[u8], at: usize) -> u16 {
     u16::from_le_bytes([b[at], b[at + 1]])
 }
@@ -241,8 +293,16 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
     })
 }
 
-/// Parses and checks a blob; the model's tensors borrow from `blob` (keep it in flash).
-pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
+/// The sections of a blob, decoded but not checked against each other: the model's payload,
+/// the policy section (format ≥ 2) and the environment record (format 3).
+type Sections<'a> = (
+    Header,
+    Payload<'a>,
+    Option<PolicyWire<'a>>,
+    Option<EnvironmentWire<'a>>,
+);
+
+fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     let header = parse_header(blob)?;
     let payload_bytes = &blob[HEADER_LEN..HEADER_LEN + header.payload_len];
     let (payload, rest): (Payload<'_>, &[u8]) =
@@ -252,10 +312,32 @@ pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
     } else {
         (None, rest)
     };
-    if !rest.is_empty() {
+    let (environment, rest): (Option<EnvironmentWire<'_>>, &[u8]) = if header.version >= 3 {
+        postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
+    } else {
+        (None, rest)
+    };
+    if !rest.is_empty() || (environment.is_some() && policy.is_none()) {
         return Err(Error::Payload);
     }
+    if let Some(env) = &environment {
+        env.validate(payload.dims[0] as usize)?;
+    }
+    Ok((header, payload, policy, environment))
+}
+
+/// Parses and checks a blob; the model's tensors borrow from `blob` (keep it in flash).
+pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
+    let (header, payload, policy, _) = sections(blob)?;
     model_from_payload(&header, &payload, policy.as_ref())
+}
+
+/// The environment an agent's blob names (format 3), after checking the whole blob as
+/// [`load`] does; `None` for a forecasting model or a format-2 agent, which name none.
+pub fn environment(blob: &[u8]) -> Result<Option<EnvironmentWire<'_>>, Error> {
+    let (header, payload, policy, environment) = sections(blob)?;
+    model_from_payload(&header, &payload, policy.as_ref())?;
+    Ok(environment)
 }
 
 /// The [`ModelRef`] a payload (and policy section, if any) describes (shapes checked by
@@ -408,10 +490,12 @@ pub fn model_from_payload<'a>(
 
 /// Writes a blob (header, postcard payload, CRC) into `out`; returns its length. Without a
 /// policy it is a format-1 blob ([`MODEL_ONLY_VERSION`]); with one, format 2 with the policy
-/// section after the model.
+/// section after the model, and with an environment too, format 3 with its record after
+/// the policy (an environment without a policy is refused).
 pub fn encode(
     payload: &Payload<'_>,
     policy: Option<&PolicyWire<'_>>,
+    environment: Option<&EnvironmentWire<'_>>,
     weights: WeightType,
     regenerated: bool,
     increments: bool,
@@ -433,13 +517,23 @@ pub fn encode(
     };
     let body = &mut body[..available - HEADER_LEN - TRAILER_LEN];
     let mut n = postcard::to_slice(payload, body).map_err(|_| full())?.len();
-    let version = match policy {
-        None => MODEL_ONLY_VERSION,
-        Some(pw) => {
+    let version = match (policy, environment) {
+        (None, None) => MODEL_ONLY_VERSION,
+        (None, Some(_)) => return Err(Error::NoPolicy),
+        (Some(pw), env) => {
             n += postcard::to_slice(&Some(*pw), &mut body[n..])
                 .map_err(|_| full())?
                 .len();
-            FORMAT_VERSION
+            match env {
+                None => POLICY_ONLY_VERSION,
+                Some(e) => {
+                    e.validate(payload.dims[0] as usize)?;
+                    n += postcard::to_slice(&Some(*e), &mut body[n..])
+                        .map_err(|_| full())?
+                        .len();
+                    FORMAT_VERSION
+                }
+            }
         }
     };
     head[0..4].copy_from_slice(&MAGIC);
@@ -523,6 +617,7 @@ mod tests {
         let n = encode(
             &tiny_payload(),
             None,
+            None,
             WeightType::F32,
             false,
             false,
@@ -559,7 +654,7 @@ mod tests {
             m.freqs = &[];
         }
         let mut buf = [0u8; 512];
-        let n = encode(&p, None, WeightType::F32, true, false, &mut buf).unwrap();
+        let n = encode(&p, None, None, WeightType::F32, true, false, &mut buf).unwrap();
         assert_eq!(n, GOLDEN.len() - 3 * 4);
         let regen = load(&buf[..n]).unwrap();
         let f = regen.parts().obs_map.freqs;
@@ -572,13 +667,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 3] {
+        for v in [0, 4] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 2
+                    supported: 3
                 })
             );
         }
@@ -642,6 +737,7 @@ mod tests {
         let n = encode(
             &tiny_payload(),
             Some(&tiny_policy()),
+            None,
             WeightType::F32,
             false,
             false,
@@ -661,6 +757,110 @@ mod tests {
         assert_eq!(&out[model_end..n - TRAILER_LEN], &GOLDEN_AGENT_TAIL[..]);
         assert_eq!(n, GOLDEN.len() + GOLDEN_AGENT_TAIL.len());
         assert_eq!(parse_header(&out[..n]).unwrap().version, 2);
+    }
+
+    /// The environment record of format 3, exactly: `Some`, the name as a byte string
+    /// (length 8, `pendulum`), the observed indices as a byte string (d_o = 1: index 0, u16).
+    #[rustfmt::skip]
+    const GOLDEN_ENVIRONMENT_TAIL: [u8; 13] = [
+        0x01, 0x08, b'p', b'e', b'n', b'd', b'u', b'l', b'u', b'm', 0x02, 0x00, 0x00,
+    ];
+
+    #[test]
+    fn golden_agent_bytes_with_its_environment_are_format_2_then_the_record() {
+        let env = EnvironmentWire {
+            name: "pendulum",
+            observe: &[0, 0],
+        };
+        let mut out = [0u8; 512];
+        let n = encode(
+            &tiny_payload(),
+            Some(&tiny_policy()),
+            Some(&env),
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
+        let (two, n2) = tiny_agent();
+        assert_eq!(
+            u16_at(&out, 4),
+            3,
+            "an agent with its environment is format 3"
+        );
+        assert_eq!(&out[12..n2 - TRAILER_LEN], &two[12..n2 - TRAILER_LEN]);
+        assert_eq!(
+            &out[n2 - TRAILER_LEN..n - TRAILER_LEN],
+            &GOLDEN_ENVIRONMENT_TAIL[..]
+        );
+        let read = environment(&out[..n]).unwrap().unwrap();
+        assert_eq!(
+            (read.name, read.observed_len(), read.observed(0)),
+            ("pendulum", 1, Some(0))
+        );
+        assert!(load(&out[..n]).unwrap().parts().policy.is_some());
+        // Format 2 and format 1 name none, and still load.
+        assert_eq!(environment(&two[..n2]).unwrap(), None);
+        assert_eq!(environment(&GOLDEN).unwrap(), None);
+        // A record that does not fit the model is refused, writing and reading.
+        let long = "x".repeat(MAX_ENVIRONMENT_NAME + 1);
+        for (bad, tensor) in [
+            (
+                EnvironmentWire {
+                    name: "pendulum",
+                    observe: &[0, 0, 1, 0],
+                },
+                "environment observe",
+            ),
+            (
+                EnvironmentWire {
+                    name: &long,
+                    observe: &[0, 0],
+                },
+                "environment name",
+            ),
+            (
+                EnvironmentWire {
+                    name: "",
+                    observe: &[0, 0],
+                },
+                "environment name",
+            ),
+        ] {
+            let e = encode(
+                &tiny_payload(),
+                Some(&tiny_policy()),
+                Some(&bad),
+                WeightType::F32,
+                false,
+                false,
+                &mut [0u8; 512],
+            );
+            assert!(
+                matches!(e, Err(Error::Dimension { tensor: t, .. }) if t == tensor),
+                "{e:?}"
+            );
+        }
+        let mut wrong = out;
+        wrong[n - TRAILER_LEN - 3] = 0x04; // observe claims 4 bytes: the record overruns
+        let body = n - TRAILER_LEN;
+        let crc = crate::crc32::crc32(&wrong[..body]);
+        wrong[body..n].copy_from_slice(&crc.to_le_bytes());
+        assert_eq!(load(&wrong[..n]).err(), Some(Error::Payload));
+        // An environment without a policy is not written.
+        assert_eq!(
+            encode(
+                &tiny_payload(),
+                None,
+                Some(&env),
+                WeightType::F32,
+                false,
+                false,
+                &mut [0u8; 512]
+            ),
+            Err(Error::NoPolicy)
+        );
     }
 
     #[test]

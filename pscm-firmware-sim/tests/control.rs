@@ -89,14 +89,23 @@ fn fixture() -> &'static Fixture {
             std::fs::write(&p, bytes).unwrap();
             p
         };
+        // The f32 blob names its environment (format 3, as `export` writes it); the i16 one
+        // does not (format 2, as before that record existed).
         Fixture {
             f32: write(
                 "a32.pscm",
-                to_agent_blob(m, &policy, WeightType::F32, false).unwrap(),
+                to_agent_blob(
+                    m,
+                    &policy,
+                    Some(loaded.environment()),
+                    WeightType::F32,
+                    false,
+                )
+                .unwrap(),
             ),
             i16: write(
                 "a16.pscm",
-                to_agent_blob(m, &policy, WeightType::I16, false).unwrap(),
+                to_agent_blob(m, &policy, None, WeightType::I16, false).unwrap(),
             ),
             plain: write("m.pscm", to_blob(m, WeightType::F32, false).unwrap()),
             agent,
@@ -235,7 +244,17 @@ fn a_skipped_tick_holds_the_state_and_repeats_the_action() {
 #[test]
 fn blobs_and_environments_that_do_not_go_together_are_refused() {
     let f = fixture();
-    let cases: [(Vec<&str>, &str); 7] = [
+    let cases: [(Vec<&str>, &str); 9] = [
+        // A pendulum agent (actions ±2) on cart-pole (±1, the same dimensions): by the
+        // environment its blob names, and for a format-2 blob by its action bounds.
+        (
+            vec!["--blob", p(&f.f32), "--env", "cartpole"],
+            "a32.pscm: the agent was trained on pendulum observing [0, 1], this run is cartpole observing [0, 2]",
+        ),
+        (
+            vec!["--blob", p(&f.i16), "--env", "cartpole"],
+            "a16.pscm: the agent's policy clips action 0 to [-2, 2], but cartpole takes [-1, 1]",
+        ),
         (
             vec!["--blob", p(&f.plain), "--env", "pendulum"],
             "has no policy",

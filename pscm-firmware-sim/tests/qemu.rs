@@ -144,9 +144,46 @@ fn conforms_on(board: &str, target: &str) {
     assert!(r["instructions_per_act"].as_f64().unwrap() > 100.0, "{r}");
 }
 
+/// `blob` (an agent, format 2) as format 3: the same sections and an environment record
+/// after the policy (`pscm-core/BLOB.md`), naming `name` and observing index 0.
+fn with_environment(blob: &[u8], name: &str) -> Vec<u8> {
+    use pscm_core::blob::{HEADER_LEN, TRAILER_LEN};
+    assert_eq!(pscm_core::blob::parse_header(blob).unwrap().version, 2);
+    let d_o = pscm_core::blob::load(blob).unwrap().dims().d_o;
+    let mut out = blob[..blob.len() - TRAILER_LEN].to_vec();
+    out[4..6].copy_from_slice(&3u16.to_le_bytes());
+    out.extend_from_slice(&[1, name.len() as u8]);
+    out.extend_from_slice(name.as_bytes());
+    out.push(2 * d_o as u8);
+    out.extend((0..d_o as u16).flat_map(u16::to_le_bytes));
+    let len = (out.len() - HEADER_LEN) as u32;
+    out[8..12].copy_from_slice(&len.to_le_bytes());
+    let crc = pscm_core::crc32::crc32(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    out
+}
+
 #[test]
 fn the_firmware_is_bit_exact_on_the_stm32f405() {
     conforms_on("stm32f405", "thumbv7em-none-eabihf");
+    if !tools_present() {
+        return;
+    }
+    // An agent's blob that names its environment (format 3) runs as its format-2 twin.
+    let f = fixture();
+    let three = f.dir.path().join("agent-format-3.pscm");
+    std::fs::write(
+        &three,
+        with_environment(&std::fs::read(&f.agent).unwrap(), "pendulum"),
+    )
+    .unwrap();
+    let env = pscm_core::blob::environment(&std::fs::read(&three).unwrap())
+        .unwrap()
+        .unwrap();
+    assert_eq!(env.name, "pendulum");
+    let r = qemu_json(&three, "stm32f405", &f.data);
+    assert_eq!(r["bit_exact"], true, "{r}");
+    assert_eq!(r["outputs"], 30 * (5 + 1) + 4);
 }
 
 #[test]

@@ -5,7 +5,9 @@
 use crate::control::agent::DevicePolicy;
 use crate::features::FeatureMap;
 use crate::model::Model;
-use pscm_core::blob::{self, MapWire, Payload, PolicyWire, WeightType, WeightWire};
+use pscm_core::blob::{
+    self, EnvironmentWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
+};
 use pscm_core::{Error, ModelRef};
 
 /// Owned bytes of one quantised tensor.
@@ -119,15 +121,27 @@ pub fn to_blob(model: &Model, kind: WeightType, regenerate: bool) -> Result<Vec<
     encode_blob(model, None, kind, regenerate)
 }
 
-/// The blob of an agent: `model` with `policy` in its policy section (format 2), the policy's
-/// two matrices in the same weight type as the model's, its vectors in f32.
+/// The environment an agent was trained on, as its blob names it (format 3): what
+/// `control --out` recorded in `policy.json`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AgentEnvironment<'a> {
+    /// The name `--env` takes (`pendulum`, `gym:Swimmer-v5`).
+    pub name: &'a str,
+    /// The observed indices of its full observation (`--observe`).
+    pub observe: &'a [usize],
+}
+
+/// The blob of an agent: `model` with `policy` in its policy section, the policy's two
+/// matrices in the same weight type as the model's, its vectors in f32; with `environment`,
+/// the record of where it was trained after it (format 3; without, format 2).
 pub fn to_agent_blob(
     model: &Model,
     policy: &DevicePolicy,
+    environment: Option<AgentEnvironment<'_>>,
     kind: WeightType,
     regenerate: bool,
 ) -> Result<Vec<u8>, Error> {
-    encode_blob(model, Some(policy), kind, regenerate)
+    encode_blob(model, Some((policy, environment)), kind, regenerate)
 }
 
 /// Owned bytes of a policy section.
@@ -177,7 +191,7 @@ impl PolicyBytes {
 
 fn encode_blob(
     model: &Model,
-    policy: Option<&DevicePolicy>,
+    agent: Option<(&DevicePolicy, Option<AgentEnvironment<'_>>)>,
     kind: WeightType,
     regenerate: bool,
 ) -> Result<Vec<u8>, Error> {
@@ -234,13 +248,38 @@ fn encode_blob(
             .sum::<usize>()
         + vectors.iter().map(Vec::len).sum::<usize>()
         + 1024;
-    let policy_bytes = policy.map(|p| (PolicyBytes::of(p, kind), p));
+    let policy_bytes = agent.map(|(p, _)| (PolicyBytes::of(p, kind), p));
     let policy_wire = policy_bytes.as_ref().map(|(b, p)| b.wire(p));
-    let bound = bound + policy_bytes.as_ref().map_or(0, |(b, _)| b.len() + 64);
+    let environment = agent.and_then(|(_, e)| e);
+    let observe = match environment {
+        Some(e) => e
+            .observe
+            .iter()
+            .map(|&i| {
+                u16::try_from(i).map_err(|_| Error::Capacity {
+                    what: "observed index",
+                    needed: i,
+                    available: u16::MAX as usize,
+                })
+            })
+            .collect::<Result<Vec<u16>, Error>>()?
+            .into_iter()
+            .flat_map(u16::to_le_bytes)
+            .collect(),
+        None => Vec::new(),
+    };
+    let environment_wire = environment.map(|e| EnvironmentWire {
+        name: e.name,
+        observe: &observe,
+    });
+    let bound = bound
+        + policy_bytes.as_ref().map_or(0, |(b, _)| b.len() + 64)
+        + environment.map_or(0, |e| e.name.len() + observe.len() + 16);
     let mut out = vec![0u8; bound];
     let n = blob::encode(
         &payload,
         policy_wire.as_ref(),
+        environment_wire.as_ref(),
         kind,
         regenerate,
         model.config.increments,

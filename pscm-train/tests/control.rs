@@ -100,7 +100,8 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     }
     let model = pscm_train::model::Model::load(&out.join("rpsp/seed-0/model.json")).unwrap();
     assert_eq!(model.dims.p, 8);
-    // An RPSP agent exports with its policy (format 2) and inspect shows it; a baseline
+    // An RPSP agent exports with its policy and its environment (format 3) and inspect shows
+    // them; a baseline
     // without a PSCM is refused by name, and nothing is written.
     let blob = dir.path().join("agent.pscm");
     let agent_dir = out.join("rpsp/seed-0");
@@ -124,7 +125,9 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     let i = run(&["inspect", blob.to_str().unwrap()]);
     let shown = String::from_utf8_lossy(&i.stdout).into_owned();
     assert!(
-        shown.contains("format version 2") && shown.contains("action bounds [-2.0000] to [2.0000]"),
+        shown.contains("format version 3")
+            && shown.contains("action bounds [-2.0000] to [2.0000]")
+            && shown.contains("trained on pendulum, observing indices [0, 1]"),
         "{shown}"
     );
     let fm1 = dir.path().join("fm1.pscm");

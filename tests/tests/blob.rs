@@ -61,7 +61,12 @@ fn agent_blob(kind: WeightType) -> Vec<u8> {
         &[Some(-2.0)],
         &[Some(2.0)],
     );
-    pscm_train::export::to_agent_blob(model(), &policy, kind, false).unwrap()
+    // Format 3: the environment record after the policy, covered by the tests below too.
+    let environment = pscm_train::export::AgentEnvironment {
+        name: "gym:Swimmer-v5",
+        observe: &[2],
+    };
+    pscm_train::export::to_agent_blob(model(), &policy, Some(environment), kind, false).unwrap()
 }
 
 /// Loads and, if it loads, runs a step, a forecast and (for an agent) both `act`s: must
@@ -182,7 +187,11 @@ fn an_agent_blob_round_trips_and_every_bit_flip_of_it_is_refused() {
     for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
         let b = agent_blob(kind);
         let m = blob::load(&b).unwrap();
-        assert_eq!(blob::parse_header(&b).unwrap().version, 2);
+        assert_eq!(blob::parse_header(&b).unwrap().version, 3);
+        let env = blob::environment(&b)
+            .unwrap()
+            .expect("the environment record");
+        assert_eq!((env.name, env.observed(0)), ("gym:Swimmer-v5", Some(2)));
         let p = m.parts().policy.expect("the policy section");
         assert_eq!(
             (p.hidden(), p.input_dim(&m.dims())),
@@ -215,7 +224,7 @@ fn oversized_and_inconsistent_dimensions_are_refused() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let reencode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, None, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, None, WeightType::F32, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -265,7 +274,7 @@ fn non_finite_parameters_and_zero_dimensions_are_refused_by_name() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let encode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, None, WeightType::I16, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, None, WeightType::I16, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -366,7 +375,7 @@ proptest! {
         prop_assume!(p.dims[which] != value);
         p.dims[which] = value;
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, None, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(&p, None, None, WeightType::F32, false, false, &mut out).unwrap();
         let r = blob::load(&out[..n]);
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);
@@ -388,9 +397,9 @@ proptest! {
         b[4..6].copy_from_slice(&version.to_le_bytes());
         let b = crc_fixed(b);
         if !(1..=blob::FORMAT_VERSION).contains(&version) {
-            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 2 }));
-        } else if version == 2 {
-            // A format-1 payload read as format 2 lacks the policy section's tag.
+            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 3 }));
+        } else if version >= 2 {
+            // A format-1 payload read as format 2 or 3 lacks the policy section's tag.
             prop_assert_eq!(blob::load(&b).err(), Some(Error::Payload));
         }
         let mut c = b.clone();

@@ -76,7 +76,7 @@ fn smoke_firmware_vectors_match_the_host_core() {
             &[Some(-1.0)],
             &[Some(1.0)],
         );
-        let blob_bytes = to_agent_blob(&model, &policy, WeightType::I16, true).unwrap();
+        let blob_bytes = to_agent_blob(&model, &policy, None, WeightType::I16, true).unwrap();
         let t = &ds.trajectories[3];
         let sequence: Vec<u8> = (0..40)
             .flat_map(|i| [t.act[i] as f32, t.obs[i] as f32])

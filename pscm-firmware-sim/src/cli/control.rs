@@ -52,6 +52,60 @@ pub struct ControlArgs {
     quiet: bool,
 }
 
+/// Refuses an agent's blob on an environment it was not trained on: the environment its
+/// blob names (format 3: name and observed indices), and for every blob the action bounds
+/// its policy clips to, which are the training environment's (an unbounded side is stored
+/// as ±`f32::MAX`).
+fn check_trained_on(
+    path: &std::path::Path,
+    bytes: &[u8],
+    loaded: &pscm_core::ModelRef<'_>,
+    env: &pscm_train::control::Env,
+) -> Result<()> {
+    let spec = env.spec();
+    if let Some(rec) =
+        pscm_core::blob::environment(bytes).with_context(|| path.display().to_string())?
+    {
+        let observed: Vec<usize> = (0..rec.observed_len())
+            .filter_map(|i| rec.observed(i))
+            .map(usize::from)
+            .collect();
+        if rec.name != spec.name || observed != env.observed() {
+            bail!(
+                "{}: the agent was trained on {} observing {observed:?}, this run is {} observing {:?}",
+                path.display(),
+                rec.name,
+                spec.name,
+                env.observed()
+            );
+        }
+    }
+    let Some(policy) = &loaded.parts().policy else {
+        return Ok(());
+    };
+    let stored = |b: f64, sign: f32| {
+        if b.is_finite() {
+            b as f32
+        } else {
+            sign * f32::MAX
+        }
+    };
+    for i in 0..spec.act_dim {
+        let (lo, hi) = (policy.act_low.get::<f32>(i), policy.act_high.get::<f32>(i));
+        let (want_lo, want_hi) = (stored(spec.act_low[i], -1.0), stored(spec.act_high[i], 1.0));
+        if (lo, hi) != (want_lo, want_hi) {
+            bail!(
+                "{}: the agent's policy clips action {i} to [{lo}, {hi}], but {} takes [{}, {}]: it was trained on another environment",
+                path.display(),
+                spec.name,
+                spec.act_low[i],
+                spec.act_high[i]
+            );
+        }
+    }
+    Ok(())
+}
+
 /// `control`: the device, the reference and the random policy on the same episodes.
 pub fn run(a: ControlArgs) -> Result<()> {
     if a.episodes == 0 {
@@ -90,6 +144,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
             spec.act_dim
         );
     }
+    check_trained_on(&a.blob, &bytes, &loaded, &env)?;
     let device_agent = match &agent {
         Some(ag) => {
             if ag.file.env != a.env.env || ag.file.observe != env.observed() {

@@ -92,11 +92,15 @@ pub fn run(a: ExportArgs) -> Result<()> {
         }
         _ => None,
     };
-    let bytes = match &device_agent {
-        Some((_, policy)) => {
-            export::to_agent_blob(m, policy, a.weights.kind(), a.regenerate_features)
-        }
-        None => export::to_blob(m, a.weights.kind(), a.regenerate_features),
+    let bytes = match (&device_agent, &agent) {
+        (Some((_, policy)), Some(agent)) => export::to_agent_blob(
+            m,
+            policy,
+            Some(agent.environment()),
+            a.weights.kind(),
+            a.regenerate_features,
+        ),
+        _ => export::to_blob(m, a.weights.kind(), a.regenerate_features),
     }
     .context("encoding the blob")?;
     let device = DeviceModel { blob: bytes };

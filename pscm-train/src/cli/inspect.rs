@@ -115,6 +115,16 @@ pub fn run(a: InspectArgs) -> Result<()> {
                 span(&p.act_high),
                 span(&p.log_std)
             )?;
+            match pscm_core::blob::environment(&bytes)? {
+                Some(env) => outln!(
+                    "  trained on {}, observing indices {:?}",
+                    env.name,
+                    (0..env.observed_len())
+                        .filter_map(|i| env.observed(i))
+                        .collect::<Vec<_>>()
+                )?,
+                None => outln!("  environment: not recorded (format 2)")?,
+            }
         }
     }
     let fp = Footprint::of(bytes.len(), &model);

@@ -177,6 +177,14 @@ impl Agent {
         })
     }
 
+    /// Where the agent was trained, as its blob names it.
+    pub fn environment(&self) -> crate::export::AgentEnvironment<'_> {
+        crate::export::AgentEnvironment {
+            name: &self.file.env,
+            observe: &self.file.observe,
+        }
+    }
+
     fn refuse(&self, reason: String) -> AgentError {
         AgentError::NotForTheDevice {
             dir: self.dir.display().to_string(),
