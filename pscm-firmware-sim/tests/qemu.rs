@@ -177,9 +177,8 @@ fn the_firmware_is_bit_exact_on_the_stm32f405() {
         with_environment(&std::fs::read(&f.agent).unwrap(), "pendulum"),
     )
     .unwrap();
-    let env = pscm_core::blob::environment(&std::fs::read(&three).unwrap())
-        .unwrap()
-        .unwrap();
+    let bytes = std::fs::read(&three).unwrap();
+    let env = pscm_core::blob::environment(&bytes).unwrap().unwrap();
     assert_eq!(env.name, "pendulum");
     let r = qemu_json(&three, "stm32f405", &f.data);
     assert_eq!(r["bit_exact"], true, "{r}");
@@ -356,6 +355,43 @@ fn declared_rustc() -> Option<PathBuf> {
             None
         }
     }
+}
+
+/// pscm-core, with the host's feature too, builds with the oldest compiler the workspace
+/// declares (the firmware build below covers it without that feature).
+#[test]
+fn pscm_core_checks_with_the_declared_rust_version() {
+    let Some(rustc) = declared_rustc() else {
+        return;
+    };
+    let target = tempfile::tempdir().unwrap();
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let o = Command::new(cargo)
+        .args([
+            "check",
+            "--locked",
+            "--quiet",
+            "-p",
+            "pscm-core",
+            "--lib",
+            "--features",
+            "host",
+        ])
+        .arg("--manifest-path")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml"))
+        .env("RUSTC", &rustc)
+        .env_remove("RUSTC_WRAPPER")
+        .env_remove("RUSTFLAGS")
+        .env_remove("CARGO_ENCODED_RUSTFLAGS")
+        .env("CARGO_TARGET_DIR", target.path())
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "pscm-core with {}: {}",
+        rustc.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 /// The firmware builds with the oldest compiler the workspace declares, and runs bit for

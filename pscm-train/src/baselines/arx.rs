@@ -110,8 +110,9 @@ impl Arx {
         for &lag in ARX_LAGS.iter().filter(|&&l| l <= max_lag.max(1)) {
             for &lambda in &ARX_LAMBDAS {
                 let m = Self::fit_with(&fit_set, d_o, d_a, k, lag, lambda)?;
+                // No `let` chain: the crates build with their rust-version, 1.85.
                 if let Some(score) = validation_score(&m, &fit_set, &val_set, d_o, k)
-                    && best.is_none_or(|(b, _, _)| score < b)
+                    .filter(|&s| best.is_none_or(|(b, _, _)| s < b))
                 {
                     best = Some((score, lag, lambda));
                 }

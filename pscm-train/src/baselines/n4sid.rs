@@ -322,7 +322,7 @@ impl N4sid {
                         continue;
                     }
                     if let Some(score) = validation_score(&m, &fit_set, &val_set, d_o, k)
-                        && best.is_none_or(|(b, _)| score < b)
+                        .filter(|&s| best.is_none_or(|(b, _)| s < b))
                     {
                         best = Some((score, n));
                     }

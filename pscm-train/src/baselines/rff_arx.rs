@@ -168,7 +168,7 @@ impl RffArx {
                     continue;
                 };
                 if let Some(score) = validation_score(&m, &fit_set, &val_set, d_o, k)
-                    && best.as_ref().is_none_or(|(b, _)| score < *b)
+                    .filter(|&s| best.as_ref().is_none_or(|(b, _)| s < *b))
                 {
                     best = Some((score, m));
                 }

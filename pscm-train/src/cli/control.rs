@@ -186,12 +186,14 @@ pub fn run(a: ControlArgs) -> Result<()> {
         if methods.iter().any(|m| m.uses_pscm()) {
             let short = explored.check_windows(&cfg)?;
             if short > 0 {
-                eprintln!(
-                    "note: seed {seed}: {short} of {} exploration trajectories are shorter than \
-                     the L + k + 1 = {} steps of a window and do not enter the PSCM's fit",
-                    explored.collected.dataset.trajectories.len(),
-                    cfg.pscm.min_train_len()
-                );
+                bar.suspend(|| {
+                    eprintln!(
+                        "note: seed {seed}: {short} of {} exploration trajectories are shorter \
+                         than the L + k + 1 = {} steps of a window and do not enter the PSCM's fit",
+                        explored.collected.dataset.trajectories.len(),
+                        cfg.pscm.min_train_len()
+                    )
+                });
             }
         }
         explorations.push(explored);
