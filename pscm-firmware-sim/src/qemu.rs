@@ -378,7 +378,7 @@ pub const MIN_RUSTC: &str = env!("CARGO_PKG_RUST_VERSION");
 /// `(major, minor)` of a version such as `1.85` or `rustc 1.85.0 (4d91de4e4 2025-02-17)`.
 pub fn rustc_version(text: &str) -> Option<(u32, u32)> {
     let v = text.strip_prefix("rustc ").unwrap_or(text);
-    let mut parts = v.split(|c: char| c == '.' || c == '-' || c == ' ');
+    let mut parts = v.split(['.', '-', ' ']);
     let major = parts.next()?.parse().ok()?;
     let minor = parts.next()?.parse().ok()?;
     Some((major, minor))

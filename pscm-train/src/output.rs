@@ -90,9 +90,12 @@ pub fn check_out_files<P: AsRef<Path>>(dir: &Path, names: &[P]) -> Result<()> {
         .with_context(|| format!("{}: cannot write into this folder", existing.display()))
 }
 
+/// A file of an output folder: its path relative to the folder, and its bytes.
+pub type NamedBytes = (std::path::PathBuf, Vec<u8>);
+
 /// Writes each `(dir, files)` as [`write_dir`] does; when one fails, the folders this call
 /// created anew are removed again, so that a failure leaves none of the outputs behind.
-pub fn write_dirs(outputs: &[(&Path, &[(std::path::PathBuf, Vec<u8>)])]) -> Result<()> {
+pub fn write_dirs(outputs: &[(&Path, &[NamedBytes])]) -> Result<()> {
     let mut created: Vec<&Path> = Vec::new();
     for &(dir, files) in outputs {
         let new = !dir.exists();
@@ -273,8 +276,8 @@ mod tests {
         let root = tempfile::tempdir().unwrap();
         let (a, b) = (root.path().join("a"), root.path().join("b"));
         std::fs::create_dir_all(b.join("x")).unwrap();
-        let fa = vec![("f".into(), b"1".to_vec())];
-        let fb = vec![("x".into(), b"2".to_vec())];
+        let fa = [("f".into(), b"1".to_vec())];
+        let fb = [("x".into(), b"2".to_vec())];
         assert!(write_dirs(&[(&a, &fa[..]), (&b, &fb[..])]).is_err());
         assert!(!a.exists(), "the first, new folder is removed again");
         assert!(b.join("x").is_dir());

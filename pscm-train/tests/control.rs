@@ -413,7 +413,8 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
         pf["policy"]["Mlp"]["theta"].as_array().unwrap().clone()
     };
     // p = 8 inputs, 16 hidden units, 1 action: 16·8 + 16 + 16 + 2 = 162 parameters.
-    let cases: Vec<(&str, Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+    type Edit<'a> = Box<dyn FnOnce(&mut serde_json::Value) + 'a>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "short",
             Box::new(|pf| {

@@ -11,7 +11,7 @@ use pscm_train::control::report::{self, ControlReport};
 use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput, Trained};
 use pscm_train::control::trpo::TrpoConfig;
 use pscm_train::data::parse_id_ranges;
-use pscm_train::output::{check_out_files, write_dirs};
+use pscm_train::output::{NamedBytes, check_out_files, write_dirs};
 use pscm_train::plot::{ReturnCurve, returns_png};
 use std::path::PathBuf;
 
@@ -265,7 +265,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
         seeds: seeds.clone(),
         methods: reports,
     };
-    let mut outputs: Vec<(&std::path::Path, Vec<(PathBuf, Vec<u8>)>)> = Vec::new();
+    let mut outputs: Vec<(&std::path::Path, Vec<NamedBytes>)> = Vec::new();
     if let Some(dir) = &a.out {
         outputs.push((dir, std::mem::take(&mut agents)));
     }
