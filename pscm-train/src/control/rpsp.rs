@@ -583,7 +583,7 @@ pub fn train(
     train_explored(env, method, cfg, &explored, progress)
 }
 
-/// Trains `method` in `env` from `explored`, the exploration of `cfg`'s seed ([`explore`]):
+/// Trains `method` in `env` from `explored`, the exploration of `cfg`'s seed ([`explore()`]):
 /// what [`train`] does after exploring, so that the methods of one seed share one.
 pub fn train_explored(
     env: &mut Env,
