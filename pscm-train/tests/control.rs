@@ -457,6 +457,16 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
             Box::new(|pf| pf["act_low"] = serde_json::json!([-2.0, -2.0])),
             "act_low has 2 entries, expected 1",
         ),
+        (
+            "name",
+            Box::new(|pf| pf["env"] = "x".repeat(65).into()),
+            "env is 65 bytes long, expected 1 to 64",
+        ),
+        (
+            "observe",
+            Box::new(|pf| pf["observe"] = serde_json::json!([0, 1, 2])),
+            "policy.json observes 3 indices ([0, 1, 2]), the PSCM takes d_o = 2",
+        ),
     ];
     for (name, edit, want) in cases {
         let bad = edited_agent(&agent, dir.path(), name, edit);
@@ -470,10 +480,7 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
         ]);
         let e = stderr(&o);
         assert_eq!(o.status.code(), Some(1), "{name}: {e}");
-        assert!(
-            e.contains("policy.json: ") && e.contains(want),
-            "{name}: {e}"
-        );
+        assert!(e.contains("policy.json") && e.contains(want), "{name}: {e}");
         assert!(!blob.exists(), "{name}");
     }
 }

@@ -55,6 +55,18 @@ impl AgentFile {
     /// range: the policy's (see `MlpPolicy::check_shape`), and `act_low`/`act_high` of one
     /// entry per action, `null` or finite within ±[`MAX_ACTION_BOUND`], low below high.
     pub fn check(&self) -> Result<(), String> {
+        let max = pscm_core::blob::MAX_ENVIRONMENT_NAME;
+        if self.env.is_empty() || self.env.len() > max {
+            return Err(format!(
+                "env is {} bytes long, expected 1 to {max} (the name `--env` takes, which the blob records)",
+                self.env.len()
+            ));
+        }
+        if let Some(i) = self.observe.iter().find(|&&i| i > u16::MAX as usize) {
+            return Err(format!(
+                "observe holds index {i}, expected indices below 65536"
+            ));
+        }
         match &self.policy {
             TrainedPolicy::Mlp(p) => p.check_shape("policy.Mlp")?,
             TrainedPolicy::Gru(p) => p.check_shape("policy.Gru")?,
@@ -213,6 +225,14 @@ impl Agent {
         let d = model.dims;
         let n_in = d.p + input.recent_observations() * d.d_o;
         let d_a = d.d_a;
+        if self.file.observe.len() != d.d_o {
+            return Err(self.refuse(format!(
+                "policy.json observes {} indices ({:?}), the PSCM takes d_o = {}",
+                self.file.observe.len(),
+                self.file.observe,
+                d.d_o
+            )));
+        }
         let bounds_ok = self.file.act_low.len() == d_a && self.file.act_high.len() == d_a;
         if mlp.n_in != n_in || mlp.n_out != d_a || !bounds_ok {
             return Err(self.refuse(format!(
