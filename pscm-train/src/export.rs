@@ -2,7 +2,7 @@
 //! per-row scale (`scale_r = max_c |W[r, c]| / q_max`, `q = round(W/scale_r)`), frequencies
 //! stored as f32 or regenerated on the device from the seed.
 
-use crate::control::agent::DevicePolicy;
+use crate::control::agent::{AgentEnvironment, DevicePolicy};
 use crate::features::FeatureMap;
 use crate::model::Model;
 use pscm_core::blob::{
@@ -119,16 +119,6 @@ fn map_wire<'a>(m: &FeatureMap, b: &'a MapBytes) -> MapWire<'a> {
 /// (the device regenerates them from the seed). A format-1 blob (no policy).
 pub fn to_blob(model: &Model, kind: WeightType, regenerate: bool) -> Result<Vec<u8>, Error> {
     encode_blob(model, None, kind, regenerate)
-}
-
-/// The environment an agent was trained on, as its blob names it (format 3): what
-/// `control --out` recorded in `policy.json`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct AgentEnvironment<'a> {
-    /// The name `--env` takes (`pendulum`, `gym:Swimmer-v5`).
-    pub name: &'a str,
-    /// The observed indices of its full observation (`--observe`).
-    pub observe: &'a [usize],
 }
 
 /// The blob of an agent: `model` with `policy` in its policy section, the policy's two

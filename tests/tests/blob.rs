@@ -62,7 +62,7 @@ fn agent_blob(kind: WeightType) -> Vec<u8> {
         &[Some(2.0)],
     );
     // Format 3: the environment record after the policy, covered by the tests below too.
-    let environment = pscm_train::export::AgentEnvironment {
+    let environment = pscm_train::control::agent::AgentEnvironment {
         name: "gym:Swimmer-v5",
         observe: &[2],
     };

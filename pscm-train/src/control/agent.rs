@@ -145,6 +145,16 @@ pub enum AgentError {
     },
 }
 
+/// The environment an agent was trained on, as its blob names it (format 3): what
+/// `control --out` recorded in `policy.json`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AgentEnvironment<'a> {
+    /// The name `--env` takes (`pendulum`, `gym:Swimmer-v5`).
+    pub name: &'a str,
+    /// The observed indices of its full observation (`--observe`).
+    pub observe: &'a [usize],
+}
+
 /// A loaded agent directory.
 #[derive(Clone, Debug)]
 pub struct Agent {
@@ -190,8 +200,8 @@ impl Agent {
     }
 
     /// Where the agent was trained, as its blob names it.
-    pub fn environment(&self) -> crate::export::AgentEnvironment<'_> {
-        crate::export::AgentEnvironment {
+    pub fn environment(&self) -> AgentEnvironment<'_> {
+        AgentEnvironment {
             name: &self.file.env,
             observe: &self.file.observe,
         }
