@@ -162,7 +162,7 @@ pub struct Payload<'a> {
     pub vectors: [&'a [u8]; 5],
 }
 
-/// The policy section of a format-2 blob (`pscm-core/BLOB.md`).
+/// The policy section of a format-2 or format-3 blob (`pscm-core/BLOB.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyWire<'a> {
     /// What the policy reads besides the state.
