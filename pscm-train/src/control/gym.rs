@@ -239,8 +239,10 @@ impl Drop for Watchdog {
 }
 
 /// Kills the adapter's process group (it leads one: see [`Adapter::start`]), so that no
-/// process it forked outlives it holding its pipes, then the child itself. Called before the
-/// child is reaped: while the group has a member, its id is not given to another process.
+/// process it forked outlives it holding its pipes, then the child itself. The watchdog calls
+/// it on a running child; `stop` also after the child ended by itself and was reaped, when
+/// what it forked may still run — the kernel gives no new process an id that a live group
+/// still uses, so the signal reaches that group or, once it is empty, nothing (ESRCH).
 fn kill_group(child: &mut Child) {
     #[cfg(unix)]
     if let Some(pid) = rustix::process::Pid::from_raw(child.id() as i32) {
