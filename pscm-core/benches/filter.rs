@@ -12,9 +12,9 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use pscm_core::blob::{self, WeightType};
 use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{ModelRef, Real, State, forecast, step};
-use pscm_train::config::Config;
 use pscm_train::data::Trajectory;
-use pscm_train::synth::{self, SynthConfig};
+use pscm_train::data::synth::{self, SynthConfig};
+use pscm_train::fit::config::Config;
 use std::hint::black_box;
 
 type BenchState<S> = State<S, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>;
@@ -95,7 +95,8 @@ fn filter(c: &mut Criterion) {
                 seed: 1,
                 ..Config::default()
             };
-            let model = pscm_train::learn::fit(&train, 1, 1, &cfg, &|_| {}).expect("training");
+            let model =
+                pscm_train::fit::two_stage::fit(&train, 1, 1, &cfg, &|_| {}).expect("training");
             let blobs: Vec<(&str, Vec<u8>)> = [
                 ("f32", WeightType::F32),
                 ("i16", WeightType::I16),
@@ -105,7 +106,7 @@ fn filter(c: &mut Criterion) {
             .map(|(n, w)| {
                 (
                     n,
-                    pscm_train::export::to_blob(&model, w, false).expect("export"),
+                    pscm_train::device::export::to_blob(&model, w, false).expect("export"),
                 )
             })
             .collect();

@@ -4,9 +4,9 @@
 use crate::firmware::{BootError, Firmware};
 use pscm_core::{HostState, blob};
 use pscm_train::data::Trajectory;
-use pscm_train::eval::{BURN_IN, EvalError, Forecaster, Protocol, relative_error};
-use pscm_train::model::Model;
-use pscm_train::synth::SynthConfig;
+use pscm_train::data::synth::SynthConfig;
+use pscm_train::eval::protocol::{BURN_IN, EvalError, Forecaster, Protocol, relative_error};
+use pscm_train::fit::model::Model;
 use serde::Serialize;
 
 pub use pscm_train::device::{Budget, Fit};
@@ -239,7 +239,7 @@ pub struct Soak {
 fn synth_start(rng: &mut impl rand::Rng) -> [f64; 2] {
     let mut x = [0.0, 0.0];
     for _ in 0..SynthConfig::default().warmup {
-        x = pscm_train::synth::advance(x, rng.random_range(-0.5..0.5), 10);
+        x = pscm_train::data::synth::advance(x, rng.random_range(-0.5..0.5), 10);
     }
     x
 }
@@ -285,7 +285,7 @@ pub fn soak(
             progress(tick);
         }
         let u: f64 = rng.random_range(-0.5..0.5);
-        x = pscm_train::synth::advance(x, u, 10);
+        x = pscm_train::data::synth::advance(x, u, 10);
         if x[0].abs() > SYNTH_ESCAPE {
             x = synth_start(&mut rng);
             report.plant_restarts += 1;

@@ -1,9 +1,9 @@
 //! The `pscm-firmware-sim` binary: budget, conform (exit code), run with faults, soak.
 
 use pscm_core::blob::WeightType;
-use pscm_train::config::Config;
-use pscm_train::export::to_blob;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::device::export::to_blob;
+use pscm_train::fit::config::Config;
 use std::process::{Command, Output};
 
 fn run(args: &[&str]) -> Output {
@@ -33,7 +33,8 @@ fn fixture(
         seed: 7,
         ..Default::default()
     });
-    let model = pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, cfg, &|_| {}).unwrap();
+    let model =
+        pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, cfg, &|_| {}).unwrap();
     let mdir = dir.join("m");
     std::fs::create_dir(&mdir).unwrap();
     std::fs::write(mdir.join("model.json"), model.to_json()).unwrap();

@@ -4,10 +4,10 @@
 //! environments that do not go together.
 
 use pscm_core::blob::WeightType;
-use pscm_train::config::Config;
 use pscm_train::control::agent::{Agent, AgentFile, POLICY_FILE};
 use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput};
-use pscm_train::export::{to_agent_blob, to_blob};
+use pscm_train::device::export::{to_agent_blob, to_blob};
+use pscm_train::fit::config::Config;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;

@@ -6,9 +6,9 @@
 //! them). Without them the tests say so and pass — except under `CI=true`, where they fail.
 
 use pscm_core::blob::WeightType;
-use pscm_train::config::Config;
-use pscm_train::export::to_blob;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::device::export::to_blob;
+use pscm_train::fit::config::Config;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -64,7 +64,8 @@ fn fixture() -> &'static Fixture {
             ..Config::default()
         };
         let model =
-            pscm_train::learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+            pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {})
+                .unwrap();
         let data = dir.path().join("d.csv");
         std::fs::write(&data, ds.to_csv()).unwrap();
         let blobs = [WeightType::F32, WeightType::I16, WeightType::I8]
@@ -213,7 +214,8 @@ fn a_model_too_large_for_the_board_is_refused_before_building() {
         horizon: 4,
         ..Config::default()
     };
-    let model = pscm_train::learn::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let model =
+        pscm_train::fit::two_stage::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
     let big = f.dir.path().join("big.pscm");
     std::fs::write(&big, to_blob(&model, WeightType::I8, false).unwrap()).unwrap();
     let build = f.dir.path().join("build");

@@ -8,9 +8,9 @@
 //! `cargo bench -p pscm-train --bench train`
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use pscm_train::config::Config;
 use pscm_train::data::Trajectory;
-use pscm_train::synth::{self, SynthConfig};
+use pscm_train::data::synth::{self, SynthConfig};
+use pscm_train::fit::config::Config;
 use std::hint::black_box;
 
 fn training_time_vs_n(c: &mut Criterion) {
@@ -28,7 +28,7 @@ fn training_time_vs_n(c: &mut Criterion) {
         g.throughput(Throughput::Elements(n as u64));
         g.bench_with_input(BenchmarkId::from_parameter(n), &train, |b, train| {
             b.iter(|| {
-                black_box(pscm_train::learn::fit(
+                black_box(pscm_train::fit::two_stage::fit(
                     train,
                     1,
                     1,
@@ -61,7 +61,8 @@ fn paper_setting(c: &mut Criterion) {
         };
         g.bench_with_input(BenchmarkId::new("joint", num_freqs), &cfg, |b, cfg| {
             b.iter(|| {
-                black_box(pscm_train::learn::fit(&train, 1, 1, cfg, &|_| {})).expect("training")
+                black_box(pscm_train::fit::two_stage::fit(&train, 1, 1, cfg, &|_| {}))
+                    .expect("training")
             })
         });
     }

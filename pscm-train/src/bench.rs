@@ -1,12 +1,12 @@
 //! Train every known model on one split and score them by the paper's protocol.
 
-use crate::baselines::{Arx, Gru, GruConfig, LastObs, N4sid, RffArx};
-use crate::config::{Config, Stage1Method};
 use crate::data::Trajectory;
-use crate::eval::{Forecaster, Protocol, coordinate_variance, test_variance};
-use crate::model::Model;
-use crate::report::{ModelScore, Report};
-use crate::restarts;
+use crate::eval::baselines::{Arx, Gru, GruConfig, LastObs, N4sid, RffArx};
+use crate::eval::protocol::{Forecaster, Protocol, coordinate_variance, test_variance};
+use crate::eval::report::{ModelScore, Report};
+use crate::fit::config::{Config, Stage1Method};
+use crate::fit::model::Model;
+use crate::tune::restarts;
 use anyhow::{Context, Result, bail};
 use std::time::Instant;
 
@@ -281,7 +281,7 @@ pub fn traces(
     run: &BenchRun,
     test: &[&Trajectory],
     horizons: &[usize],
-) -> Result<Vec<crate::plot::TracePanel>> {
+) -> Result<Vec<crate::eval::plot::TracePanel>> {
     let d_o = run.protocol.d_o;
     let var = |c: usize| coordinate_variance(test, d_o, c);
     let coord = (0..d_o)
@@ -303,7 +303,7 @@ pub fn traces(
                 .with_context(|| format!("traces of {name}"))?;
                 models.push((name.clone(), series));
             }
-            panels.push(crate::plot::TracePanel {
+            panels.push(crate::eval::plot::TracePanel {
                 title: format!("trajectory {}, obs_{coord}, horizon {h}", traj.id),
                 truth,
                 models,

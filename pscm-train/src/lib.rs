@@ -1,29 +1,33 @@
 //! `pscm-train`: the host side of pscm. Loads trajectories, learns a predictive state
-//! controlled model by two-stage regression (ALGORITHM.md §1–4), evaluates its k-step
-//! forecasts by the paper's protocol (§8) against reference models, and writes models and
-//! reports; `control` holds the environments policies act in. The filter and forecast
-//! arithmetic is `pscm-core`'s, instantiated in `f64`.
+//! controlled model by two-stage regression (ALGORITHM.md §1–4), refines it by
+//! back-propagation through time (§7), evaluates its k-step forecasts by the paper's protocol
+//! (§8) against reference models, exports it for the device, and trains policies over its
+//! predictive states (§9). The filter and forecast arithmetic is `pscm-core`'s, instantiated
+//! in `f64`.
+//!
+//! The folders follow the value chain, each using only those above it:
+//!
+//! - [`data`]: trajectory CSV (loading, checks, id ranges, summaries) and the synthetic system;
+//! - [`linalg`], [`optim`]: streamed row matrices, randomised SVD and ridge; Adam and the
+//!   early-stopping schedule;
+//! - [`fit`]: the two-stage fit — settings, windows, random Fourier features, stage 1, the
+//!   model it produces;
+//! - [`refine`]: refinement of a fitted model by back-propagation through time;
+//! - [`eval`]: the evaluation protocol, the reference forecasters, reports and plots;
+//! - [`tune`]: choosing on validation — restarts over seeds, and the settings search;
+//! - [`bench`](mod@bench): every model on one split, scored side by side;
+//! - [`control`]: environments, exploration, RPSP and its baselines, trained agents;
+//! - [`device`]: the device blob and what a model costs on an MCU;
+//! - [`output`]: writing artefacts atomically, and exiting with an error in words.
 
-pub mod baselines;
 pub mod bench;
-pub mod config;
 pub mod control;
 pub mod data;
 pub mod device;
 pub mod eval;
-pub mod export;
-pub mod features;
-pub mod learn;
+pub mod fit;
 pub mod linalg;
-pub mod model;
 pub mod optim;
 pub mod output;
-pub mod plot;
 pub mod refine;
-pub mod report;
-pub mod restarts;
-pub mod rows;
-pub mod stage1;
-pub mod synth;
 pub mod tune;
-pub mod windows;

@@ -98,7 +98,7 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
             );
         }
     }
-    let model = pscm_train::model::Model::load(&out.join("rpsp/seed-0/model.json")).unwrap();
+    let model = pscm_train::fit::model::Model::load(&out.join("rpsp/seed-0/model.json")).unwrap();
     assert_eq!(model.dims.p, 8);
     // An RPSP agent exports with its policy and its environment (format 3) and inspect shows
     // them; a baseline

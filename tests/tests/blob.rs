@@ -4,11 +4,11 @@
 use proptest::prelude::*;
 use pscm_core::blob::{self, Payload, WeightType};
 use pscm_core::{Error, State, forecast, step};
-use pscm_train::config::Config;
-use pscm_train::export::{f32_weight, to_blob};
-use pscm_train::learn;
-use pscm_train::model::Model;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::device::export::{f32_weight, to_blob};
+use pscm_train::fit::config::Config;
+use pscm_train::fit::model::Model;
+use pscm_train::fit::two_stage;
 use std::sync::OnceLock;
 
 type DevState = State<f32, 16, 1024>;
@@ -29,7 +29,7 @@ fn model() -> &'static Model {
             horizon: 3,
             ..Config::default()
         };
-        learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap()
+        two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap()
     })
 }
 
@@ -66,7 +66,8 @@ fn agent_blob(kind: WeightType) -> Vec<u8> {
         name: "gym:Swimmer-v5",
         observe: &[2],
     };
-    pscm_train::export::to_agent_blob(model(), &policy, Some(environment), kind, false).unwrap()
+    pscm_train::device::export::to_agent_blob(model(), &policy, Some(environment), kind, false)
+        .unwrap()
 }
 
 /// Loads and, if it loads, runs a step, a forecast and (for an agent) both `act`s: must

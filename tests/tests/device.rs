@@ -3,10 +3,10 @@
 
 use pscm_core::blob::WeightType;
 use pscm_tests::benchmark::benchmark;
-use pscm_train::config::Config;
-use pscm_train::eval::{DeviceModel, Protocol, state_error};
-use pscm_train::export::to_blob;
-use pscm_train::learn;
+use pscm_train::device::export::to_blob;
+use pscm_train::eval::protocol::{DeviceModel, Protocol, state_error};
+use pscm_train::fit::config::Config;
+use pscm_train::fit::two_stage;
 
 /// The named tolerances of the firmware conformance check, per weight type: relative MSE
 /// change (0.1 % f32, 1 % i16; i8 is measured, bounded at 5 % as a regression guard) and mean
@@ -28,7 +28,7 @@ fn check(train_file: &str, train_ids: &str, test_file: &str, test_ids: &str, cfg
     };
     let train = train_ds.select(train_ids).unwrap();
     let test = test_ds.select(test_ids).unwrap();
-    let model = learn::fit(&train, train_ds.d_o, train_ds.d_a, cfg, &|_| {}).unwrap();
+    let model = two_stage::fit(&train, train_ds.d_o, train_ds.d_a, cfg, &|_| {}).unwrap();
     // The protocol of a saved model is the protocol bench scores with on the same split.
     let protocol = Protocol::for_model(&model);
     let bench = Protocol::from_training(&train, train_ds.d_o, 10);

@@ -7,12 +7,12 @@ use pscm_firmware_sim::counted::{Counted, counts};
 use pscm_firmware_sim::firmware::{BootError, Fault, Firmware, Flash, STUCK_TICKS};
 use pscm_firmware_sim::sim;
 use pscm_tests::benchmark::benchmark;
-use pscm_train::config::Config;
 use pscm_train::data::Dataset;
-use pscm_train::export::to_blob;
-use pscm_train::learn;
-use pscm_train::model::Model;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::device::export::to_blob;
+use pscm_train::fit::config::Config;
+use pscm_train::fit::model::Model;
+use pscm_train::fit::two_stage;
 
 const KINDS: [WeightType; 3] = [WeightType::F32, WeightType::I16, WeightType::I8];
 
@@ -36,7 +36,7 @@ fn small_model(increments: bool) -> (Dataset, Model) {
         increments,
         ..Config::default()
     };
-    let m = learn::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+    let m = two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
     (ds, m)
 }
 
@@ -101,7 +101,7 @@ fn paper_data_conforms_at_every_weight_type() {
             increments,
             ..Config::default()
         };
-        let m = learn::fit(&a.select(train_ids).unwrap(), a.d_o, a.d_a, &cfg, &|_| {}).unwrap();
+        let m = two_stage::fit(&a.select(train_ids).unwrap(), a.d_o, a.d_a, &cfg, &|_| {}).unwrap();
         let test = b.select(test_ids).unwrap();
         for kind in KINDS {
             let r = sim::conform(&to_blob(&m, kind, false).unwrap(), &m, &test).unwrap();

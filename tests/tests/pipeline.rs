@@ -3,16 +3,16 @@
 
 use pscm_core::{Error, State, forecast, step, step_features};
 use pscm_tests::benchmark::benchmark;
-use pscm_train::baselines::LastObs;
-use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::Dataset;
-use pscm_train::eval::Protocol;
-use pscm_train::learn;
-use pscm_train::model::Model;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::eval::baselines::LastObs;
+use pscm_train::eval::protocol::Protocol;
+use pscm_train::fit::config::{Config, Stage1Method};
+use pscm_train::fit::model::Model;
+use pscm_train::fit::two_stage;
 
 fn fit(ds: &Dataset, ids: &str, cfg: &Config) -> Model {
-    learn::fit(&ds.select(ids).unwrap(), ds.d_o, ds.d_a, cfg, &|_| {}).unwrap()
+    two_stage::fit(&ds.select(ids).unwrap(), ds.d_o, ds.d_a, cfg, &|_| {}).unwrap()
 }
 
 /// The paper's protocol on the authors' synth data, paper defaults, joint, no refinement.

@@ -7,12 +7,12 @@
 use pscm_core::blob::{self, WeightType};
 use pscm_core::policy::InputLayout;
 use pscm_core::{State, forecast, step};
-use pscm_train::config::Config;
 use pscm_train::control::agent::DevicePolicy;
 use pscm_train::control::policy::MlpPolicy;
-use pscm_train::export::to_agent_blob;
-use pscm_train::learn;
-use pscm_train::synth::{SynthConfig, generate};
+use pscm_train::data::synth::{SynthConfig, generate};
+use pscm_train::device::export::to_agent_blob;
+use pscm_train::fit::config::Config;
+use pscm_train::fit::two_stage;
 use std::path::Path;
 
 const DIR: &str = "../pscm-firmware-sim/smoke";
@@ -61,7 +61,7 @@ fn smoke_firmware_vectors_match_the_host_core() {
             horizon: 4,
             ..Config::default()
         };
-        let model = learn::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
+        let model = two_stage::fit(&ds.select("0-2").unwrap(), 1, 1, &cfg, &|_| {}).unwrap();
         // A policy with fixed pseudo-random weights over [q, o_t, o_{t−1}].
         let n_in = cfg.p + 2;
         let mut k = 0.0f64;

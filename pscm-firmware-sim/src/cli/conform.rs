@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Args;
 use pscm_firmware_sim::sim;
 use pscm_train::data::Dataset;
-use pscm_train::model::Model;
+use pscm_train::fit::model::Model;
 use std::io::Write;
 use std::path::PathBuf;
 
@@ -50,7 +50,7 @@ pub fn run(a: ConformArgs) -> Result<()> {
     let trajs = ds.select(&test)?;
     ds.check_min_len(
         &trajs,
-        pscm_train::eval::BURN_IN + reference.dims.k,
+        pscm_train::eval::protocol::BURN_IN + reference.dims.k,
         "conformance (burn-in 10 + k)",
     )?;
     let report = sim::conform(&bytes, &reference, &trajs).map_err(|e| anyhow::anyhow!("{e}"))?;

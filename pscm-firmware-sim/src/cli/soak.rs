@@ -5,7 +5,7 @@ use super::{check_share, outln, read, verdict};
 use anyhow::Result;
 use clap::Args;
 use pscm_firmware_sim::sim;
-use pscm_train::model::Model;
+use pscm_train::fit::model::Model;
 use std::io::Write;
 use std::path::PathBuf;
 

@@ -9,10 +9,10 @@ use super::{
 use anyhow::Result;
 use clap::Args;
 use pscm_train::bench::{self, Split};
-use pscm_train::config::Config;
 use pscm_train::data::parse_id_ranges;
+use pscm_train::eval::report::Report;
+use pscm_train::fit::config::Config;
 use pscm_train::output::{check_out_files, write_dir};
-use pscm_train::report::Report;
 use std::path::PathBuf;
 
 /// Train every known model (or those named) on one split and print the MSE table.
@@ -113,7 +113,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     ds.check_min_len(&split.train, cfg.min_train_len(), &purpose)?;
     test_src.check_min_len(
         &split.test,
-        pscm_train::eval::BURN_IN + cfg.horizon,
+        pscm_train::eval::protocol::BURN_IN + cfg.horizon,
         "evaluation (burn-in 10 + k)",
     )?;
     let bar = a.progress.bar((seed_list.len() * models.len()) as u64);

@@ -11,8 +11,8 @@ use pscm_train::control::report::{self, ControlReport};
 use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput, Trained};
 use pscm_train::control::trpo::TrpoConfig;
 use pscm_train::data::parse_id_ranges;
+use pscm_train::eval::plot::{ReturnCurve, returns_png};
 use pscm_train::output::{NamedBytes, check_out_files, write_dirs};
-use pscm_train::plot::{ReturnCurve, returns_png};
 use std::path::PathBuf;
 
 /// Train RPSP and baseline policies with TRPO; report returns per iteration over seeds.
@@ -157,7 +157,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
     base.check().map_err(anyhow::Error::msg)?;
     let config_of = |seed: u64| ControlConfig {
         seed,
-        pscm: pscm_train::config::Config {
+        pscm: pscm_train::fit::config::Config {
             seed,
             ..base.pscm.clone()
         },

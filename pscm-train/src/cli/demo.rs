@@ -5,11 +5,11 @@ use super::plot::{BENCH_PLOT_FILES, bench_plot_files};
 use super::{MODEL_FILES, ProgressArgs, model_files, out, outln};
 use anyhow::Result;
 use clap::Args;
-use pscm_train::baselines::{GruConfig, Readout};
 use pscm_train::bench::{self, Split};
-use pscm_train::config::Config;
+use pscm_train::data::synth::{self, SynthConfig};
+use pscm_train::eval::baselines::{GruConfig, Readout};
+use pscm_train::fit::config::Config;
 use pscm_train::output::{check_out_files, write_dir};
-use pscm_train::synth::{self, SynthConfig};
 use pscm_train::tune::Limits;
 use std::path::PathBuf;
 

@@ -4,10 +4,10 @@
 use super::{DataArgs, load, print_or_json};
 use anyhow::Result;
 use clap::Args;
-use pscm_train::baselines::LastObs;
-use pscm_train::eval::{Protocol, test_variance};
-use pscm_train::model::Model;
-use pscm_train::report::{ModelScore, Report};
+use pscm_train::eval::baselines::LastObs;
+use pscm_train::eval::protocol::{Protocol, test_variance};
+use pscm_train::eval::report::{ModelScore, Report};
+use pscm_train::fit::model::Model;
 use std::path::PathBuf;
 
 /// Evaluate a trained model on test trajectories (paper protocol), next to last-obs.

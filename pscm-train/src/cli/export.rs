@@ -7,9 +7,9 @@ use anyhow::{Context, Result};
 use clap::Args;
 use pscm_core::blob::WeightType;
 use pscm_train::control::agent::Agent;
-use pscm_train::eval::{BURN_IN, DeviceModel, Protocol, state_error};
-use pscm_train::export::{self, Footprint};
-use pscm_train::model::Model;
+use pscm_train::device::export::{self, Footprint};
+use pscm_train::eval::protocol::{BURN_IN, DeviceModel, Protocol, state_error};
+use pscm_train::fit::model::Model;
 use pscm_train::output::{check_out_file, write_atomic};
 use std::path::PathBuf;
 

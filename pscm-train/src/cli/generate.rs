@@ -2,8 +2,8 @@
 
 use anyhow::{Result, bail};
 use clap::Args;
+use pscm_train::data::synth::{self, SynthConfig};
 use pscm_train::output::{check_out_file, write_atomic};
-use pscm_train::synth::{self, SynthConfig};
 use std::path::PathBuf;
 
 /// Write a synthetic-system dataset as trajectory CSV.

@@ -3,7 +3,7 @@
 use super::outln;
 use anyhow::{Context, Result};
 use clap::Args;
-use pscm_train::export::Footprint;
+use pscm_train::device::export::Footprint;
 use std::path::PathBuf;
 
 /// Print a blob's header, dimensions and sizes.

@@ -19,12 +19,12 @@ pub mod tune;
 use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use pscm_train::baselines::{GruConfig, Readout};
-use pscm_train::config::{Config, Stage1Method};
 use pscm_train::data::Dataset;
-use pscm_train::model::Model;
+use pscm_train::eval::baselines::{GruConfig, Readout};
+use pscm_train::eval::report::Report;
+use pscm_train::fit::config::{Config, Stage1Method};
+use pscm_train::fit::model::Model;
 use pscm_train::refine::{Optimizer, RefineConfig};
-use pscm_train::report::Report;
 use std::path::{Path, PathBuf};
 
 /// `println!` that returns an error instead of panicking when stdout is closed (e.g. piped
@@ -317,12 +317,12 @@ pub const LEARNING_CURVE_FILES: [&str; 2] = ["learning_curve.csv", "learning_cur
 pub fn learning_curve_files(
     rep: &pscm_train::refine::RefineReport,
 ) -> Result<Vec<(PathBuf, Vec<u8>)>> {
-    let svg = pscm_train::plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
+    let svg = pscm_train::eval::plot::learning_curve_svg(&rep.curve, "refinement by BPTT")
         .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     Ok(vec![
         (
             "learning_curve.csv".into(),
-            pscm_train::plot::learning_curve_csv(&rep.curve).into_bytes(),
+            pscm_train::eval::plot::learning_curve_csv(&rep.curve).into_bytes(),
         ),
         ("learning_curve.svg".into(), svg.into_bytes()),
     ])

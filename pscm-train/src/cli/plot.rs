@@ -3,9 +3,9 @@
 
 use anyhow::{Context, Result};
 use clap::Args;
+use pscm_train::eval::plot::{self, TracePanel};
+use pscm_train::eval::report::Report;
 use pscm_train::output::write_dir;
-use pscm_train::plot::{self, TracePanel};
-use pscm_train::report::Report;
 use std::path::PathBuf;
 
 /// Redraw the plots of a `bench --plot DIR` folder (no retraining).

@@ -4,7 +4,7 @@
 use super::{DataArgs, load, outln};
 use anyhow::{Result, bail};
 use clap::Args;
-use pscm_train::synth;
+use pscm_train::data::synth;
 
 /// Replay a synthetic-system CSV through the generator from fitted start states and report
 /// the residual (how well the generator's equations match the data).

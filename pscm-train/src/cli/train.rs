@@ -7,10 +7,10 @@ use super::{
 };
 use anyhow::Result;
 use clap::Args;
-use pscm_train::eval::{Protocol, test_variance};
+use pscm_train::eval::protocol::{Protocol, test_variance};
+use pscm_train::eval::report::{ModelScore, Report};
 use pscm_train::output::{check_out_files, write_dir};
-use pscm_train::report::{ModelScore, Report};
-use pscm_train::restarts;
+use pscm_train::tune::restarts;
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -8,11 +8,11 @@ use super::{
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use pscm_train::config::Config;
 use pscm_train::device::profiles::{self, Profile};
-use pscm_train::eval::test_variance;
+use pscm_train::eval::protocol::test_variance;
+use pscm_train::eval::report::{ModelScore, Report};
+use pscm_train::fit::config::Config;
 use pscm_train::output::{check_out_files, write_dir};
-use pscm_train::report::{ModelScore, Report};
 use pscm_train::tune::{self, DeviceTarget, Limits, Phase, Space, Status};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -170,7 +170,7 @@ pub fn run(a: TuneCmdArgs) -> Result<()> {
     )?;
     ds.check_min_len(
         &val,
-        pscm_train::eval::BURN_IN + a.horizon,
+        pscm_train::eval::protocol::BURN_IN + a.horizon,
         "validation (burn-in 10 + k)",
     )?;
     let min_len = train.iter().map(|t| t.len(ds.d_o)).min().unwrap_or(0);
@@ -291,8 +291,8 @@ pub fn settings(c: &Config) -> String {
         c.lambda_filter,
         c.bandwidth_percentile,
         match c.method {
-            pscm_train::config::Stage1Method::Joint => "joint",
-            pscm_train::config::Stage1Method::Conditional => "conditional",
+            pscm_train::fit::config::Stage1Method::Joint => "joint",
+            pscm_train::fit::config::Stage1Method::Conditional => "conditional",
         }
     );
     if c.increments {

@@ -9,7 +9,7 @@
 
 use super::policy::{LEAK, MlpPolicy, shown};
 use super::rpsp::{PolicyInput, TrainedPolicy};
-use crate::model::{Model, ModelError};
+use crate::fit::model::{Model, ModelError};
 use pscm_core::policy::{InputLayout, PolicyRef};
 use pscm_core::{ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
@@ -372,21 +372,21 @@ mod tests {
 
     /// A small PSCM (synthetic system, p = 4, d_o = d_a = 1) to hang policies on.
     fn small_model() -> Model {
-        let ds = crate::synth::generate(&crate::synth::SynthConfig {
+        let ds = crate::data::synth::generate(&crate::data::synth::SynthConfig {
             trajectories: 3,
             steps: 40,
             seed: 1,
             ..Default::default()
         });
-        let cfg = crate::config::Config {
+        let cfg = crate::fit::config::Config {
             num_freqs: 16,
             p: 4,
             past: 4,
             horizon: 3,
-            ..crate::config::Config::default()
+            ..crate::fit::config::Config::default()
         };
         let refs: Vec<_> = ds.trajectories.iter().collect();
-        crate::learn::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap()
+        crate::fit::two_stage::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap()
     }
 
     fn random_mlp(n_in: usize, hidden: usize, d_a: usize, rng: &mut ChaCha8Rng) -> MlpPolicy {

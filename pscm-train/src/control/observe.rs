@@ -8,7 +8,7 @@
 //! - [`Recent`]: the latest observation and the previous action, the per-step input of a
 //!   recurrent policy.
 
-use crate::model::Model;
+use crate::fit::model::Model;
 use pscm_core::filter::check_input;
 use pscm_core::{HostState, ModelRef};
 

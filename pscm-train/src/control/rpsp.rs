@@ -20,10 +20,10 @@ use super::observe::{FilterFeatures, Observer, PscmState, Recent, Window};
 use super::policy::MlpPolicy;
 use super::rollout::{self, Actor, Batch, RolloutError};
 use super::trpo::{self, TrpoConfig};
-use crate::config::Config;
 use crate::data::Trajectory;
-use crate::learn::{self, LearnError};
-use crate::model::Model;
+use crate::fit::config::Config;
+use crate::fit::model::Model;
+use crate::fit::two_stage::{self, LearnError};
 use crate::optim::{Optimizer, Stepper, clip_scale, global_norm};
 use crate::refine::{self, Params, RefineConfig, Sequence};
 use rand::SeedableRng;
@@ -599,7 +599,7 @@ pub fn train_explored(
     let trajectories = &explored.collected.dataset.trajectories;
     let mut model = if method.uses_pscm() {
         let refs: Vec<&Trajectory> = trajectories.iter().collect();
-        let mut m = learn::fit(&refs, d_o, d_a, &cfg.pscm, &|_| {})?;
+        let mut m = two_stage::fit(&refs, d_o, d_a, &cfg.pscm, &|_| {})?;
         if let Some(r) = &cfg.pscm.refine {
             refine::refine(&mut m, &refs, &[], r, &|_, _, _| {
                 std::ops::ControlFlow::Continue(())
@@ -792,7 +792,7 @@ mod tests {
             increments,
             ..Config::default()
         };
-        let model = learn::fit(&refs, d_o, d_a, &pscm, &|_| {}).unwrap();
+        let model = two_stage::fit(&refs, d_o, d_a, &pscm, &|_| {}).unwrap();
         (env, model)
     }
 

@@ -7,6 +7,7 @@
 
 pub mod budget;
 pub mod counted;
+pub mod export;
 pub mod profiles;
 
 pub use budget::{Budget, Fit, budget};

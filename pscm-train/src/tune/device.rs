@@ -2,10 +2,10 @@
 //! fits when its blob fits the flash, its state the RAM, and its step (with `act` for an
 //! agent, and a forecast if asked) the tick — the figures `export` and `budget` print.
 
+use crate::device::export::to_blob;
 use crate::device::profiles::Profile;
 use crate::device::{Fit, budget};
-use crate::export::to_blob;
-use crate::model::Model;
+use crate::fit::model::Model;
 use pscm_core::blob::WeightType;
 
 /// A device constraint of `tune`.

@@ -8,6 +8,7 @@
 
 pub mod device;
 pub mod record;
+pub mod restarts;
 pub mod search;
 pub mod space;
 

@@ -2,7 +2,7 @@
 //! figures (when a profile is set), the status and the seconds it took.
 
 use super::search::{Phase, Status, Trial};
-use crate::config::Stage1Method;
+use crate::fit::config::Stage1Method;
 
 /// The CSV of `trials` (horizons 1..`k`), the chosen trial marked.
 pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, csv::Error> {

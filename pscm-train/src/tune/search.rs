@@ -21,11 +21,11 @@
 
 use super::device::{DeviceFigures, DeviceTarget};
 use super::space::{REFINEMENT_AXES, Refinement, Space, Structure};
-use crate::config::Config;
 use crate::data::Trajectory;
-use crate::eval::Protocol;
-use crate::learn;
-use crate::model::Model;
+use crate::eval::protocol::Protocol;
+use crate::fit::config::Config;
+use crate::fit::model::Model;
+use crate::fit::two_stage;
 use crate::refine::{RefineReport, RefineRun};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -324,7 +324,7 @@ impl Ctx<'_> {
             device: None,
             seconds: 0.0,
         };
-        let model = match learn::fit(self.train, self.d_o, self.d_a, &config, &|_| {}) {
+        let model = match two_stage::fit(self.train, self.d_o, self.d_a, &config, &|_| {}) {
             Ok(m) => m,
             Err(e) => {
                 trial.status = Status::Failed(e.to_string());
@@ -717,9 +717,9 @@ pub fn search(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::synth::{SynthConfig, generate};
     use crate::device::profiles::{self, Profile};
     use crate::refine;
-    use crate::synth::{SynthConfig, generate};
     use pscm_core::blob::WeightType;
 
     fn data() -> crate::data::Dataset {
@@ -739,7 +739,7 @@ mod tests {
             num_freqs: vec![40, 80],
             past: vec![5, 10],
             bandwidth_percentile: vec![50.0],
-            method: vec![crate::config::Stage1Method::Joint],
+            method: vec![crate::fit::config::Stage1Method::Joint],
             increments: vec![false, true],
             history_linear: vec![false, true],
             learning_rate: vec![1e-3, 3e-3],
@@ -818,7 +818,7 @@ mod tests {
         assert_eq!(best.val_mean, lowest);
         assert_eq!(&a.model.config, &best.config);
         // `train` with the chosen settings: the same model, bit for bit.
-        let mut again = learn::fit(
+        let mut again = two_stage::fit(
             train,
             1,
             1,
@@ -873,8 +873,8 @@ mod tests {
                 past: 5,
                 ..base()
             };
-            let m = learn::fit(train, 1, 1, &cfg, &|_| {}).unwrap();
-            crate::export::to_blob(&m, WeightType::I8, false)
+            let m = two_stage::fit(train, 1, 1, &cfg, &|_| {}).unwrap();
+            crate::device::export::to_blob(&m, WeightType::I8, false)
                 .unwrap()
                 .len()
         };
@@ -915,7 +915,7 @@ mod tests {
         let best = &found.trials[found.best];
         assert!(best.device.as_ref().unwrap().fit.fits());
         assert_eq!(best.config.num_freqs, 40);
-        let blob = crate::export::to_blob(&found.model, WeightType::I8, false).unwrap();
+        let blob = crate::device::export::to_blob(&found.model, WeightType::I8, false).unwrap();
         assert_eq!(blob.len(), best.device.as_ref().unwrap().flash);
         let tiny = DeviceTarget {
             profile: Profile {

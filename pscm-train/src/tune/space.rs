@@ -1,7 +1,7 @@
 //! The search space of `tune`: a list of values per setting, and a trial's settings as one
 //! index into each list (so that trials can be drawn, mutated and told apart exactly).
 
-use crate::config::{Config, Stage1Method};
+use crate::fit::config::{Config, Stage1Method};
 use crate::refine::RefineConfig;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;

@@ -151,7 +151,10 @@ fn encode_png(rgb: &[u8], (w, h): (u32, u32)) -> Result<Vec<u8>, String> {
 
 /// MSE against horizon for every model, log axis, with the min–max band over seeds drawn as
 /// error bars when given (the paper's Figure 1a layout), as PNG bytes.
-pub fn mse_vs_horizon_png(report: &crate::report::Report, title: &str) -> Result<Vec<u8>, String> {
+pub fn mse_vs_horizon_png(
+    report: &crate::eval::report::Report,
+    title: &str,
+) -> Result<Vec<u8>, String> {
     ensure_font()?;
     let size = (960u32, 600u32);
     let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
@@ -312,7 +315,7 @@ pub fn traces_png(panels: &[TracePanel], columns: usize) -> Result<Vec<u8>, Stri
 }
 
 /// MSE per model and horizon as CSV: `model,horizon,mse,mse_min,mse_max`.
-pub fn mse_csv(report: &crate::report::Report) -> String {
+pub fn mse_csv(report: &crate::eval::report::Report) -> String {
     let mut s = String::from("model,horizon,mse,mse_min,mse_max\n");
     for m in &report.models {
         for (j, h) in report.horizons.iter().enumerate() {

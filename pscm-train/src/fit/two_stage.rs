@@ -1,15 +1,15 @@
 //! Two-stage regression, end to end (ALGORITHM.md §1–4): windows → features → stage 1 →
 //! state projection → stage 2 → horizon predictor. Consistent, with no local optima.
 
-use crate::config::{Config, ConfigError};
 use crate::data::Trajectory;
-use crate::eval::observation_range;
-use crate::features::{FeatureConfig, FeatureMap};
+use crate::eval::protocol::observation_range;
+use crate::fit::config::{Config, ConfigError};
+use crate::fit::features::{FeatureConfig, FeatureMap};
+use crate::fit::model::{DimsRecord, MODEL_FORMAT, Model};
+use crate::fit::stage1::Stage1Op;
+use crate::fit::windows::{Standardizer, Windows};
+use crate::linalg::rows::{Rows, kron_into, row_of};
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors, ridge};
-use crate::model::{DimsRecord, MODEL_FORMAT, Model};
-use crate::rows::{Rows, kron_into, row_of};
-use crate::stage1::Stage1Op;
-use crate::windows::{Standardizer, Windows};
 use faer::Mat;
 
 /// Stream ids of the feature maps' frequencies (part of the model definition).
@@ -309,7 +309,7 @@ pub fn fit(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::{SynthConfig, generate};
+    use crate::data::synth::{SynthConfig, generate};
 
     #[test]
     fn linear_history_kernel_changes_stage_1_and_not_the_device_maps() {

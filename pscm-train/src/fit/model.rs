@@ -1,8 +1,8 @@
 //! The trained model as the host keeps it: owned tensors, serialised to `model.json`, and
 //! viewed by the core as a [`pscm_core::ModelRef`] for filtering and forecasting.
 
-use crate::config::Config;
-use crate::features::FeatureMap;
+use crate::fit::config::Config;
+use crate::fit::features::FeatureMap;
 use pscm_core::model::ModelParts;
 use pscm_core::{Dims, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};

@@ -3,8 +3,8 @@
 //! stored as f32 or regenerated on the device from the seed.
 
 use crate::control::agent::{AgentEnvironment, DevicePolicy};
-use crate::features::FeatureMap;
-use crate::model::Model;
+use crate::fit::features::FeatureMap;
+use crate::fit::model::Model;
 use pscm_core::blob::{
     self, EnvironmentWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
 };

@@ -13,8 +13,8 @@ pub use n4sid::N4sid;
 pub use rff_arx::RffArx;
 
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Forecaster, Protocol};
-use crate::windows::Standardizer;
+use crate::eval::protocol::{EvalError, Forecaster, Protocol};
+use crate::fit::windows::Standardizer;
 
 /// Forecasts every horizon as the last observation seen, o_{i−1}.
 pub struct LastObs {

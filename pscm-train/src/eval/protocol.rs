@@ -7,7 +7,7 @@
 //! windows, then the mean over test trajectories.
 
 use crate::data::Trajectory;
-use crate::model::Model;
+use crate::fit::model::Model;
 use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{HostState, ModelRef, Real, State, forecast, step};
 
@@ -390,7 +390,7 @@ pub fn state_error(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::baselines::LastObs;
+    use crate::eval::baselines::LastObs;
 
     fn ramp(id: u64, len: usize) -> Trajectory {
         Trajectory {

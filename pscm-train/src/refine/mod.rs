@@ -12,7 +12,7 @@
 //! on a tape; a test holds it equal to `pscm_core::step`.
 
 use crate::data::Trajectory;
-use crate::model::Model;
+use crate::fit::model::Model;
 use pscm_core::linalg::{cholesky_in_place, cholesky_solve_in_place};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -69,7 +69,7 @@ impl Default for RefineConfig {
             clip_norm: 10.0,
             batch: 0,
             bptt: 0,
-            burn_in: crate::eval::BURN_IN,
+            burn_in: crate::eval::protocol::BURN_IN,
             learn_q0: true,
             max_halvings: 6,
             patience: 3,
@@ -227,7 +227,7 @@ impl Sequence {
 
 /// The fixed (not refined) tensors of the filter and the loss weights.
 struct Fixed<'a> {
-    d: crate::model::DimsRecord,
+    d: crate::fit::model::DimsRecord,
     u_xa: &'a [f64],
     u_oo: &'a [f64],
     u_xo: &'a [f64],
@@ -939,8 +939,8 @@ impl RefineRun {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
-    use crate::synth::{SynthConfig, generate};
+    use crate::data::synth::{SynthConfig, generate};
+    use crate::fit::config::Config;
     use rand::Rng;
 
     /// A small trained model with its weights perturbed at random (so nothing is at an
@@ -963,7 +963,7 @@ mod tests {
             ..Config::default()
         };
         let refs: Vec<&Trajectory> = ds.trajectories.iter().collect();
-        let mut m = crate::learn::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap();
+        let mut m = crate::fit::two_stage::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
         for block in [&mut m.w_ex, &mut m.w_oo, &mut m.w_h, &mut m.q0] {
             for w in block.iter_mut() {

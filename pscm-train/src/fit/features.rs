@@ -3,8 +3,8 @@
 //! by randomised SVD. Applying a fitted map in batch is the same formula as
 //! [`pscm_core::FeatureMapRef::apply`], computed with faer's matrix product.
 
+use crate::linalg::rows::Rows;
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors};
-use crate::rows::Rows;
 use faer::{Mat, MatRef};
 use pscm_core::rng::standard_normal;
 use rand::SeedableRng;

@@ -2,10 +2,10 @@
 
 use super::{selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Forecaster};
+use crate::eval::protocol::{EvalError, Forecaster};
+use crate::fit::windows::Standardizer;
 use crate::linalg::ridge;
-use crate::rows::Rows;
-use crate::windows::Standardizer;
+use crate::linalg::rows::Rows;
 use faer::{Mat, MatRef};
 
 /// Linear ARX, direct multi-horizon: one ridge regression from
@@ -179,12 +179,12 @@ pub(crate) fn direct_forecasts(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::Protocol;
+    use crate::eval::protocol::Protocol;
 
     /// On a noiseless linear system o_t = 0.8·o_{t−1} + 0.5·a_t, ARX is exact at every horizon.
     #[test]
     fn arx_is_exact_on_a_linear_system() {
-        let trajs = crate::baselines::driven(0, 6, 80, 1.0, |_, act| {
+        let trajs = crate::eval::baselines::driven(0, 6, 80, 1.0, |_, act| {
             let mut o = 0.3;
             act.iter()
                 .map(|a| {

@@ -6,9 +6,9 @@
 //! - Conditional: regress `A_t` on `H_t⊗B_t` directly; the weights reshape so that
 //!   `Q_t[i, j] = Σ_h H_t[h]·W[(h, j), i]` is linear in the history. No inverse.
 
-use crate::config::Stage1Method;
+use crate::fit::config::Stage1Method;
+use crate::linalg::rows::{Rows, kron_into, row_of};
 use crate::linalg::{LinalgError, ridge};
-use crate::rows::{Rows, kron_into, row_of};
 use faer::Mat;
 use pscm_core::linalg::{conditional_operator, conditional_operator_scratch};
 

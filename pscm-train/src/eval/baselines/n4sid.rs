@@ -23,10 +23,10 @@
 
 use super::{selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Forecaster};
+use crate::eval::protocol::{EvalError, Forecaster};
+use crate::fit::windows::Standardizer;
+use crate::linalg::rows::Rows;
 use crate::linalg::{LinalgError, ridge, top_eigenvectors};
-use crate::rows::Rows;
-use crate::windows::Standardizer;
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
 
@@ -403,14 +403,14 @@ impl Forecaster for N4sid {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::Protocol;
+    use crate::eval::protocol::Protocol;
     use rand::Rng;
 
     /// A noiseless damped oscillator driven by its input: order 2 is exact, so the chosen
     /// model forecasts every horizon to numerical precision.
     #[test]
     fn n4sid_identifies_a_second_order_system() {
-        let trajs = crate::baselines::driven(4, 6, 150, 1.0, |rng, act| {
+        let trajs = crate::eval::baselines::driven(4, 6, 150, 1.0, |rng, act| {
             let (mut p, mut v) = (rng.random_range(-1.0..1.0), 0.0);
             act.iter()
                 .map(|a| {

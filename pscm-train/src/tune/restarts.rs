@@ -6,11 +6,11 @@
 //! keeps the one with the lowest mean validation MSE over horizons 1..k, scored by the
 //! paper's protocol. Restart 0 uses the configured seed itself, so `R = 1` is the plain fit.
 
-use crate::config::Config;
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Protocol};
-use crate::learn::{self, LearnError};
-use crate::model::Model;
+use crate::eval::protocol::{EvalError, Protocol};
+use crate::fit::config::Config;
+use crate::fit::model::Model;
+use crate::fit::two_stage::{self, LearnError};
 use crate::refine::{self, RefineReport};
 use std::time::Instant;
 
@@ -185,7 +185,7 @@ pub fn fit_all(
                 ..cfg.clone()
             };
             let start = Instant::now();
-            let model = learn::fit(train, d_o, d_a, &fit_cfg, &|stage| {
+            let model = two_stage::fit(train, d_o, d_a, &fit_cfg, &|stage| {
                 progress(Progress::Fit { restart, stage })
             })
             .map_err(|source| RestartError::Fit {
@@ -295,7 +295,7 @@ pub fn choose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::{SynthConfig, generate};
+    use crate::data::synth::{SynthConfig, generate};
 
     fn data() -> Vec<Trajectory> {
         generate(&SynthConfig {
@@ -334,7 +334,7 @@ mod tests {
         let ds = data();
         let train: Vec<&Trajectory> = ds[..4].iter().collect();
         let cfg = small();
-        let plain = learn::fit(&train, 1, 1, &cfg, &|_| {}).unwrap();
+        let plain = two_stage::fit(&train, 1, 1, &cfg, &|_| {}).unwrap();
         let fits = fit_all(&train, 1, 1, &cfg, 1, &|_| {}).unwrap();
         let chosen = choose(fits, &train, &[], None, &|_| {}).unwrap();
         assert_eq!(chosen.model, plain);

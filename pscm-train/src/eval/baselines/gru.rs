@@ -17,9 +17,9 @@
 
 use super::selection_sets;
 use crate::data::Trajectory;
-use crate::eval::{BURN_IN, EvalError, Forecaster};
+use crate::eval::protocol::{BURN_IN, EvalError, Forecaster};
+use crate::fit::windows::Standardizer;
 use crate::optim::{Optimizer, Schedule, Stepper, Verdict, clip_scale, global_norm};
-use crate::windows::Standardizer;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -746,7 +746,7 @@ impl Forecaster for Gru {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::Protocol;
+    use crate::eval::protocol::Protocol;
 
     fn random_sequence(rng: &mut ChaCha8Rng, len: usize, d_o: usize, d_a: usize) -> Sequence {
         Sequence {
@@ -885,7 +885,7 @@ mod tests {
     /// small driven oscillator.
     #[test]
     fn training_learns_a_driven_oscillator() {
-        let trajs = crate::baselines::driven(13, 5, 60, 1.0, |_, act| {
+        let trajs = crate::eval::baselines::driven(13, 5, 60, 1.0, |_, act| {
             let (mut p, mut v) = (0.0f64, 0.0f64);
             act.iter()
                 .map(|a| {

@@ -5,6 +5,8 @@
 //! action a_t and the observation o_t received after it. Every error names the file, the line
 //! (1-based, the header is line 1) and the column.
 
+pub mod synth;
+
 use std::collections::BTreeSet;
 use std::fmt;
 use std::path::{Path, PathBuf};

@@ -1,7 +1,9 @@
 //! Host dense algebra on [`Rows`]: randomised SVD (Halko, Martinsson, Tropp 2011) and ridge
 //! regression, both streaming over row chunks and built on faer.
 
-use crate::rows::Rows;
+pub mod rows;
+
+use crate::linalg::rows::Rows;
 use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef, Side};
 use rand::SeedableRng;
@@ -155,7 +157,7 @@ pub fn apply_t(w: MatRef<'_, f64>, x: &[f64], out: &mut [f64]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rows::Rows;
+    use crate::linalg::rows::Rows;
 
     #[test]
     fn rsvd_matches_exact_subspace_on_low_rank_data() {

@@ -9,11 +9,11 @@
 use super::arx::{Arx, direct_forecasts};
 use super::{ARX_LAGS, selection_sets, standardized_windows, validation_score};
 use crate::data::Trajectory;
-use crate::eval::{EvalError, Forecaster};
-use crate::features::{bandwidth, frequencies};
+use crate::eval::protocol::{EvalError, Forecaster};
+use crate::fit::features::{bandwidth, frequencies};
+use crate::fit::windows::Standardizer;
+use crate::linalg::rows::Rows;
 use crate::linalg::{LinalgError, solve_ridge};
-use crate::rows::Rows;
-use crate::windows::Standardizer;
 use faer::Mat;
 
 /// Ridge strengths RFF-ARX chooses among on validation.
@@ -213,12 +213,12 @@ impl Forecaster for RffArx {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::Protocol;
+    use crate::eval::protocol::Protocol;
 
     /// A static non-linearity o_t = sin(2·a_t) that ARX cannot represent and RFF-ARX can.
     #[test]
     fn rff_arx_fits_a_static_nonlinearity_that_arx_misses() {
-        let trajs = crate::baselines::driven(3, 6, 120, 1.5, |_, act| {
+        let trajs = crate::eval::baselines::driven(3, 6, 120, 1.5, |_, act| {
             act.iter().map(|a| (2.0 * a).sin() + 0.5 * a * a).collect()
         });
         let refs: Vec<&Trajectory> = trajs.iter().collect();

@@ -1,0 +1,16 @@
+//! The two-stage fit (ALGORITHM.md §1–4): from training trajectories to a PSCM, consistent and
+//! free of local optima.
+//!
+//! - [`config`]: the hyper-parameters, checked once before any work;
+//! - [`windows`]: training windows (history, futures, shifts) and standardisation;
+//! - [`features`]: random Fourier feature maps compressed by randomised SVD;
+//! - [`stage1`]: the per-sample conditional operators regressed on history;
+//! - [`two_stage`]: the whole fit, stage 1 → state projection → stage 2 → horizon predictor;
+//! - [`model`]: the fitted model as the host keeps it (`model.json`) and the core views it.
+
+pub mod config;
+pub mod features;
+pub mod model;
+pub mod stage1;
+pub mod two_stage;
+pub mod windows;
