@@ -5,7 +5,8 @@ use crate::firmware::{BootError, Firmware};
 use pscm_core::{HostState, blob};
 use pscm_train::data::Trajectory;
 use pscm_train::data::synth::SynthConfig;
-use pscm_train::eval::protocol::{BURN_IN, EvalError, Forecaster, Protocol, relative_error};
+use pscm_train::eval::protocol::{EvalError, Forecaster, Protocol, relative_error};
+use pscm_train::fit::config::BURN_IN;
 use pscm_train::fit::model::Model;
 use serde::Serialize;
 

@@ -50,7 +50,7 @@ pub fn run(a: ConformArgs) -> Result<()> {
     let trajs = ds.select(&test)?;
     ds.check_min_len(
         &trajs,
-        pscm_train::eval::protocol::BURN_IN + reference.dims.k,
+        pscm_train::fit::config::BURN_IN + reference.dims.k,
         "conformance (burn-in 10 + k)",
     )?;
     let report = sim::conform(&bytes, &reference, &trajs).map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -113,7 +113,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     ds.check_min_len(&split.train, cfg.min_train_len(), &purpose)?;
     test_src.check_min_len(
         &split.test,
-        pscm_train::eval::protocol::BURN_IN + cfg.horizon,
+        pscm_train::fit::config::BURN_IN + cfg.horizon,
         "evaluation (burn-in 10 + k)",
     )?;
     let bar = a.progress.bar((seed_list.len() * models.len()) as u64);

@@ -22,9 +22,10 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pscm_train::data::Dataset;
 use pscm_train::eval::baselines::{GruConfig, Readout};
 use pscm_train::eval::report::Report;
+use pscm_train::fit::config::RefineConfig;
 use pscm_train::fit::config::{Config, Stage1Method};
 use pscm_train::fit::model::Model;
-use pscm_train::refine::{Optimizer, RefineConfig};
+use pscm_train::optim::Optimizer;
 use std::path::{Path, PathBuf};
 
 /// `println!` that returns an error instead of panicking when stdout is closed (e.g. piped

@@ -170,7 +170,7 @@ pub fn run(a: TuneCmdArgs) -> Result<()> {
     )?;
     ds.check_min_len(
         &val,
-        pscm_train::eval::protocol::BURN_IN + a.horizon,
+        pscm_train::fit::config::BURN_IN + a.horizon,
         "validation (burn-in 10 + k)",
     )?;
     let min_len = train.iter().map(|t| t.len(ds.d_o)).min().unwrap_or(0);

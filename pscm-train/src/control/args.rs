@@ -2,7 +2,7 @@
 //! (`pscm-train collect`, `control`, `env-bench`; `pscm-firmware-sim control`).
 
 use super::Env;
-use super::gym::AdapterOptions;
+use super::adapter::AdapterOptions;
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;

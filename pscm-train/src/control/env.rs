@@ -96,7 +96,7 @@ pub enum EnvError {
     Unknown(String),
     /// The Gymnasium adapter failed (its own message says how).
     #[error(transparent)]
-    Adapter(#[from] crate::control::gym::AdapterError),
+    Adapter(#[from] crate::control::adapter::AdapterError),
 }
 
 /// A controlled system: full observation, actions already checked and inside the bounds.

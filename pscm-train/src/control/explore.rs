@@ -200,7 +200,7 @@ pub fn collect(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{gym::AdapterOptions, open};
+    use crate::control::{adapter::AdapterOptions, open};
 
     fn config(policy: Exploration, trajectories: usize, steps: usize) -> CollectConfig {
         CollectConfig {

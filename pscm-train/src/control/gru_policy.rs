@@ -10,9 +10,9 @@
 //! (back-propagation through time) are written by hand and checked against finite
 //! differences.
 
+use super::distributions::Differentiable;
 use super::policy::MlpPolicy;
 use super::rollout::Actor;
-use super::trpo::Differentiable;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 

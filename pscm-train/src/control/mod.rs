@@ -3,16 +3,18 @@
 //!
 //! - [`mod@env`]: the [`Environment`] trait and the checked view [`Env`] every caller uses;
 //! - [`pendulum`], [`cartpole`]: the built-in systems, written in Rust after Gymnasium's;
-//! - [`gym`]: Gymnasium (MuJoCo) environments through the adapter process;
+//! - [`gym`]: Gymnasium (MuJoCo) environments, each served by an [`adapter`] process;
 //! - [`explore`]: exploration policies and trajectory collection;
 //! - [`speed`]: steps per second, for the benchmark table;
 //! - [`agent`]: a trained agent as files, and its policy as the device runs it;
 //! - [`args`]: the flags that choose an environment (`--env`, `--observe`, `--python`).
 
+pub mod adapter;
 pub mod advantage;
 pub mod agent;
 pub mod args;
 pub mod cartpole;
+pub mod distributions;
 pub mod env;
 pub mod explore;
 pub mod gru_policy;
@@ -36,7 +38,7 @@ pub const BUILT_IN: [&str; 2] = ["pendulum", "cartpole"];
 pub fn open(
     name: &str,
     observe: Option<&[usize]>,
-    adapter: &gym::AdapterOptions,
+    adapter: &adapter::AdapterOptions,
 ) -> Result<Env, EnvError> {
     let inner: Box<dyn Environment> = match name {
         "pendulum" => Box::new(pendulum::Pendulum::default()),
@@ -55,7 +57,7 @@ mod tests {
 
     #[test]
     fn names_select_environments_and_unknown_ones_list_the_choices() {
-        let opts = gym::AdapterOptions::default();
+        let opts = adapter::AdapterOptions::default();
         assert_eq!(open("pendulum", None, &opts).unwrap().spec().obs_dim, 2);
         let cp = open("cartpole", Some(&[0, 1, 2, 3]), &opts).unwrap();
         assert_eq!(cp.spec().obs_dim, 4);

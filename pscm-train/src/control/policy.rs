@@ -9,7 +9,7 @@
 //! Derivatives are written by hand: `mean_jvp` (forward mode, J·v) and `mean_vjp` (reverse,
 //! Jᵀ·u), both checked against finite differences.
 
-use super::trpo::Differentiable;
+use super::distributions::Differentiable;
 use serde::{Deserialize, Serialize};
 
 /// Slope of the leaky ReLU for negative inputs.
@@ -352,32 +352,10 @@ impl Differentiable for OverInputs<'_> {
     }
 }
 
-/// log N(a; μ, diag(e^{2ℓ})) = −Σ_j [ (a_j − μ_j)² e^{−2ℓ_j}/2 + ℓ_j + ½ log 2π ].
-pub fn log_prob(a: &[f64], mean: &[f64], log_std: &[f64]) -> f64 {
-    a.iter()
-        .zip(mean)
-        .zip(log_std)
-        .map(|((a, m), l)| {
-            let d = (a - m) * (-l).exp();
-            -(0.5 * d * d + l + 0.5 * (2.0 * std::f64::consts::PI).ln())
-        })
-        .sum()
-}
-
-/// KL(N(μ₀, e^{2ℓ₀}) ‖ N(μ₁, e^{2ℓ₁})) = Σ_j [ ℓ₁ − ℓ₀ + (e^{2ℓ₀} + (μ₀ − μ₁)²)/(2e^{2ℓ₁}) − ½ ].
-pub fn kl(mean0: &[f64], log_std0: &[f64], mean1: &[f64], log_std1: &[f64]) -> f64 {
-    (0..mean0.len())
-        .map(|j| {
-            let (l0, l1) = (log_std0[j], log_std1[j]);
-            let d = mean0[j] - mean1[j];
-            l1 - l0 + ((2.0 * l0).exp() + d * d) / (2.0 * (2.0 * l1).exp()) - 0.5
-        })
-        .sum()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::distributions::log_prob;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -469,20 +447,5 @@ mod tests {
                 g[i]
             );
         }
-    }
-
-    #[test]
-    fn log_prob_and_kl_are_the_gaussian_formulas() {
-        // One dimension, σ = e^{0.5}: log N(1; 0, e) = −(1/(2e) + 0.5 + ½ log 2π).
-        let lp = log_prob(&[1.0], &[0.0], &[0.5]);
-        let want = -(0.5 / std::f64::consts::E + 0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-        assert!((lp - want).abs() < 1e-14);
-        assert_eq!(
-            kl(&[0.3, -1.0], &[0.2, 0.1], &[0.3, -1.0], &[0.2, 0.1]),
-            0.0
-        );
-        // KL(N(0,1) ‖ N(1,1)) = 1/2.
-        assert!((kl(&[0.0], &[0.0], &[1.0], &[0.0]) - 0.5).abs() < 1e-15);
-        assert!(kl(&[0.0], &[0.0], &[0.0], &[0.4]) > 0.0);
     }
 }

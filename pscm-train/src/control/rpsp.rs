@@ -22,10 +22,11 @@ use super::rollout::{self, Actor, Batch, RolloutError};
 use super::trpo::{self, TrpoConfig};
 use crate::data::Trajectory;
 use crate::fit::config::Config;
+use crate::fit::config::RefineConfig;
 use crate::fit::model::Model;
 use crate::fit::two_stage::{self, LearnError};
 use crate::optim::{Optimizer, Stepper, clip_scale, global_norm};
-use crate::refine::{self, Params, RefineConfig, Sequence};
+use crate::refine::{self, Params, Sequence};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -759,8 +760,8 @@ pub fn train_explored(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::distributions;
     use crate::control::pendulum::Pendulum;
-    use crate::control::policy;
     use rand::Rng;
 
     /// The policy term of the PSCM update's gradient, w·∂L_pg, against central finite
@@ -874,7 +875,7 @@ mod tests {
                     o.input(&mut x);
                     policy.mean(&x, &mut mean);
                     let a = &batch.actions[r * d_a..(r + 1) * d_a];
-                    pg -= adv[r] * policy::log_prob(a, &mean, policy.log_std());
+                    pg -= adv[r] * distributions::log_prob(a, &mean, policy.log_std());
                     o.update(
                         &traj.act[t * d_a..(t + 1) * d_a],
                         &traj.obs[t * d_o..(t + 1) * d_o],

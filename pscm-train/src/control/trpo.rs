@@ -9,27 +9,7 @@
 //! and `2·I` on ℓ — the Hessian of KL̄ at θ_old), scales it to `½ sᵀFs = δ`, and backtracks
 //! until the surrogate improves and KL̄ ≤ δ.
 
-use super::policy::{kl, log_prob};
-
-/// What TRPO needs of a policy over a batch of samples.
-pub trait Differentiable {
-    /// θ.
-    fn params(&self) -> &[f64];
-    /// Replaces θ.
-    fn set_params(&mut self, theta: &[f64]);
-    /// Where ℓ sits in θ.
-    fn log_std_range(&self) -> std::ops::Range<usize>;
-    /// Action dimension.
-    fn act_dim(&self) -> usize;
-    /// The means μ_i of every sample (`N×act_dim`) under parameters `theta`.
-    fn batch_means(&self, theta: &[f64], out: &mut [f64]);
-    /// J·v for every sample (`N×act_dim`) at the policy's θ.
-    fn batch_jvp(&self, v: &[f64], out: &mut [f64]);
-    /// grad += Σ_i J_iᵀ u_i at the policy's θ (`u` is `N×act_dim`).
-    fn batch_vjp(&self, u: &[f64], grad: &mut [f64]);
-    /// Number of samples N.
-    fn samples(&self) -> usize;
-}
+use super::distributions::{Differentiable, kl, log_prob};
 
 /// Settings of a TRPO step.
 #[derive(Clone, Debug, PartialEq)]

@@ -66,6 +66,21 @@ impl Trajectory {
     }
 }
 
+/// Per-coordinate `(min, max)` of the observations of `trajs`.
+pub fn observation_range(trajs: &[&Trajectory], d_o: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut lo = vec![f64::INFINITY; d_o];
+    let mut hi = vec![f64::NEG_INFINITY; d_o];
+    for t in trajs {
+        for row in t.obs.chunks_exact(d_o) {
+            for i in 0..d_o {
+                lo[i] = lo[i].min(row[i]);
+                hi[i] = hi[i].max(row[i]);
+            }
+        }
+    }
+    (lo, hi)
+}
+
 /// A loaded trajectory file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Dataset {

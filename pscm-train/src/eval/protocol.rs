@@ -6,13 +6,11 @@
 //! squared error is summed over observation dimensions. MSE at horizon h is the mean over
 //! windows, then the mean over test trajectories.
 
-use crate::data::Trajectory;
+use crate::data::{Trajectory, observation_range};
+use crate::fit::config::BURN_IN;
 use crate::fit::model::Model;
 use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{HostState, ModelRef, Real, State, forecast, step};
-
-/// Burn-in of the paper's protocol.
-pub const BURN_IN: usize = 10;
 
 /// Something that forecasts k steps along a trajectory.
 pub trait Forecaster {
@@ -182,21 +180,6 @@ impl Protocol {
         let mse = self.mse(model, test)?;
         Ok(mse.iter().sum::<f64>() / self.k.max(1) as f64)
     }
-}
-
-/// Per-coordinate `(min, max)` of the observations of `trajs`.
-pub fn observation_range(trajs: &[&Trajectory], d_o: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut lo = vec![f64::INFINITY; d_o];
-    let mut hi = vec![f64::NEG_INFINITY; d_o];
-    for t in trajs {
-        for row in t.obs.chunks_exact(d_o) {
-            for i in 0..d_o {
-                lo[i] = lo[i].min(row[i]);
-                hi[i] = hi[i].max(row[i]);
-            }
-        }
-    }
-    (lo, hi)
 }
 
 /// Variance of the test observations, summed over coordinates (the scale of the MSE).

@@ -1,6 +1,12 @@
 //! Hyper-parameters of a PSCM, checked once before any work (defaults: the paper's).
 
+use crate::optim::Optimizer;
 use serde::{Deserialize, Serialize};
+
+/// Steps at the start of every trajectory that are scored by no loss and no metric: the
+/// filter's warm-up from q_0. The evaluation protocol (ALGORITHM.md §8) starts its windows at
+/// i ≥ `BURN_IN`, and the refinement's loss skips the same steps by default.
+pub const BURN_IN: usize = 10;
 
 /// Which stage-1 regression estimates the conditional operators (ALGORITHM.md §3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -68,7 +74,7 @@ pub struct Config {
     /// Local refinement by BPTT after the two-stage regression, if any (omitted from
     /// `config.json` when absent, so unrefined models keep their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub refine: Option<crate::refine::RefineConfig>,
+    pub refine: Option<RefineConfig>,
 }
 
 impl Default for Config {
@@ -93,6 +99,66 @@ impl Default for Config {
             refine: None,
         }
     }
+}
+
+/// Settings of the refinement; written into `config.json` when used.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefineConfig {
+    /// Passes over the training trajectories (epochs).
+    pub iterations: usize,
+    /// Optimiser.
+    pub optimizer: Optimizer,
+    /// Initial step size.
+    pub learning_rate: f64,
+    /// Global gradient-norm clip (0 = none).
+    pub clip_norm: f64,
+    /// Trajectories per mini-batch (0 = all).
+    pub batch: usize,
+    /// Truncate back-propagation to windows of this many steps (0 = full trajectories).
+    pub bptt: usize,
+    /// Steps at the start of each trajectory that carry no loss (as in the evaluation).
+    pub burn_in: usize,
+    /// Learn the initial state q_0 too.
+    pub learn_q0: bool,
+    /// Stop after the step size has been halved this many times without improvement.
+    pub max_halvings: usize,
+    /// Epochs without a new best validation loss before the step is halved.
+    #[serde(default = "default_patience")]
+    pub patience: usize,
+    /// Decoupled weight decay (AdamW): each step also shrinks the weights by `lr·decay·w`.
+    #[serde(default)]
+    pub weight_decay: f64,
+    /// Loss weight of horizon h ∝ h^α (normalised to mean 1); 0 weighs every horizon alike,
+    /// α > 0 favours the long horizons.
+    #[serde(default)]
+    pub horizon_weight_power: f64,
+    /// Seed of the mini-batch order.
+    pub seed: u64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            iterations: 0,
+            optimizer: Optimizer::Adam,
+            learning_rate: 1e-3,
+            clip_norm: 10.0,
+            batch: 0,
+            bptt: 0,
+            burn_in: BURN_IN,
+            learn_q0: true,
+            max_halvings: 6,
+            patience: 3,
+            weight_decay: 0.0,
+            horizon_weight_power: 0.0,
+            seed: 0,
+        }
+    }
+}
+
+fn default_patience() -> usize {
+    3
 }
 
 /// A setting out of range.
@@ -235,7 +301,7 @@ mod tests {
         };
         clamped.check().unwrap();
         let refined = Config {
-            refine: Some(crate::refine::RefineConfig::default()),
+            refine: Some(RefineConfig::default()),
             ..clamped
         };
         let e = refined.check().unwrap_err().to_string();

@@ -1,8 +1,7 @@
 //! Two-stage regression, end to end (ALGORITHM.md §1–4): windows → features → stage 1 →
 //! state projection → stage 2 → horizon predictor. Consistent, with no local optima.
 
-use crate::data::Trajectory;
-use crate::eval::protocol::observation_range;
+use crate::data::{Trajectory, observation_range};
 use crate::fit::config::{Config, ConfigError};
 use crate::fit::features::{FeatureConfig, FeatureMap};
 use crate::fit::model::{DimsRecord, MODEL_FORMAT, Model};

@@ -20,75 +20,14 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::ops::ControlFlow;
 
-/// The optimiser of the refinement (shared with the GRU baseline).
-pub use crate::optim::Optimizer;
+use crate::fit::config::RefineConfig;
 use crate::optim::{Schedule, Stepper, Verdict, clip_scale, global_norm};
-
-/// Settings of the refinement; written into `config.json` when used.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RefineConfig {
-    /// Passes over the training trajectories (epochs).
-    pub iterations: usize,
-    /// Optimiser.
-    pub optimizer: Optimizer,
-    /// Initial step size.
-    pub learning_rate: f64,
-    /// Global gradient-norm clip (0 = none).
-    pub clip_norm: f64,
-    /// Trajectories per mini-batch (0 = all).
-    pub batch: usize,
-    /// Truncate back-propagation to windows of this many steps (0 = full trajectories).
-    pub bptt: usize,
-    /// Steps at the start of each trajectory that carry no loss (as in the evaluation).
-    pub burn_in: usize,
-    /// Learn the initial state q_0 too.
-    pub learn_q0: bool,
-    /// Stop after the step size has been halved this many times without improvement.
-    pub max_halvings: usize,
-    /// Epochs without a new best validation loss before the step is halved.
-    #[serde(default = "default_patience")]
-    pub patience: usize,
-    /// Decoupled weight decay (AdamW): each step also shrinks the weights by `lr·decay·w`.
-    #[serde(default)]
-    pub weight_decay: f64,
-    /// Loss weight of horizon h ∝ h^α (normalised to mean 1); 0 weighs every horizon alike,
-    /// α > 0 favours the long horizons.
-    #[serde(default)]
-    pub horizon_weight_power: f64,
-    /// Seed of the mini-batch order.
-    pub seed: u64,
-}
-
-impl Default for RefineConfig {
-    fn default() -> Self {
-        RefineConfig {
-            iterations: 0,
-            optimizer: Optimizer::Adam,
-            learning_rate: 1e-3,
-            clip_norm: 10.0,
-            batch: 0,
-            bptt: 0,
-            burn_in: crate::eval::protocol::BURN_IN,
-            learn_q0: true,
-            max_halvings: 6,
-            patience: 3,
-            weight_decay: 0.0,
-            horizon_weight_power: 0.0,
-            seed: 0,
-        }
-    }
-}
 
 /// `w_h = h^α / mean_h(h^α)` for h = 1..k.
 pub fn horizon_weights(k: usize, power: f64) -> Vec<f64> {
     let raw: Vec<f64> = (1..=k).map(|h| (h as f64).powf(power)).collect();
     let mean = raw.iter().sum::<f64>() / k.max(1) as f64;
     raw.iter().map(|w| w / mean).collect()
-}
-
-fn default_patience() -> usize {
-    3
 }
 
 /// The refined parameter blocks, flattened.

@@ -8,7 +8,7 @@
 
 use crate::data::Trajectory;
 use crate::eval::protocol::{EvalError, Protocol};
-use crate::fit::config::Config;
+use crate::fit::config::{Config, RefineConfig};
 use crate::fit::model::Model;
 use crate::fit::two_stage::{self, LearnError};
 use crate::refine::{self, RefineReport};
@@ -208,7 +208,7 @@ pub fn choose(
     fits: Vec<Fitted>,
     train: &[&Trajectory],
     val: &[&Trajectory],
-    refine_cfg: Option<&refine::RefineConfig>,
+    refine_cfg: Option<&RefineConfig>,
     progress: &dyn Fn(Progress<'_>),
 ) -> Result<Chosen, RestartError> {
     check(fits.len(), val)?;
@@ -228,7 +228,7 @@ pub fn choose(
         let start = Instant::now();
         let report = match refine_cfg {
             Some(r) => {
-                let r = refine::RefineConfig { seed, ..r.clone() };
+                let r = RefineConfig { seed, ..r.clone() };
                 model.config.refine = Some(r.clone());
                 let rep = refine::refine(&mut model, train, val, &r, &|iteration, tr, va| {
                     progress(Progress::Refine {
@@ -370,9 +370,9 @@ mod tests {
         let train: Vec<&Trajectory> = ds[..4].iter().collect();
         let val: Vec<&Trajectory> = ds[4..].iter().collect();
         let cfg = small();
-        let r = refine::RefineConfig {
+        let r = RefineConfig {
             iterations: 3,
-            ..refine::RefineConfig::default()
+            ..RefineConfig::default()
         };
         let fits = fit_all(&train, 1, 1, &cfg, 2, &|_| {}).unwrap();
         let second = fits[1].clone();

@@ -1,8 +1,8 @@
 //! The search space of `tune`: a list of values per setting, and a trial's settings as one
 //! index into each list (so that trials can be drawn, mutated and told apart exactly).
 
+use crate::fit::config::RefineConfig;
 use crate::fit::config::{Config, Stage1Method};
-use crate::refine::RefineConfig;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 

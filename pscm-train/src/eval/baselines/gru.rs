@@ -17,7 +17,8 @@
 
 use super::selection_sets;
 use crate::data::Trajectory;
-use crate::eval::protocol::{BURN_IN, EvalError, Forecaster};
+use crate::eval::protocol::{EvalError, Forecaster};
+use crate::fit::config::BURN_IN;
 use crate::fit::windows::Standardizer;
 use crate::optim::{Optimizer, Schedule, Stepper, Verdict, clip_scale, global_norm};
 use rand::seq::SliceRandom;
