@@ -1,13 +1,27 @@
 //! Control (ALGORITHM.md §9): environments that show positions only, so that a policy needs
-//! a filter, and the exploration that collects the trajectories a PSCM is first fitted on.
+//! a filter; the exploration that collects the trajectories a PSCM is first fitted on; and
+//! RPSP — a reactive policy over the PSCM's predictive state, trained with TRPO — beside its
+//! finite-memory and GRU baselines.
 //!
+//! Environments:
 //! - [`mod@env`]: the [`Environment`] trait and the checked view [`Env`] every caller uses;
 //! - [`pendulum`], [`cartpole`]: the built-in systems, written in Rust after Gymnasium's;
-//! - [`gym`]: Gymnasium (MuJoCo) environments, each served by an [`adapter`] process;
+//! - [`adapter`]: the Python adapter process (spawn, line protocol, timeouts, process group);
+//! - [`gym`]: Gymnasium (MuJoCo) environments, each served by an adapter;
+//! - [`args`]: the flags that choose an environment (`--env`, `--observe`, `--python`);
+//! - [`speed`]: steps per second, for the benchmark table.
+//!
+//! Learning a policy:
 //! - [`explore`]: exploration policies and trajectory collection;
-//! - [`speed`]: steps per second, for the benchmark table;
-//! - [`agent`]: a trained agent as files, and its policy as the device runs it;
-//! - [`args`]: the flags that choose an environment (`--env`, `--observe`, `--python`).
+//! - [`observe`]: what a policy sees — a window of recent observations, or the PSCM state;
+//! - [`distributions`]: the diagonal Gaussian (log-density, KL) and what TRPO needs of a policy;
+//! - [`policy`], [`gru_policy`]: the MLP and GRU Gaussian policies, derivatives by hand;
+//! - [`rollout`]: sampling a batch of episodes;
+//! - [`advantage`]: the value baseline and generalised advantage estimation;
+//! - [`trpo`]: the trust-region step;
+//! - [`rpsp`]: the training loop of every method, the PSCM updated with the policy;
+//! - [`report`]: returns per iteration over seeds, for the table and the plots;
+//! - [`agent`]: a trained agent as files, and its policy as the device runs it.
 
 pub mod adapter;
 pub mod advantage;

@@ -1,5 +1,6 @@
 //! Host dense algebra on [`Rows`]: randomised SVD (Halko, Martinsson, Tropp 2011) and ridge
-//! regression, both streaming over row chunks and built on faer.
+//! regression, both streaming over row chunks and built on faer. [`rows`] holds the streamed
+//! matrix itself; this file, the algorithms over it.
 
 pub mod rows;
 

@@ -1,6 +1,8 @@
-//! `tune`: the most accurate PSCM on validation trajectories, optionally among those that fit
-//! a device — a search over the settings the README's best models were found by hand with.
+//! Choosing on validation trajectories: the best of several feature seeds, and `tune` — the
+//! most accurate PSCM, optionally among those that fit a device, by a search over the
+//! settings the README's best models were found by hand with.
 //!
+//! - [`restarts`]: R fits (and refinements) from R seeds, the best on validation kept;
 //! - [`space`]: the settings searched and their values;
 //! - [`device`]: the flash, RAM and time-per-tick constraint of a profile;
 //! - [`search`](mod@search): the screen of unrefined fits, then successive halving over refinement epochs;

@@ -1,6 +1,10 @@
 //! Reference forecasters trained and scored in the same run as the PSCM, by the same protocol:
 //! the last observation, linear ARX, kernel (random-Fourier-feature) ARX, N4SID subspace
 //! identification with a Kalman predictor, and a GRU trained by back-propagation through time.
+//!
+//! - this file: [`LastObs`], and what the others share (validation selection, standardised
+//!   windows);
+//! - [`Arx`] (`arx.rs`), [`RffArx`] (`rff_arx.rs`), [`N4sid`] (`n4sid.rs`), [`Gru`] (`gru.rs`).
 
 mod arx;
 mod gru;

@@ -1,0 +1,425 @@
+//! The reverse sweep: the loss over a batch of sequences and its exact gradient by
+//! back-propagation through time, step by step through the regularised solve
+//! (`d(G⁻¹) = −G⁻¹·dG·G⁻¹`), with an optional adjoint of the states from the caller (the
+//! policy's loss in RPSP). Checked against central finite differences.
+
+use super::tape::{Fixed, Params, Sequence, Tape, forward_step_into, zeroed};
+use crate::fit::config::RefineConfig;
+use crate::fit::model::Model;
+use pscm_core::linalg::cholesky_solve_in_place;
+
+/// The buffers of one reverse step, kept across the steps of a sweep.
+#[derive(Default)]
+struct Reverse {
+    g_ac: Vec<f64>,
+    g_a: Vec<f64>,
+    g_c: Vec<f64>,
+    g_r: Vec<f64>,
+    g_coo: Vec<f64>,
+    g_cvec: Vec<f64>,
+    g_cxi: Vec<f64>,
+}
+
+/// Reverse of [`forward_step`]: given ∂L/∂q_{t+1}, accumulates ∂L/∂W_ex, ∂L/∂W_oo into `grad`
+/// and writes ∂L/∂q_t (the part through this step) into `g_q`.
+#[allow(clippy::too_many_arguments)]
+fn backward_step(
+    f: &Fixed<'_>,
+    p: &Params,
+    tape: &Tape,
+    phi_a: &[f64],
+    phi_o: &[f64],
+    g_next: &[f64],
+    grad: &mut Params,
+    work: &mut Reverse,
+    g_q: &mut Vec<f64>,
+) -> Result<(), pscm_core::Error> {
+    let d = f.d;
+    let n = d.p_o;
+    let Reverse {
+        g_ac,
+        g_a,
+        g_c,
+        g_r,
+        g_coo,
+        g_cvec,
+        g_cxi,
+    } = work;
+    // 6. gAC[i, j] = U_st[(i, j), :]·g;  gA = gAC·Cᵀ;  gC = Aᵀ·gAC
+    zeroed(g_ac, d.p_fo * d.p_fa);
+    for (ij, x) in g_ac.iter_mut().enumerate() {
+        *x = (0..d.p).map(|s| f.u_st[ij * d.p + s] * g_next[s]).sum();
+    }
+    zeroed(g_a, d.p_fo * d.p_xo);
+    zeroed(g_c, d.p_xo * d.p_fa);
+    for i in 0..d.p_fo {
+        for m in 0..d.p_xo {
+            let mut acc = 0.0;
+            for j in 0..d.p_fa {
+                acc += g_ac[i * d.p_fa + j] * tape.c[m * d.p_fa + j];
+                g_c[m * d.p_fa + j] += tape.a[i * d.p_xo + m] * g_ac[i * d.p_fa + j];
+            }
+            g_a[i * d.p_xo + m] = acc;
+        }
+    }
+    // 5. gv_j = Σ_{i,m} gA[i, m]·U_ξo[(i, j), m]
+    zeroed(g_r, n);
+    for i in 0..d.p_fo {
+        for j in 0..n {
+            let row = &f.u_xo[(i * n + j) * d.p_xo..(i * n + j + 1) * d.p_xo];
+            g_r[j] += (0..d.p_xo)
+                .map(|m| g_a[i * d.p_xo + m] * row[m])
+                .sum::<f64>();
+        }
+    }
+    // 4. v = G⁻¹r: gr = G⁻¹gv; gG = −gr·vᵀ;  r = C_ooᵀφo: gC_oo += φo·grᵀ;
+    //    G = C_ooᵀC_oo + λI: gC_oo += C_oo·(gG + gGᵀ)
+    cholesky_solve_in_place(&tape.chol, n, g_r)?;
+    zeroed(g_coo, n * n);
+    for j in 0..n {
+        for l in 0..n {
+            let mut acc = phi_o[j] * g_r[l];
+            for m in 0..n {
+                // (gG + gGᵀ)[l, m] = −(gr_l·v_m + gr_m·v_l)
+                acc -= tape.c_oo[j * n + m] * (g_r[l] * tape.v[m] + g_r[m] * tape.v[l]);
+            }
+            g_coo[j * n + l] = acc;
+        }
+    }
+    // 3. gc_r = Σ_jl U_oo[jl, r]·gC_oo[jl];  gM[r, i] = gc_r·φa_i;  M = mat(W_ooᵀq)
+    zeroed(g_cvec, d.p_oo);
+    for (jl, &gx) in g_coo.iter().enumerate() {
+        for r in 0..d.p_oo {
+            g_cvec[r] += f.u_oo[jl * d.p_oo + r] * gx;
+        }
+    }
+    let n_oo = d.p_oo * d.p_a;
+    zeroed(g_q, d.p);
+    for s in 0..d.p {
+        let (qs, row) = (tape.q[s], &p.w_oo[s * n_oo..(s + 1) * n_oo]);
+        let grow = &mut grad.w_oo[s * n_oo..(s + 1) * n_oo];
+        let mut acc = 0.0;
+        for r in 0..d.p_oo {
+            for i in 0..d.p_a {
+                let gm = g_cvec[r] * phi_a[i];
+                grow[r * d.p_a + i] += qs * gm;
+                acc += row[r * d.p_a + i] * gm;
+            }
+        }
+        g_q[s] += acc;
+    }
+    // 2. gC_ξ = gC·Bᵀ;  1. C_ξ = mat(W_exᵀq): gW_ex += q⊗gC_ξ, gq += W_ex·gC_ξ
+    zeroed(g_cxi, d.p_xo * d.p_xa);
+    for m in 0..d.p_xo {
+        for e in 0..d.p_xa {
+            g_cxi[m * d.p_xa + e] = (0..d.p_fa)
+                .map(|j| g_c[m * d.p_fa + j] * tape.b[e * d.p_fa + j])
+                .sum();
+        }
+    }
+    let n_ex = d.p_xo * d.p_xa;
+    for s in 0..d.p {
+        let (qs, row) = (tape.q[s], &p.w_ex[s * n_ex..(s + 1) * n_ex]);
+        let grow = &mut grad.w_ex[s * n_ex..(s + 1) * n_ex];
+        let mut acc = 0.0;
+        for (idx, &gx) in g_cxi.iter().enumerate() {
+            grow[idx] += qs * gx;
+            acc += row[idx] * gx;
+        }
+        g_q[s] += acc;
+    }
+    Ok(())
+}
+
+/// Loss over `seqs` (mean over all loss windows) and, if `grad` is given, its gradient.
+///
+/// `bptt > 0` truncates back-propagation to windows of that many steps.
+pub fn loss_and_grad(
+    m: &Model,
+    p: &Params,
+    seqs: &[&Sequence],
+    cfg: &RefineConfig,
+    grad: Option<&mut Params>,
+) -> Result<f64, pscm_core::Error> {
+    loss_and_grad_with_state_adjoint(m, p, seqs, cfg, grad, None)
+}
+
+/// [`loss_and_grad`] for `L + L_x`, where `L_x` is a loss of the filter's states whose
+/// derivative the caller gives: `state_adjoint[i][t·p..(t+1)·p]` = ∂L_x/∂q_t along
+/// sequence `i` (q_t the state after t updates, q_0 = the model's q_0, the state a policy
+/// acts on at step t). The reverse sweep adds it to ∂L/∂q_t, so the gradient of `L_x`
+/// through the filter's recursion (into W_ex, W_oo and q_0) comes with the prediction
+/// loss's. The returned value is `L` alone (`L_x` is the caller's).
+pub fn loss_and_grad_with_state_adjoint(
+    m: &Model,
+    p: &Params,
+    seqs: &[&Sequence],
+    cfg: &RefineConfig,
+    mut grad: Option<&mut Params>,
+    state_adjoint: Option<&[&[f64]]>,
+) -> Result<f64, pscm_core::Error> {
+    let f = Fixed::of(m, cfg);
+    let d = f.d;
+    let (k, p_fa, n_out) = (d.k, d.p_fa, d.k * d.d_o);
+    let windows: usize = seqs
+        .iter()
+        .map(|s| (cfg.burn_in..=s.len.saturating_sub(k)).count())
+        .sum();
+    let scale = 1.0 / windows.max(1) as f64;
+    let mut total = 0.0;
+    // Buffers of the sweeps, kept across steps and sequences: a batch allocates per
+    // sequence at most (the tapes grow to the longest sequence).
+    let mut tapes: Vec<Tape> = Vec::new();
+    let (mut c_vec, mut next) = (Vec::new(), Vec::new());
+    let mut reverse = Reverse::default();
+    let (mut g_q, mut g_prev) = (Vec::new(), Vec::new());
+    let (mut y, mut cum) = (vec![0.0; n_out], vec![0.0; n_out]);
+    // ∂L/∂ŷ_t, row t, where step t has a loss window.
+    let (mut g_yhat, mut has_window): (Vec<f64>, Vec<bool>) = (Vec::new(), Vec::new());
+    for (index, s) in seqs.iter().enumerate() {
+        let adjoint = state_adjoint.and_then(|a| a.get(index).copied());
+        let mut q = p.q0.clone();
+        zeroed(&mut g_yhat, s.len * n_out);
+        has_window.clear();
+        has_window.resize(s.len, false);
+        let keep = grad.is_some();
+        if tapes.len() < if keep { s.len } else { 1 } {
+            tapes.resize_with(if keep { s.len } else { 1 }, Tape::default);
+        }
+        for t in 0..s.len {
+            if t >= cfg.burn_in && t + k <= s.len {
+                // ŷ = W_hᵀ(q ⊗ ψa_t)
+                let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
+                y.iter_mut().for_each(|v| *v = 0.0);
+                for (si, &qs) in q.iter().enumerate() {
+                    for (j, &pa) in psi.iter().enumerate() {
+                        let x = qs * pa;
+                        let row = &p.w_h[(si * p_fa + j) * n_out..(si * p_fa + j + 1) * n_out];
+                        for c in 0..n_out {
+                            y[c] += x * row[c];
+                        }
+                    }
+                }
+                let target = &s.target[t * n_out..(t + 1) * n_out];
+                let gy = &mut g_yhat[t * n_out..(t + 1) * n_out];
+                if f.integrate {
+                    // Forecasts of increments: the observation error at horizon h is
+                    // s_c·E_{h,c}, E_{h,c} = Σ_{j≤h} (ŷ_{j,c} − Δō_{j,c}) (standardised units);
+                    // L += Σ w_{h,c}·E_{h,c}², ∂L/∂ŷ_{j,c} = Σ_{h≥j} 2·w_{h,c}·E_{h,c}.
+                    let d_o = d.d_o;
+                    cum.iter_mut().for_each(|v| *v = 0.0);
+                    for c in 0..n_out {
+                        let before = if c >= d_o { cum[c - d_o] } else { 0.0 };
+                        cum[c] = before + y[c] - target[c];
+                        total += scale * f.weight[c] * cum[c] * cum[c];
+                    }
+                    for c in (0..n_out).rev() {
+                        let after = if c + d_o < n_out { gy[c + d_o] } else { 0.0 };
+                        gy[c] = after + 2.0 * scale * f.weight[c] * cum[c];
+                    }
+                } else {
+                    for c in 0..n_out {
+                        let e = y[c] - target[c];
+                        let w = f.weight[c];
+                        total += scale * w * e * e;
+                        gy[c] = 2.0 * scale * w * e;
+                    }
+                }
+                has_window[t] = true;
+            }
+            let tape = &mut tapes[if keep { t } else { 0 }];
+            forward_step_into(
+                &f,
+                p,
+                &q,
+                &s.phi_a[t * d.p_a..(t + 1) * d.p_a],
+                &s.phi_o[t * d.p_o..(t + 1) * d.p_o],
+                tape,
+                &mut c_vec,
+                &mut next,
+            )?;
+            std::mem::swap(&mut q, &mut next);
+            if q.iter().any(|x| !x.is_finite()) {
+                return Err(pscm_core::Error::Diverged);
+            }
+        }
+        let Some(g) = grad.as_deref_mut() else {
+            continue;
+        };
+        // Reverse sweep: gq holds ∂L/∂q_t, t from T−1 down to 0.
+        zeroed(&mut g_q, d.p);
+        for t in (0..s.len).rev() {
+            // q_{t+1} = f(q_t): the incoming g_q is ∂L/∂q_{t+1}.
+            let phi_a = &s.phi_a[t * d.p_a..(t + 1) * d.p_a];
+            let phi_o = &s.phi_o[t * d.p_o..(t + 1) * d.p_o];
+            backward_step(
+                &f,
+                p,
+                &tapes[t],
+                phi_a,
+                phi_o,
+                &g_q,
+                g,
+                &mut reverse,
+                &mut g_prev,
+            )?;
+            // Loss term at t (uses q_t).
+            if has_window[t] {
+                let gy = &g_yhat[t * n_out..(t + 1) * n_out];
+                let q_t = &tapes[t].q;
+                let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
+                for (si, &qs) in q_t.iter().enumerate() {
+                    for (j, &pa) in psi.iter().enumerate() {
+                        let base = (si * p_fa + j) * n_out;
+                        let mut acc = 0.0;
+                        for c in 0..n_out {
+                            g.w_h[base + c] += qs * pa * gy[c];
+                            acc += p.w_h[base + c] * gy[c];
+                        }
+                        g_prev[si] += pa * acc;
+                    }
+                }
+            }
+            // The caller's ∂L_x/∂q_t.
+            if let Some(row) = adjoint.and_then(|a| a.get(t * d.p..(t + 1) * d.p)) {
+                for (g, &x) in g_prev.iter_mut().zip(row) {
+                    *g += x;
+                }
+            }
+            if cfg.bptt > 0 && t % cfg.bptt == 0 && t > 0 {
+                g_prev.iter_mut().for_each(|x| *x = 0.0);
+            }
+            std::mem::swap(&mut g_q, &mut g_prev);
+        }
+        for (gq0, &x) in g.q0.iter_mut().zip(&g_q) {
+            *gq0 += x;
+        }
+    }
+    Ok(total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::refine::fixture::small;
+    use crate::refine::tape::forward_step;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Central finite differences against the analytic gradient, per parameter block.
+    #[test]
+    fn gradient_matches_finite_differences_per_block() {
+        // Seed 3 also weighs the horizons (α = 1.5); seed 7 is a model of increments.
+        for (seed, power) in [(2, 0.0), (3, 1.5), (6, 0.5)] {
+            let (m, trajs) = small(seed);
+            let seqs: Vec<Sequence> = trajs
+                .iter()
+                .map(|t| Sequence::new(&m, &t.filter_input(1, m.config.increments)))
+                .collect();
+            let refs: Vec<&Sequence> = seqs.iter().collect();
+            let cfg = RefineConfig {
+                // From t = 0 on, so that q_0's gradient is large enough to check.
+                burn_in: if m.config.increments { 0 } else { 2 },
+                horizon_weight_power: power,
+                ..RefineConfig::default()
+            };
+            let p = Params::of(&m);
+            let mut g = p.zeros_like();
+            loss_and_grad(&m, &p, &refs, &cfg, Some(&mut g)).unwrap();
+            let names = ["W_ex", "W_oo", "W_h", "q0"];
+            for b in 0..4 {
+                let n = p.blocks()[b].len();
+                let (mut diff2, mut norm2) = (0.0, 0.0);
+                for i in 0..n {
+                    let h = 1e-5 * p.blocks()[b][i].abs().max(1e-2);
+                    let mut plus = p.clone();
+                    plus.blocks_mut()[b][i] += h;
+                    let mut minus = p.clone();
+                    minus.blocks_mut()[b][i] -= h;
+                    let fd = (loss_and_grad(&m, &plus, &refs, &cfg, None).unwrap()
+                        - loss_and_grad(&m, &minus, &refs, &cfg, None).unwrap())
+                        / (2.0 * h);
+                    diff2 += (fd - g.blocks()[b][i]).powi(2);
+                    norm2 += fd * fd;
+                }
+                let rel = (diff2 / norm2).sqrt();
+                eprintln!(
+                    "gradient check seed {seed} {}: relative error {rel:.2e} (|g| {:.2e})",
+                    names[b],
+                    norm2.sqrt()
+                );
+                assert!(
+                    rel < 1e-6,
+                    "seed {seed} {}: relative error {rel:e}",
+                    names[b]
+                );
+            }
+        }
+    }
+
+    /// A loss of the states, L_x = Σ_t c_t·q_t, given to the reverse sweep as ∂L_x/∂q_t = c_t:
+    /// the gradient of L + L_x against central finite differences of L + L_x, per block.
+    #[test]
+    fn a_state_adjoint_adds_the_gradient_of_a_loss_of_the_states() {
+        let (m, trajs) = small(2);
+        let d = m.dims;
+        let seqs: Vec<Sequence> = trajs.iter().map(|t| Sequence::new(&m, t)).collect();
+        let refs: Vec<&Sequence> = seqs.iter().collect();
+        let cfg = RefineConfig {
+            burn_in: 2,
+            ..RefineConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(41);
+        let weights: Vec<Vec<f64>> = seqs
+            .iter()
+            .map(|s| {
+                (0..s.len * d.p)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect()
+            })
+            .collect();
+        let adjoint: Vec<&[f64]> = weights.iter().map(|w| w.as_slice()).collect();
+        // L_x(params): the states by the tape's forward step.
+        let state_loss = |p: &Params| -> f64 {
+            let f = Fixed::of(&m, &cfg);
+            let mut total = 0.0;
+            for (s, c) in seqs.iter().zip(&weights) {
+                let mut q = p.q0.clone();
+                for t in 0..s.len {
+                    total += q.iter().zip(&c[t * d.p..]).map(|(a, b)| a * b).sum::<f64>();
+                    q = forward_step(
+                        &f,
+                        p,
+                        &q,
+                        &s.phi_a[t * d.p_a..(t + 1) * d.p_a],
+                        &s.phi_o[t * d.p_o..(t + 1) * d.p_o],
+                        &mut Tape::default(),
+                    )
+                    .unwrap();
+                }
+            }
+            total
+        };
+        let total = |p: &Params| loss_and_grad(&m, p, &refs, &cfg, None).unwrap() + state_loss(p);
+        let p = Params::of(&m);
+        let mut g = p.zeros_like();
+        let l = loss_and_grad_with_state_adjoint(&m, &p, &refs, &cfg, Some(&mut g), Some(&adjoint))
+            .unwrap();
+        assert_eq!(l, loss_and_grad(&m, &p, &refs, &cfg, None).unwrap());
+        for (b, name) in ["W_ex", "W_oo", "W_h", "q0"].iter().enumerate() {
+            let (mut diff2, mut norm2) = (0.0, 0.0);
+            for i in 0..p.blocks()[b].len() {
+                let h = 1e-5 * p.blocks()[b][i].abs().max(1e-2);
+                let mut plus = p.clone();
+                plus.blocks_mut()[b][i] += h;
+                let mut minus = p.clone();
+                minus.blocks_mut()[b][i] -= h;
+                let fd = (total(&plus) - total(&minus)) / (2.0 * h);
+                diff2 += (fd - g.blocks()[b][i]).powi(2);
+                norm2 += fd * fd;
+            }
+            let rel = (diff2 / norm2).sqrt();
+            assert!(rel < 1e-6, "{name}: relative error {rel:e}");
+        }
+    }
+}
