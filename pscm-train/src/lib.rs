@@ -8,8 +8,8 @@
 //! The folders follow the value chain, each using only those above it:
 //!
 //! - [`data`]: trajectory CSV (loading, checks, id ranges, summaries) and the synthetic system;
-//! - [`linalg`], [`optim`]: streamed row matrices, randomised SVD and ridge; Adam and the
-//!   early-stopping schedule;
+//! - [`linalg`], [`optim`], [`gru`]: streamed row matrices, randomised SVD and ridge; Adam and
+//!   the early-stopping schedule; the GRU cell of the GRU forecaster and the GRU policy;
 //! - [`fit`]: the two-stage fit — settings, windows, random Fourier features, stage 1, the
 //!   model it produces;
 //! - [`refine`]: refinement of a fitted model by back-propagation through time;
@@ -26,6 +26,7 @@ pub mod data;
 pub mod device;
 pub mod eval;
 pub mod fit;
+pub mod gru;
 pub mod linalg;
 pub mod optim;
 pub mod output;

@@ -5,20 +5,18 @@
 //! `r = σ(W_r x̃ + U_r h + b_r)`, `z = σ(W_z x̃ + U_z h + b_z)`,
 //! `n = tanh(W_n x̃ + b_n + r ⊙ (U_n h + b_hn))`, `h' = (1 − z) ⊙ n + z ⊙ h`, `μ_t = head(h')`.
 //!
-//! θ = [W (3H×n_in: r, z, n), U (3H×H), b (3H), b_hn (H), head θ (its ℓ last)]. The means of
-//! a batch run along each episode from h = 0; `jvp` (forward mode through time) and `vjp`
-//! (back-propagation through time) are written by hand and checked against finite
-//! differences.
+//! θ = [the cell's parameters in [`GruCell`]'s layout, W (3H×n_in: r, z, n), U (3H×H),
+//! b (3H), b_hn (H); then the head's θ (its ℓ last)]. The cell is [`crate::gru`]'s, the GRU
+//! forecaster's too. The means of a batch run along each episode from h = 0; `jvp` (forward
+//! mode through time) and `vjp` (back-propagation through time) chain the cell's derivatives
+//! with the head's, and are checked against finite differences.
 
 use super::distributions::Differentiable;
 use super::policy::MlpPolicy;
 use super::rollout::Actor;
+use crate::gru::{CellTape, GruCell};
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
-
-fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
 
 /// A recurrent Gaussian policy.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -72,18 +70,6 @@ impl From<GruRecord> for GruPolicy {
     }
 }
 
-/// One step's intermediates.
-struct Tape {
-    x: Vec<f64>,
-    h: Vec<f64>,
-    r: Vec<f64>,
-    z: Vec<f64>,
-    n: Vec<f64>,
-    /// U_n h + b_hn.
-    g: Vec<f64>,
-    h_new: Vec<f64>,
-}
-
 impl GruPolicy {
     /// A policy with W, U ~ N(0, 1/fan-in) by `draw`, zero biases, and a fresh head
     /// (zero output layer, ℓ = 0).
@@ -128,7 +114,7 @@ impl GruPolicy {
 
     /// Length of the cell's parameters: W (3H × n_in), U (3H × H), b (3H) and b_hn (H).
     pub fn cell_len(n_in: usize, hidden: usize) -> usize {
-        3 * hidden * n_in + 3 * hidden * hidden + 4 * hidden
+        GruCell { n_in, hidden }.len()
     }
 
     /// Checks a policy read from a file against its declared shape (the cell's vectors, and
@@ -195,49 +181,20 @@ impl GruPolicy {
         r.start + self.cell.len()..r.end + self.cell.len()
     }
 
-    fn offsets(&self) -> [usize; 4] {
-        let (h, n) = (self.hidden, self.n_in);
-        [0, 3 * h * n, 3 * h * (n + h), 3 * h * (n + h) + 3 * h]
+    /// The cell's sizes.
+    fn shape(&self) -> GruCell {
+        GruCell {
+            n_in: self.n_in,
+            hidden: self.hidden,
+        }
     }
 
-    /// One cell step with parameters `cell` from h on the raw input x.
-    fn step(&self, cell: &[f64], x_raw: &[f64], h: &[f64]) -> Tape {
-        let (hn, ni) = (self.hidden, self.n_in);
-        let [ow, ou, ob, obh] = self.offsets();
-        let x: Vec<f64> = (0..ni)
+    /// One cell step with parameters `cell` from h on the raw input x (normalised here).
+    fn step(&self, cell: &[f64], x_raw: &[f64], h: &[f64]) -> CellTape {
+        let x: Vec<f64> = (0..self.n_in)
             .map(|i| (x_raw[i] - self.in_mean[i]) / self.in_scale[i])
             .collect();
-        let pre = |gate: usize, j: usize, with_u: bool| {
-            let row = ow + (gate * hn + j) * ni;
-            let mut s =
-                cell[ob + gate * hn + j] + (0..ni).map(|i| cell[row + i] * x[i]).sum::<f64>();
-            if with_u {
-                let urow = ou + (gate * hn + j) * hn;
-                s += (0..hn).map(|k| cell[urow + k] * h[k]).sum::<f64>();
-            }
-            s
-        };
-        let r: Vec<f64> = (0..hn).map(|j| sigmoid(pre(0, j, true))).collect();
-        let z: Vec<f64> = (0..hn).map(|j| sigmoid(pre(1, j, true))).collect();
-        let g: Vec<f64> = (0..hn)
-            .map(|j| {
-                let urow = ou + (2 * hn + j) * hn;
-                cell[obh + j] + (0..hn).map(|k| cell[urow + k] * h[k]).sum::<f64>()
-            })
-            .collect();
-        let n: Vec<f64> = (0..hn)
-            .map(|j| (pre(2, j, false) + r[j] * g[j]).tanh())
-            .collect();
-        let h_new = (0..hn).map(|j| (1.0 - z[j]) * n[j] + z[j] * h[j]).collect();
-        Tape {
-            x,
-            h: h.to_vec(),
-            r,
-            z,
-            n,
-            g,
-            h_new,
-        }
+        self.shape().forward_tape(cell, &x, h)
     }
 
     /// μ for every step of the episodes of `inputs` under θ = `theta`.
@@ -250,55 +207,29 @@ impl GruPolicy {
             for t in e.clone() {
                 let tape = self.step(cell, &inputs[t * self.n_in..(t + 1) * self.n_in], &h);
                 self.head
-                    .mean_with(head, &tape.h_new, &mut out[t * d..(t + 1) * d]);
-                h = tape.h_new;
+                    .mean_with(head, &tape.out, &mut out[t * d..(t + 1) * d]);
+                h = tape.out;
             }
         }
     }
 
     fn jvp(&self, inputs: &[f64], episodes: &[Range<usize>], v: &[f64], out: &mut [f64]) {
         let (hn, ni) = (self.hidden, self.n_in);
-        let [ow, ou, ob, obh] = self.offsets();
         let d = self.head.n_out;
-        let v_head = &v[self.cell.len()..];
-        let c = &self.cell;
+        let (v_cell, v_head) = v.split_at(self.cell.len());
         for e in episodes {
             let (mut h, mut hd) = (vec![0.0; hn], vec![0.0; hn]);
             for t in e.clone() {
-                let tp = self.step(c, &inputs[t * ni..(t + 1) * ni], &h);
-                // ȧ = V_W x̃ + V_U h + U ḣ + v_b for the r and z gates.
-                let gate_dot = |gate: usize, j: usize, with_u: bool| {
-                    let row = ow + (gate * hn + j) * ni;
-                    let mut s =
-                        v[ob + gate * hn + j] + (0..ni).map(|i| v[row + i] * tp.x[i]).sum::<f64>();
-                    if with_u {
-                        let urow = ou + (gate * hn + j) * hn;
-                        s += (0..hn)
-                            .map(|k| v[urow + k] * tp.h[k] + c[urow + k] * hd[k])
-                            .sum::<f64>();
-                    }
-                    s
-                };
+                let tp = self.step(&self.cell, &inputs[t * ni..(t + 1) * ni], &h);
                 let mut hd_new = vec![0.0; hn];
-                for j in 0..hn {
-                    let rd = tp.r[j] * (1.0 - tp.r[j]) * gate_dot(0, j, true);
-                    let zd = tp.z[j] * (1.0 - tp.z[j]) * gate_dot(1, j, true);
-                    let urow = ou + (2 * hn + j) * hn;
-                    let gd = v[obh + j]
-                        + (0..hn)
-                            .map(|k| v[urow + k] * tp.h[k] + c[urow + k] * hd[k])
-                            .sum::<f64>();
-                    let and = gate_dot(2, j, false) + rd * tp.g[j] + tp.r[j] * gd;
-                    let nd = (1.0 - tp.n[j] * tp.n[j]) * and;
-                    hd_new[j] = (1.0 - tp.z[j]) * nd + zd * (tp.h[j] - tp.n[j]) + tp.z[j] * hd[j];
-                }
+                self.shape().jvp(&self.cell, &tp, v_cell, &hd, &mut hd_new);
                 self.head.mean_jvp_with_input(
-                    &tp.h_new,
+                    &tp.out,
                     Some(&hd_new),
                     v_head,
                     &mut out[t * d..(t + 1) * d],
                 );
-                h = tp.h_new;
+                h = tp.out;
                 hd = hd_new;
             }
         }
@@ -306,16 +237,14 @@ impl GruPolicy {
 
     fn vjp(&self, inputs: &[f64], episodes: &[Range<usize>], u: &[f64], grad: &mut [f64]) {
         let (hn, ni) = (self.hidden, self.n_in);
-        let [ow, ou, ob, obh] = self.offsets();
         let d = self.head.n_out;
         let nc = self.cell.len();
-        let c = &self.cell;
         for e in episodes {
             let mut tapes = Vec::with_capacity(e.len());
             let mut h = vec![0.0; hn];
             for t in e.clone() {
-                let tp = self.step(c, &inputs[t * ni..(t + 1) * ni], &h);
-                h.clone_from(&tp.h_new);
+                let tp = self.step(&self.cell, &inputs[t * ni..(t + 1) * ni], &h);
+                h.clone_from(&tp.out);
                 tapes.push(tp);
             }
             let mut carry = vec![0.0; hn];
@@ -323,39 +252,14 @@ impl GruPolicy {
                 let mut gh = carry.clone();
                 let (gc, ghead) = grad.split_at_mut(nc);
                 self.head.mean_vjp_with_input(
-                    &tp.h_new,
+                    &tp.out,
                     &u[t * d..(t + 1) * d],
                     ghead,
                     Some(&mut gh),
                 );
                 let mut g_prev = vec![0.0; hn];
-                for j in 0..hn {
-                    let (r, z, n) = (tp.r[j], tp.z[j], tp.n[j]);
-                    let g_n = gh[j] * (1.0 - z);
-                    let g_z = gh[j] * (tp.h[j] - n);
-                    g_prev[j] += gh[j] * z;
-                    let g_an = g_n * (1.0 - n * n);
-                    let g_r = g_an * tp.g[j];
-                    let g_g = g_an * r;
-                    let g_az = g_z * z * (1.0 - z);
-                    let g_ar = g_r * r * (1.0 - r);
-                    // n gate: W_n, b_n from g_an; U_n, b_hn from g_g.
-                    for (gate, ga) in [(0, g_ar), (1, g_az), (2, g_an)] {
-                        gc[ob + gate * hn + j] += ga;
-                        let row = ow + (gate * hn + j) * ni;
-                        for i in 0..ni {
-                            gc[row + i] += ga * tp.x[i];
-                        }
-                    }
-                    gc[obh + j] += g_g;
-                    for (gate, ga) in [(0, g_ar), (1, g_az), (2, g_g)] {
-                        let urow = ou + (gate * hn + j) * hn;
-                        for k in 0..hn {
-                            gc[urow + k] += ga * tp.h[k];
-                            g_prev[k] += ga * c[urow + k];
-                        }
-                    }
-                }
+                self.shape()
+                    .backward(&self.cell, tp, &gh, gc, &mut g_prev, None);
                 carry = g_prev;
             }
         }
@@ -381,8 +285,8 @@ impl Actor for GruPolicy {
     }
     fn act_mean(&mut self, x: &[f64], mean: &mut [f64]) {
         let tape = self.step(&self.cell, x, &self.h);
-        self.head.mean(&tape.h_new, mean);
-        self.h = tape.h_new;
+        self.head.mean(&tape.out, mean);
+        self.h = tape.out;
     }
     fn log_std(&self) -> &[f64] {
         self.head.log_std()

@@ -3,10 +3,8 @@
 //! with Adam, gradient-norm clipping and early stopping on the k-step validation MSE; hidden
 //! size chosen on validation.
 //!
-//! Cell (PyTorch convention), input `x = [ô or o of the previous step ; a_t]`, standardised:
-//!   z = σ(W_z x + U_z h + b_z),  r = σ(W_r x + U_r h + b_r),
-//!   n = tanh(W_n x + b_n + r ⊙ (U_n h + c_n)),  h' = (1 − z) ⊙ n + z ⊙ h,
-//! readout `ô = x_o + V h' + v` (x_o the observation fed to the cell: the GRU predicts the change;
+//! The cell is [`crate::gru::GruCell`] (the GRU policy's too), on the standardised input
+//! `x = [ô or o of the previous step ; a_t]`; readout `ô = x_o + V h' + v` (x_o the observation fed to the cell: the GRU predicts the change;
 //! `residual: false` drops x_o).
 //!
 //! Filtering runs the cell on the observed `x_t = [o_{t−1} ; a_t]` (o_{−1} = 0) from h_0 = 0;
@@ -20,6 +18,7 @@ use crate::data::Trajectory;
 use crate::eval::protocol::{EvalError, Forecaster};
 use crate::fit::config::BURN_IN;
 use crate::fit::windows::Standardizer;
+use crate::gru::{CellTape as Tape, GruCell, axpy, dot};
 use crate::optim::{Optimizer, Schedule, Stepper, Verdict, clip_scale, global_norm};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -138,120 +137,49 @@ struct Shape {
 }
 
 impl Shape {
-    /// Parameters: W (3h×i), U (3h×h), b (3h), c_n (h), V (o×h), v (o).
+    /// The cell: input i, hidden h.
+    fn cell(self) -> GruCell {
+        GruCell {
+            n_in: self.i,
+            hidden: self.h,
+        }
+    }
+
+    /// Parameters: the cell's (W, U, b, b_hn in [`GruCell`]'s layout), then V (o×h), v (o).
     fn len(self) -> usize {
-        let Shape { h, i, o, .. } = self;
-        3 * h * i + 3 * h * h + 3 * h + h + o * h + o
+        self.cell().len() + self.o * self.h + self.o
     }
 }
 
-/// The parameter blocks of a flat parameter (or gradient) vector, row-major.
+/// The parameter blocks of a flat parameter (or gradient) vector: the cell's, and the
+/// readout's V (row-major) and v.
 struct Blocks<T> {
-    w: T,
-    u: T,
-    b: T,
-    cn: T,
+    cell: T,
     v: T,
     bv: T,
 }
 
 fn blocks(p: &[f64], s: Shape) -> Blocks<&[f64]> {
-    let (w, rest) = p.split_at(3 * s.h * s.i);
-    let (u, rest) = rest.split_at(3 * s.h * s.h);
-    let (b, rest) = rest.split_at(3 * s.h);
-    let (cn, rest) = rest.split_at(s.h);
+    let (cell, rest) = p.split_at(s.cell().len());
     let (v, bv) = rest.split_at(s.o * s.h);
-    Blocks { w, u, b, cn, v, bv }
+    Blocks { cell, v, bv }
 }
 
 fn blocks_mut(p: &mut [f64], s: Shape) -> Blocks<&mut [f64]> {
-    let (w, rest) = p.split_at_mut(3 * s.h * s.i);
-    let (u, rest) = rest.split_at_mut(3 * s.h * s.h);
-    let (b, rest) = rest.split_at_mut(3 * s.h);
-    let (cn, rest) = rest.split_at_mut(s.h);
+    let (cell, rest) = p.split_at_mut(s.cell().len());
     let (v, bv) = rest.split_at_mut(s.o * s.h);
-    Blocks { w, u, b, cn, v, bv }
+    Blocks { cell, v, bv }
 }
 
-/// `Σ a_j b_j` with eight partial sums (lets the compiler vectorise).
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f64 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f64>() + tail
-}
-
-/// `y += α x`.
-fn axpy(y: &mut [f64], alpha: f64, x: &[f64]) {
-    for (a, b) in y.iter_mut().zip(x) {
-        *a += alpha * b;
-    }
-}
-
-fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// What a cell's backward pass needs of its forward pass.
-struct Tape {
-    x: Vec<f64>,
-    h: Vec<f64>,
-    z: Vec<f64>,
-    r: Vec<f64>,
-    n: Vec<f64>,
-    /// U_n h + c_n.
-    hn: Vec<f64>,
-    /// h'.
-    out: Vec<f64>,
-}
-
-/// One cell step from `h` on input `x`.
+/// One cell step from `h` on input `x`, with its tape.
 fn cell(p: &Blocks<&[f64]>, s: Shape, x: &[f64], h: &[f64]) -> Tape {
-    let (hd, id) = (s.h, s.i);
-    let row_w = |g: usize, u: usize| &p.w[(g * hd + u) * id..(g * hd + u + 1) * id];
-    let row_u = |g: usize, u: usize| &p.u[(g * hd + u) * hd..(g * hd + u + 1) * hd];
-    let mut t = Tape {
-        x: x.to_vec(),
-        h: h.to_vec(),
-        z: vec![0.0; hd],
-        r: vec![0.0; hd],
-        n: vec![0.0; hd],
-        hn: vec![0.0; hd],
-        out: vec![0.0; hd],
-    };
-    for u in 0..hd {
-        t.z[u] = sigmoid(p.b[u] + dot(row_w(0, u), x) + dot(row_u(0, u), h));
-        t.r[u] = sigmoid(p.b[hd + u] + dot(row_w(1, u), x) + dot(row_u(1, u), h));
-        t.hn[u] = p.cn[u] + dot(row_u(2, u), h);
-        t.n[u] = (p.b[2 * hd + u] + dot(row_w(2, u), x) + t.r[u] * t.hn[u]).tanh();
-        t.out[u] = (1.0 - t.z[u]) * t.n[u] + t.z[u] * h[u];
-    }
-    t
+    s.cell().forward_tape(p.cell, x, h)
 }
 
-/// One cell step from `h` on input `x` into `out`, keeping nothing for a backward pass: the
-/// arithmetic of [`cell`], in the same order (same bits), without its allocations.
+/// One cell step from `h` on input `x` into `out`, keeping nothing for a backward pass (the
+/// bits of [`cell`]).
 fn cell_forward(p: &Blocks<&[f64]>, s: Shape, x: &[f64], h: &[f64], out: &mut [f64]) {
-    let (hd, id) = (s.h, s.i);
-    let row_w = |g: usize, u: usize| &p.w[(g * hd + u) * id..(g * hd + u + 1) * id];
-    let row_u = |g: usize, u: usize| &p.u[(g * hd + u) * hd..(g * hd + u + 1) * hd];
-    for u in 0..hd {
-        let z = sigmoid(p.b[u] + dot(row_w(0, u), x) + dot(row_u(0, u), h));
-        let r = sigmoid(p.b[hd + u] + dot(row_w(1, u), x) + dot(row_u(1, u), h));
-        let hn = p.cn[u] + dot(row_u(2, u), h);
-        let n = (p.b[2 * hd + u] + dot(row_w(2, u), x) + r * hn).tanh();
-        out[u] = (1.0 - z) * n + z * h[u];
-    }
+    s.cell().forward(p.cell, x, h, out);
 }
 
 /// [`readout`] from the cell input `x` and output `h` into `pred`.
@@ -303,40 +231,19 @@ fn forecast_windows(
 }
 
 /// Back-propagates `dout` (∂L/∂h') through one cell: accumulates the parameter gradient in
-/// `g`, returns (∂L/∂h, ∂L/∂x).
+/// `g`, returns (∂L/∂h, ∂L/∂x) (∂L/∂x empty unless `want_dx`).
 fn cell_backward(
     p: &Blocks<&[f64]>,
     g: &mut Blocks<&mut [f64]>,
     s: Shape,
     t: &Tape,
     dout: &[f64],
+    want_dx: bool,
 ) -> (Vec<f64>, Vec<f64>) {
-    let (hd, id) = (s.h, s.i);
-    let mut dh = vec![0.0; hd];
-    let mut dx = vec![0.0; id];
-    for u in 0..hd {
-        // h' = (1−z)n + zh
-        let dz = dout[u] * (t.h[u] - t.n[u]);
-        let dn = dout[u] * (1.0 - t.z[u]);
-        dh[u] += dout[u] * t.z[u];
-        let dan = dn * (1.0 - t.n[u] * t.n[u]);
-        let dr = dan * t.hn[u];
-        let dhn = dan * t.r[u];
-        let daz = dz * t.z[u] * (1.0 - t.z[u]);
-        let dar = dr * t.r[u] * (1.0 - t.r[u]);
-        for (gate, da) in [(0, daz), (1, dar), (2, dan)] {
-            let row = gate * hd + u;
-            axpy(&mut g.w[row * id..(row + 1) * id], da, &t.x);
-            axpy(&mut dx, da, &p.w[row * id..(row + 1) * id]);
-            g.b[row] += da;
-        }
-        for (gate, da) in [(0, daz), (1, dar), (2, dhn)] {
-            let row = gate * hd + u;
-            axpy(&mut g.u[row * hd..(row + 1) * hd], da, &t.h);
-            axpy(&mut dh, da, &p.u[row * hd..(row + 1) * hd]);
-        }
-        g.cn[u] += dhn;
-    }
+    let mut dh = vec![0.0; s.h];
+    let mut dx = vec![0.0; if want_dx { s.i } else { 0 }];
+    let g_x = want_dx.then_some(&mut dx[..]);
+    s.cell().backward(p.cell, t, dout, g.cell, &mut dh, g_x);
     (dh, dx)
 }
 
@@ -446,7 +353,7 @@ fn sequence_loss_grad(
                 (0..d_o)
                     .map(|c| {
                         let e = pred[c] - seq.o[(i + j) * d_o + c];
-                        loss += weight[c] * e * e;
+                        loss += weight[c] * (e * e); // as the forward-only loss rounds it
                         2.0 * weight[c] * e
                     })
                     .collect()
@@ -466,7 +373,7 @@ fn sequence_loss_grad(
                 axpy(&mut dh, dpred[j][c], &p.v[c * s.h..(c + 1) * s.h]);
             }
             if j > 0 {
-                let (dprev, dx) = cell_backward(&p, &mut g, s, &tapes[j - 1], &dh);
+                let (dprev, dx) = cell_backward(&p, &mut g, s, &tapes[j - 1], &dh, true);
                 axpy(&mut dpred[j - 1], 1.0, &dx[..d_o]);
                 if s.residual {
                     // ô_j = ô_{j−1} + …: the skip path.
@@ -482,7 +389,7 @@ fn sequence_loss_grad(
     let mut carry = vec![0.0; s.h];
     for t in (0..seq.len).rev() {
         axpy(&mut carry, 1.0, &dchain[t]);
-        let (dprev, _) = cell_backward(&p, &mut g, s, &chain[t], &carry);
+        let (dprev, _) = cell_backward(&p, &mut g, s, &chain[t], &carry, false);
         carry = dprev;
     }
     loss
@@ -824,17 +731,13 @@ mod tests {
                 (up - down) / (2.0 * eps)
             })
             .collect();
-        let names = ["W", "U", "b", "c_n", "V", "v"];
+        let names = ["cell", "V", "v"];
         let a = blocks(&grad, s);
         let n = blocks(&numeric, s);
-        for (name, (ga, gn)) in names.iter().zip([
-            (a.w, n.w),
-            (a.u, n.u),
-            (a.b, n.b),
-            (a.cn, n.cn),
-            (a.v, n.v),
-            (a.bv, n.bv),
-        ]) {
+        for (name, (ga, gn)) in names
+            .iter()
+            .zip([(a.cell, n.cell), (a.v, n.v), (a.bv, n.bv)])
+        {
             let diff = ga.iter().zip(gn).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
             let norm = gn.iter().map(|y| y * y).sum::<f64>();
             let rel = (diff / norm.max(1e-30)).sqrt();
