@@ -7,8 +7,9 @@
 //! `scripts/test-tools` makes at `target/pyenv`; without either they skip with a message,
 //! except under `CI=true`, where they fail.
 
+use pscm_train::control::adapter::AdapterOptions;
 use pscm_train::control::cartpole::CartPole;
-use pscm_train::control::gym::{AdapterOptions, GymEnv};
+use pscm_train::control::gym::GymEnv;
 use pscm_train::control::pendulum::Pendulum;
 use pscm_train::control::{self, Env, EnvError, Environment};
 use std::path::{Path, PathBuf};
