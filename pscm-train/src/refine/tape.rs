@@ -1,6 +1,6 @@
 //! The forward pass of the refinement's loss: the refined parameters ([`Params`]), a
 //! trajectory as the filter sees it ([`Sequence`]), the tensors held fixed, and one filter
-//! step (ALGORITHM.md §5) that keeps every intermediate on a [`Tape`] for the reverse sweep.
+//! step (ALGORITHM.md §5) that keeps every intermediate on a tape for the reverse sweep.
 //! A test holds it equal to `pscm_core::step`.
 
 use crate::data::Trajectory;

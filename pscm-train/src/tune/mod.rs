@@ -6,14 +6,19 @@
 //! - [`space`]: the settings searched and their values;
 //! - [`device`]: the flash, RAM and time-per-tick constraint of a profile;
 //! - [`search`](mod@search): the screen of unrefined fits, then successive halving over refinement epochs;
+//! - [`trial`]: the limits of a search, its trials, progress, outcome and errors;
+//! - `runner.rs`: one screening fit or refinement arm, scored and recorded, on `jobs` threads;
 //! - [`record`]: `tune.csv`, one row per trial.
 
 pub mod device;
 pub mod record;
 pub mod restarts;
+mod runner;
 pub mod search;
 pub mod space;
+pub mod trial;
 
 pub use device::{DeviceFigures, DeviceTarget};
-pub use search::{Limits, Outcome, Phase, Progress, Status, Trial, TuneError, search};
+pub use search::search;
 pub use space::Space;
+pub use trial::{Limits, Outcome, Phase, Progress, Status, Trial, TuneError};

@@ -1,7 +1,7 @@
 //! `tune.csv`: one row per trial — its settings, validation MSE per horizon, the device
 //! figures (when a profile is set), the status and the seconds it took.
 
-use super::search::{Phase, Status, Trial};
+use super::trial::{Phase, Status, Trial};
 use crate::fit::config::Stage1Method;
 
 /// The CSV of `trials` (horizons 1..`k`), the chosen trial marked.
