@@ -5,7 +5,8 @@
 
 use pscm_core::blob::WeightType;
 use pscm_train::control::agent::{Agent, AgentFile, POLICY_FILE};
-use pscm_train::control::rpsp::{self, ControlConfig, Method, PolicyInput};
+use pscm_train::control::rpsp;
+use pscm_train::control::settings::{ControlConfig, Method, PolicyInput};
 use pscm_train::device::export::{to_agent_blob, to_blob};
 use pscm_train::fit::config::Config;
 use std::path::{Path, PathBuf};

@@ -8,7 +8,8 @@
 //! blob and the f64 reference acts with through the same core code.
 
 use super::policy::{LEAK, MlpPolicy, shown};
-use super::rpsp::{PolicyInput, TrainedPolicy};
+use super::rpsp::TrainedPolicy;
+use super::settings::PolicyInput;
 use crate::fit::model::{Model, ModelError};
 use pscm_core::policy::{InputLayout, PolicyRef};
 use pscm_core::{ModelRef, Tensor};

@@ -19,7 +19,9 @@
 //! - [`rollout`]: sampling a batch of episodes;
 //! - [`advantage`]: the value baseline and generalised advantage estimation;
 //! - [`trpo`]: the trust-region step;
-//! - [`rpsp`]: the training loop of every method, the PSCM updated with the policy;
+//! - [`settings`]: the methods, the policy input and every setting of a run;
+//! - [`pscm_update`]: RPSP's update of the PSCM, prediction and policy-gradient loss by BPTT;
+//! - [`rpsp`]: the training loop of every method;
 //! - [`report`]: returns per iteration over seeds, for the table and the plots;
 //! - [`agent`]: a trained agent as files, and its policy as the device runs it.
 
@@ -36,9 +38,11 @@ pub mod gym;
 pub mod observe;
 pub mod pendulum;
 pub mod policy;
+pub mod pscm_update;
 pub mod report;
 pub mod rollout;
 pub mod rpsp;
+pub mod settings;
 pub mod speed;
 pub mod trpo;
 
