@@ -4,7 +4,7 @@
 //! one TRPO step on the policy and — RPSP only — Adam steps on the PSCM's W_ex, W_oo and q_0
 //! on the k-step prediction loss of the new batch by back-propagation through time (the
 //! refinement's gradient, `refine::loss_and_grad`), optionally plus a weight on the
-//! policy-gradient loss through the filter ([`pscm_objective`]). The next batch is filtered
+//! policy-gradient loss through the filter ([`pscm_objective`](super::pscm_update::pscm_objective)). The next batch is filtered
 //! by the updated PSCM. The policy gradient uses the very states the policy acted on
 //! (recorded while sampling), not states re-filtered after the update.
 //!
