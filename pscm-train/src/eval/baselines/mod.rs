@@ -4,7 +4,7 @@
 //!
 //! - this file: [`LastObs`], and what the others share (validation selection, standardised
 //!   windows);
-//! - [`Arx`] (`arx.rs`), [`RffArx`] (`rff_arx.rs`), [`N4sid`] (`n4sid.rs`), [`Gru`] (`gru.rs`).
+//! - [`Arx`] (`arx.rs`), [`RffArx`] (`rff_arx.rs`), [`N4sid`] (`n4sid.rs`), [`Gru`] (`gru/`: settings, network and loss, training).
 
 mod arx;
 mod gru;
