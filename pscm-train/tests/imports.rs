@@ -213,35 +213,10 @@ fn use_tree(
                 return;
             }
             Some(Tok::Ident(w)) => {
+                // `self` names the prefix itself: what follows (`as x`, `,`, `}`) binds it.
                 if w == "self" && !path.is_empty() {
-                    let name = path.last().cloned().unwrap_or_default();
                     *i += 1;
-                    // `self as x`
-                    if let Some(Tok::Ident(a)) = toks.get(*i).map(|t| &t.0) {
-                        if a == "as" {
-                            *i += 1;
-                            if let Some(Tok::Ident(alias)) = toks.get(*i).map(|t| &t.0) {
-                                let alias = alias.clone();
-                                *i += 1;
-                                out.push((
-                                    Written {
-                                        segments: path.clone(),
-                                        line,
-                                    },
-                                    alias,
-                                ));
-                                return;
-                            }
-                        }
-                    }
-                    out.push((
-                        Written {
-                            segments: path.clone(),
-                            line,
-                        },
-                        name,
-                    ));
-                    return;
+                    continue;
                 }
                 path.push(w.clone());
                 *i += 1;
