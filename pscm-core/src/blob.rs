@@ -4,13 +4,15 @@
 //! ```text
 //! offset  size  field
 //! 0       4     magic "PSCM"
-//! 4       2     format version, u16 LE: 1, or 2 when a policy section follows the model
+//! 4       2     format version, u16 LE: 1 model, 2 + policy section, 3 + environment
+//!               record, 4 + linear path
 //! 6       2     flags, u16 LE: bits 0–1 weight type (0 f32, 1 i16, 2 i8),
 //!               bit 2 frequencies regenerated from the seed,
 //!               bit 3 model of observation increments; other bits 0
 //! 8       4     payload length n, u32 LE
-//! 12      n     payload: postcard encoding of [`Payload`] (version 2: then of
-//!               `Option<`[`PolicyWire`]`>`)
+//! 12      n     payload: postcard encoding of [`Payload`] (version ≥ 2: then of
+//!               `Option<`[`PolicyWire`]`>`, ≥ 3: `Option<`[`EnvironmentWire`]`>`,
+//!               4: `Option<`[`LinearWire`]`>`)
 //! 12+n    4     CRC-32 (IEEE) of bytes 0..12+n, u32 LE
 //! ```
 //!
@@ -20,6 +22,7 @@
 //! [`crate::Tensor`] kernels read in place.
 
 use crate::crc32::crc32;
+use crate::linear::LinearRef;
 use crate::model::ModelParts;
 use crate::policy::{InputLayout, PolicyRef};
 use crate::tensor::Storage;
@@ -28,9 +31,12 @@ use serde::{Deserialize, Serialize};
 
 /// First four bytes of every blob.
 pub const MAGIC: [u8; 4] = *b"PSCM";
-/// The newest format version this build reads and writes (it reads every one from 1): an
-/// agent whose policy section is followed by the environment it was trained on.
-pub const FORMAT_VERSION: u16 = 3;
+/// The newest format version this build reads and writes (it reads every one from 1): the
+/// sections of format 3 followed by the linear path's, for a model with one.
+pub const FORMAT_VERSION: u16 = 4;
+/// The version of an agent whose policy section is followed by the environment it was
+/// trained on, and no linear path.
+pub const ENVIRONMENT_VERSION: u16 = 3;
 /// The version of an agent without an environment record (the policy section alone).
 pub const POLICY_ONLY_VERSION: u16 = 2;
 /// Longest environment name an agent's blob may hold, in bytes (UTF-8).
@@ -183,6 +189,18 @@ pub struct PolicyWire<'a> {
     pub vectors: [&'a [u8]; 7],
 }
 
+/// The linear path of a model that has one (format 4, after the environment record,
+/// `pscm-core/BLOB.md`): its lags and `W_lin`, always f32 (a few hundred weights whose
+/// quantisation would cost the accuracy they bring).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LinearWire<'a> {
+    /// Lags `L`.
+    pub lags: u32,
+    /// `W_lin` (`(L·(d_o+d_a) + k·d_a + 1) × k·d_o`), f32 LE, row-major.
+    #[serde(borrow)]
+    pub w: &'a [u8],
+}
+
 /// The environment an agent was trained on (format 3, after the policy section), so that a
 /// device or a simulator refuses to run it on another: its name and the indices of the full
 /// observation it sees. Its observation and action dimensions are the model's d_o and d_a,
@@ -294,13 +312,15 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
 }
 
 /// The sections of a blob, decoded but not checked against each other: the model's payload,
-/// the policy section (format ≥ 2) and the environment record (format 3).
-type Sections<'a> = (
-    Header,
-    Payload<'a>,
-    Option<PolicyWire<'a>>,
-    Option<EnvironmentWire<'a>>,
-);
+/// the policy section (format ≥ 2), the environment record (format ≥ 3) and the linear path
+/// (format 4).
+struct Sections<'a> {
+    header: Header,
+    payload: Payload<'a>,
+    policy: Option<PolicyWire<'a>>,
+    environment: Option<EnvironmentWire<'a>>,
+    linear: Option<LinearWire<'a>>,
+}
 
 fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     let header = parse_header(blob)?;
@@ -317,35 +337,49 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     } else {
         (None, rest)
     };
-    if !rest.is_empty() || (environment.is_some() && policy.is_none()) {
+    let (linear, rest): (Option<LinearWire<'_>>, &[u8]) = if header.version >= 4 {
+        postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
+    } else {
+        (None, rest)
+    };
+    // Nothing may follow; an environment needs a policy, and format 4 exists for a linear path.
+    let bad_version = header.version == 4 && linear.is_none();
+    if !rest.is_empty() || (environment.is_some() && policy.is_none()) || bad_version {
         return Err(Error::Payload);
     }
     if let Some(env) = &environment {
         env.validate(payload.dims[0] as usize)?;
     }
-    Ok((header, payload, policy, environment))
+    Ok(Sections {
+        header,
+        payload,
+        policy,
+        environment,
+        linear,
+    })
 }
 
 /// Parses and checks a blob; the model's tensors borrow from `blob` (keep it in flash).
 pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
-    let (header, payload, policy, _) = sections(blob)?;
-    model_from_payload(&header, &payload, policy.as_ref())
+    let s = sections(blob)?;
+    model_from_payload(&s.header, &s.payload, s.policy.as_ref(), s.linear.as_ref())
 }
 
-/// The environment an agent's blob names (format 3), after checking the whole blob as
+/// The environment an agent's blob names (format ≥ 3), after checking the whole blob as
 /// [`load`] does; `None` for a forecasting model or a format-2 agent, which name none.
 pub fn environment(blob: &[u8]) -> Result<Option<EnvironmentWire<'_>>, Error> {
-    let (header, payload, policy, environment) = sections(blob)?;
-    model_from_payload(&header, &payload, policy.as_ref())?;
-    Ok(environment)
+    let s = sections(blob)?;
+    model_from_payload(&s.header, &s.payload, s.policy.as_ref(), s.linear.as_ref())?;
+    Ok(s.environment)
 }
 
-/// The [`ModelRef`] a payload (and policy section, if any) describes (shapes checked by
-/// [`ModelRef::new`]).
+/// The [`ModelRef`] a payload (and policy section and linear path, if any) describes
+/// (shapes checked by [`ModelRef::new`]).
 pub fn model_from_payload<'a>(
     header: &Header,
     p: &Payload<'a>,
     policy: Option<&PolicyWire<'a>>,
+    linear: Option<&LinearWire<'a>>,
 ) -> Result<ModelRef<'a>, Error> {
     if let Some(&big) = p.dims.iter().find(|&&x| x > MAX_DIM) {
         return Err(Error::Capacity {
@@ -484,18 +518,30 @@ pub fn model_from_payload<'a>(
         obs_scale: vector(v[2], d_o),
         obs_min: vector(v[3], d_o),
         obs_max: vector(v[4], d_o),
+        linear: linear.map(|l| LinearRef {
+            lags: l.lags as usize,
+            w: Tensor {
+                storage: Storage::F32(l.w),
+                rows: LinearRef::regressor_dim(&dims, l.lags as usize),
+                cols: k.saturating_mul(d_o),
+            },
+        }),
         policy,
     })
 }
 
 /// Writes a blob (header, postcard payload, CRC) into `out`; returns its length. Without a
-/// policy it is a format-1 blob ([`MODEL_ONLY_VERSION`]); with one, format 2 with the policy
-/// section after the model, and with an environment too, format 3 with its record after
-/// the policy (an environment without a policy is refused).
+/// policy or linear path it is a format-1 blob ([`MODEL_ONLY_VERSION`]); with a policy,
+/// format 2 with the policy section after the model, and with an environment too, format 3
+/// with its record after the policy (an environment without a policy is refused). A linear
+/// path makes it format 4: the sections of format 3 (policy and environment each possibly
+/// absent), then the linear path's. Each blob is the oldest format that holds it.
+#[allow(clippy::too_many_arguments)]
 pub fn encode(
     payload: &Payload<'_>,
     policy: Option<&PolicyWire<'_>>,
     environment: Option<&EnvironmentWire<'_>>,
+    linear: Option<&LinearWire<'_>>,
     weights: WeightType,
     regenerated: bool,
     increments: bool,
@@ -516,26 +562,34 @@ pub fn encode(
         available,
     };
     let body = &mut body[..available - HEADER_LEN - TRAILER_LEN];
-    let mut n = postcard::to_slice(payload, body).map_err(|_| full())?.len();
-    let version = match (policy, environment) {
-        (None, None) => MODEL_ONLY_VERSION,
-        (None, Some(_)) => return Err(Error::NoPolicy),
-        (Some(pw), env) => {
-            n += postcard::to_slice(&Some(*pw), &mut body[n..])
-                .map_err(|_| full())?
-                .len();
-            match env {
-                None => POLICY_ONLY_VERSION,
-                Some(e) => {
-                    e.validate(payload.dims[0] as usize)?;
-                    n += postcard::to_slice(&Some(*e), &mut body[n..])
-                        .map_err(|_| full())?
-                        .len();
-                    FORMAT_VERSION
-                }
-            }
-        }
+    if environment.is_some() && policy.is_none() {
+        return Err(Error::NoPolicy);
+    }
+    if let Some(e) = environment {
+        e.validate(payload.dims[0] as usize)?;
+    }
+    let version = match (policy, environment, linear) {
+        (_, _, Some(_)) => FORMAT_VERSION,
+        (None, _, None) => MODEL_ONLY_VERSION,
+        (Some(_), None, None) => POLICY_ONLY_VERSION,
+        (Some(_), Some(_), None) => ENVIRONMENT_VERSION,
     };
+    let mut n = postcard::to_slice(payload, body).map_err(|_| full())?.len();
+    if version >= POLICY_ONLY_VERSION {
+        n += postcard::to_slice(&policy.copied(), &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
+    if version >= ENVIRONMENT_VERSION {
+        n += postcard::to_slice(&environment.copied(), &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
+    if version >= FORMAT_VERSION {
+        n += postcard::to_slice(&linear.copied(), &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
     head[0..4].copy_from_slice(&MAGIC);
     head[4..6].copy_from_slice(&version.to_le_bytes());
     head[6..8].copy_from_slice(&Header::flags(weights, regenerated, increments).to_le_bytes());
@@ -618,6 +672,7 @@ mod tests {
             &tiny_payload(),
             None,
             None,
+            None,
             WeightType::F32,
             false,
             false,
@@ -654,7 +709,7 @@ mod tests {
             m.freqs = &[];
         }
         let mut buf = [0u8; 512];
-        let n = encode(&p, None, None, WeightType::F32, true, false, &mut buf).unwrap();
+        let n = encode(&p, None, None, None, WeightType::F32, true, false, &mut buf).unwrap();
         assert_eq!(n, GOLDEN.len() - 3 * 4);
         let regen = load(&buf[..n]).unwrap();
         let f = regen.parts().obs_map.freqs;
@@ -667,13 +722,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 4] {
+        for v in [0, 5] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 3
+                    supported: 4
                 })
             );
         }
@@ -738,6 +793,7 @@ mod tests {
             &tiny_payload(),
             Some(&tiny_policy()),
             None,
+            None,
             WeightType::F32,
             false,
             false,
@@ -777,6 +833,7 @@ mod tests {
             &tiny_payload(),
             Some(&tiny_policy()),
             Some(&env),
+            None,
             WeightType::F32,
             false,
             false,
@@ -832,6 +889,7 @@ mod tests {
                 &tiny_payload(),
                 Some(&tiny_policy()),
                 Some(&bad),
+                None,
                 WeightType::F32,
                 false,
                 false,
@@ -854,12 +912,170 @@ mod tests {
                 &tiny_payload(),
                 None,
                 Some(&env),
+                None,
                 WeightType::F32,
                 false,
                 false,
                 &mut [0u8; 512]
             ),
             Err(Error::NoPolicy)
+        );
+    }
+
+    /// W_lin of the tiny model's linear path (lags 1: rows z(o_{t−1}), z(a_{t−1}), z(a_t), 1).
+    const W_LIN: [f32; 4] = [0.5, -0.25, 2.0, 0.125];
+
+    fn w_lin_bytes() -> [u8; 16] {
+        let mut b = [0u8; 16];
+        for (i, w) in W_LIN.iter().enumerate() {
+            b[4 * i..4 * i + 4].copy_from_slice(&w.to_le_bytes());
+        }
+        b
+    }
+
+    /// What format 4 appends to the tiny model's payload: no policy (0), no environment (0),
+    /// then `Some` linear path: lags 1, W_lin as a byte string of 16 bytes.
+    #[rustfmt::skip]
+    const GOLDEN_LINEAR_TAIL: [u8; 21] = [
+        0x00, 0x00, 0x01, 0x01, 0x10,
+        0x00, 0x00, 0x00, 0x3f, 0x00, 0x00, 0x80, 0xbe, 0x00, 0x00, 0x00, 0x40, 0x00, 0x00, 0x00, 0x3e,
+    ];
+
+    fn tiny_linear() -> ([u8; 512], usize) {
+        let w = w_lin_bytes();
+        let lin = LinearWire { lags: 1, w: &w };
+        let mut out = [0u8; 512];
+        let n = encode(
+            &tiny_payload(),
+            None,
+            None,
+            Some(&lin),
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
+        (out, n)
+    }
+
+    #[test]
+    fn golden_linear_bytes_are_format_4_the_model_then_the_linear_path() {
+        let (out, n) = tiny_linear();
+        assert_eq!(u16_at(&out, 4), 4, "a model with a linear path is format 4");
+        let model_end = GOLDEN.len() - TRAILER_LEN;
+        assert_eq!(&out[12..model_end], &GOLDEN[12..model_end]);
+        assert_eq!(&out[model_end..n - TRAILER_LEN], &GOLDEN_LINEAR_TAIL[..]);
+        assert_eq!(n, GOLDEN.len() + GOLDEN_LINEAR_TAIL.len());
+        let model = load(&out[..n]).unwrap();
+        let lin = model.parts().linear.unwrap();
+        assert_eq!((lin.lags, lin.w.rows, lin.w.cols), (1, 4, 1));
+        // Format 4 announces a linear path: one without it is refused, as is a W_lin of
+        // another length.
+        let mut body = [0u8; 512];
+        let plain = &GOLDEN[12..model_end];
+        body[..plain.len()].copy_from_slice(plain);
+        body[plain.len()..plain.len() + 3].copy_from_slice(&[0, 0, 0]);
+        let (refused, r) = rewrap(4, &body[..plain.len() + 3]);
+        assert_eq!(load(&refused[..r]).err(), Some(Error::Payload));
+        // The same bytes as format 3 are a forecasting model (no policy, no environment).
+        let (three, r) = rewrap(3, &body[..plain.len() + 2]);
+        assert!(load(&three[..r]).unwrap().parts().linear.is_none());
+        let short = [0u8; 12];
+        let (mut bad, mut m) = ([0u8; 512], 0);
+        if let Ok(k) = encode(
+            &tiny_payload(),
+            None,
+            None,
+            Some(&LinearWire { lags: 1, w: &short }),
+            WeightType::F32,
+            false,
+            false,
+            &mut bad,
+        ) {
+            m = k;
+        }
+        assert!(matches!(
+            load(&bad[..m]),
+            Err(Error::Dimension {
+                tensor: "w_lin",
+                ..
+            })
+        ));
+        let none = LinearWire { lags: 0, w: &[] };
+        let k = encode(
+            &tiny_payload(),
+            None,
+            None,
+            Some(&none),
+            WeightType::F32,
+            false,
+            false,
+            &mut bad,
+        )
+        .unwrap();
+        assert!(matches!(load(&bad[..k]), Err(Error::Capacity { .. })));
+    }
+
+    /// A blob of `version` around an already encoded body (header and CRC recomputed).
+    fn rewrap(version: u16, body: &[u8]) -> ([u8; 600], usize) {
+        let mut out = [0u8; 600];
+        out[..4].copy_from_slice(&MAGIC);
+        out[4..6].copy_from_slice(&version.to_le_bytes());
+        out[8..12].copy_from_slice(&(body.len() as u32).to_le_bytes());
+        let end = HEADER_LEN + body.len();
+        out[HEADER_LEN..end].copy_from_slice(body);
+        let crc = crc32(&out[..end]);
+        out[end..end + TRAILER_LEN].copy_from_slice(&crc.to_le_bytes());
+        (out, end + TRAILER_LEN)
+    }
+
+    /// The forecast adds W_linᵀx_t to the PSCM's, x_t = [z(o_{t−1}), z(a_{t−1}), z(a_t), 1]
+    /// with z the maps' standardisation (offset 0, inverse scale 1 here), the history zeros
+    /// before the first step; the state's update is the PSCM's alone.
+    #[test]
+    fn the_linear_path_adds_its_equation_to_the_forecast() {
+        let (out, n) = tiny_linear();
+        let linear = load(&out[..n]).unwrap();
+        let plain = load(&GOLDEN).unwrap();
+        let mut s_lin: State<f32, 4, 64, 2> = State::initial(&linear).unwrap();
+        let mut s_plain: State<f32, 4, 64> = State::initial(&plain).unwrap();
+        let forecast_both = |sl: &State<f32, 4, 64, 2>, sp: &State<f32, 4, 64>, plan: f32| {
+            let (mut fl, mut fp) = ([0.0f32], [0.0f32]);
+            forecast(&linear, sl, &[plan], &mut fl).unwrap();
+            forecast(&plain, sp, &[plan], &mut fp).unwrap();
+            (fl[0], fp[0])
+        };
+        let (fl, fp) = forecast_both(&s_lin, &s_plain, 0.4);
+        assert!(
+            (fl - fp - (W_LIN[2] * 0.4 + W_LIN[3])).abs() < 1e-6,
+            "{fl} {fp}"
+        );
+        for (a, o) in [(0.3f32, -0.2f32), (-0.1, 0.6)] {
+            step(&linear, &mut s_lin, &[a], &[o]).unwrap();
+            step(&plain, &mut s_plain, &[a], &[o]).unwrap();
+            assert_eq!(s_lin.as_slice(), s_plain.as_slice());
+            assert_eq!(s_lin.history(&linear), &[o, a]);
+            let (fl, fp) = forecast_both(&s_lin, &s_plain, 0.4);
+            let expected = W_LIN[0] * o + W_LIN[1] * a + W_LIN[2] * 0.4 + W_LIN[3];
+            assert!((fl - fp - expected).abs() < 1e-6, "{fl} {fp} {expected}");
+        }
+        // A failed step leaves the history too; step_features cannot feed it.
+        let before = s_lin;
+        assert!(step(&linear, &mut s_lin, &[f32::NAN], &[0.0]).is_err());
+        assert_eq!(s_lin, before);
+        assert_eq!(
+            crate::step_features(&linear, &mut s_lin, &[0.0], &[0.0]),
+            Err(Error::NeedsRawInputs)
+        );
+        // A state without room for the history is refused, naming it.
+        assert_eq!(
+            State::<f32, 4, 64, 1>::initial(&linear).err(),
+            Some(Error::Capacity {
+                what: "linear path history",
+                needed: 2,
+                available: 1,
+            })
         );
     }
 
@@ -952,7 +1168,7 @@ mod tests {
         let mut p2 = tiny_payload();
         p2.dims[3] = 2;
         assert!(matches!(
-            model_from_payload(&parse_header(&GOLDEN).unwrap(), &p2, None),
+            model_from_payload(&parse_header(&GOLDEN).unwrap(), &p2, None, None),
             Err(Error::Dimension { .. })
         ));
     }
@@ -964,7 +1180,7 @@ mod tests {
             ..parse_header(&GOLDEN).unwrap()
         };
         let p = tiny_payload();
-        let load_with = |pw: PolicyWire<'_>| model_from_payload(&header, &p, Some(&pw)).err();
+        let load_with = |pw: PolicyWire<'_>| model_from_payload(&header, &p, Some(&pw), None).err();
         let big = PolicyWire {
             hidden: 65,
             ..tiny_policy()

@@ -102,6 +102,9 @@ pub enum Error {
     },
     /// The model has no policy section, so it cannot act (a forecasting model).
     NoPolicy,
+    /// The model has a linear path, whose history needs the raw action and observation:
+    /// [`crate::step_features`] cannot update it (call [`crate::step`]).
+    NeedsRawInputs,
 }
 
 impl fmt::Display for Error {
@@ -178,6 +181,10 @@ impl fmt::Display for Error {
             Error::Overflow { what } => {
                 write!(f, "the size of {what} overflows the address space")
             }
+            Error::NeedsRawInputs => write!(
+                f,
+                "the model has a linear path, whose history needs the raw action and observation: call `step`, not `step_features`"
+            ),
             Error::NoPolicy => write!(
                 f,
                 "the model has no policy (a forecasting model): export an agent that `pscm-train control --out` wrote to act"

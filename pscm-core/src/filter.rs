@@ -2,6 +2,7 @@
 //! (ALGORITHM.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
 
 use crate::linalg::{cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
+use crate::linear::{model_history_len, push};
 use crate::real::first_non_finite;
 use crate::{Error, ModelRef, Real};
 
@@ -14,27 +15,37 @@ pub const HOST_STATE_CAPACITY: usize = 64;
 #[cfg(feature = "host")]
 pub const HOST_SCRATCH_CAPACITY: usize = 3 * 64 * 64 + 6 * 64;
 
+/// History capacity of the host reference: a linear path of `L·(d_o + d_a)` ≤ 4096 elements
+/// (L = 20 lags of 204 observation and action coordinates).
+#[cfg(feature = "host")]
+pub const HOST_HISTORY_CAPACITY: usize = 4096;
+
 /// The filter state on the host: capacities for every model the trainer makes.
 #[cfg(feature = "host")]
-pub type HostState = State<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>;
+pub type HostState = State<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>;
 
-/// The predictive state `q_t` and the scratch one step needs, in fixed-capacity arrays
-/// (`Copy`, no heap): `P` bounds `p` and every feature dimension, `W` the step's scratch.
+/// The predictive state `q_t`, the linear path's history and the scratch one step needs, in
+/// fixed-capacity arrays (`Copy`, no heap): `P` bounds `p` and every feature dimension, `W`
+/// the step's scratch, `H` the history of a linear path ([`crate::linear`]; `L·(d_o + d_a)`
+/// elements, 0 — the default — for a model without one).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct State<S, const P: usize, const W: usize> {
+pub struct State<S, const P: usize, const W: usize, const H: usize = 0> {
     q: [S; P],
     len: usize,
+    history: [S; H],
     scratch: [S; W],
 }
 
-impl<S: Real, const P: usize, const W: usize> State<S, P, W> {
-    /// The model's initial state `q_0`; errors if the model exceeds the capacities `P`, `W`.
+impl<S: Real, const P: usize, const W: usize, const H: usize> State<S, P, W, H> {
+    /// The model's initial state `q_0` (and a history of zeros, the training mean); errors if
+    /// the model exceeds the capacities `P`, `W`, `H`.
     pub fn initial(model: &ModelRef<'_>) -> Result<Self, Error> {
         Self::check_capacity(model)?;
         let d = model.dims();
         let mut s = State {
             q: [S::ZERO; P],
             len: d.p,
+            history: [S::ZERO; H],
             scratch: [S::ZERO; W],
         };
         for (i, q) in s.q.iter_mut().take(d.p).enumerate() {
@@ -67,6 +78,14 @@ impl<S: Real, const P: usize, const W: usize> State<S, P, W> {
                 available: W,
             });
         }
+        let needed = model_history_len(model);
+        if needed > H {
+            return Err(Error::Capacity {
+                what: "linear path history",
+                needed,
+                available: H,
+            });
+        }
         Ok(())
     }
 
@@ -93,6 +112,13 @@ impl<S: Real, const P: usize, const W: usize> State<S, P, W> {
     /// The state vector `q` (length `p`).
     pub fn as_slice(&self) -> &[S] {
         &self.q[..self.len]
+    }
+
+    /// The linear path's history of `model` (the model the state was made for): standardised
+    /// pairs `[z(o), z(a)]` oldest first, `L·(d_o + d_a)` elements (empty without a linear
+    /// path, or if `model` needs more than the capacity `H`).
+    pub fn history(&self, model: &ModelRef<'_>) -> &[S] {
+        self.history.get(..model_history_len(model)).unwrap_or(&[])
     }
 }
 
@@ -129,9 +155,9 @@ fn zero<S: Real>(x: &mut [S]) {
 /// the features φa = φ_a(a_t), φo = φ_o(o_t), then [`step_features`]'s update.
 ///
 /// On any error (bad input, singular solve, non-finite result) `q` is left exactly as it was.
-pub fn step<S: Real, const P: usize, const W: usize>(
+pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &mut State<S, P, W>,
+    state: &mut State<S, P, W, H>,
     action: &[S],
     obs: &[S],
 ) -> Result<(), Error> {
@@ -143,6 +169,7 @@ pub fn step<S: Real, const P: usize, const W: usize>(
     let State {
         q: q_store,
         scratch,
+        history,
         ..
     } = state;
     let mut buf = &mut scratch[..d.step_scratch()];
@@ -151,7 +178,12 @@ pub fn step<S: Real, const P: usize, const W: usize>(
     // φa = φ_a(a_t), φo = φ_o(o_t)
     m.act_map.apply(action, phi_a);
     m.obs_map.apply(obs, phi_o);
-    update(model, q_store, buf, phi_a, phi_o)
+    update(model, q_store, buf, phi_a, phi_o)?;
+    // The linear path's history takes the pair only once the update has succeeded.
+    if let Some(history) = history.get_mut(..model_history_len(model)) {
+        push(model, history, action, obs);
+    }
+    Ok(())
 }
 
 /// The filter update of [`step`] from features the caller has already computed,
@@ -159,14 +191,19 @@ pub fn step<S: Real, const P: usize, const W: usize>(
 /// model's own maps: the same bits as [`step`] on `(a_t, o_t)`. A host that keeps the
 /// features of what it filtered (RPSP's PSCM update re-reads them) computes them once.
 ///
-/// On any error `q` is left exactly as it was.
-pub fn step_features<S: Real, const P: usize, const W: usize>(
+/// On any error `q` is left exactly as it was. A model with a linear path needs the raw
+/// action and observation for its history: it is [`Error::NeedsRawInputs`] here (use
+/// [`step`]).
+pub fn step_features<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &mut State<S, P, W>,
+    state: &mut State<S, P, W, H>,
     phi_a: &[S],
     phi_o: &[S],
 ) -> Result<(), Error> {
     let d = model.dims();
+    if model.parts().linear.is_some() {
+        return Err(Error::NeedsRawInputs);
+    }
     check_input("action features", phi_a, d.p_a)?;
     check_input("observation features", phi_o, d.p_o)?;
     check_state(model, state)?;
@@ -180,9 +217,9 @@ pub fn step_features<S: Real, const P: usize, const W: usize>(
 }
 
 /// Errors unless `state` was made for `model` and `model` fits its capacities.
-fn check_state<S: Real, const P: usize, const W: usize>(
+fn check_state<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &State<S, P, W>,
+    state: &State<S, P, W, H>,
 ) -> Result<(), Error> {
     let p = model.dims().p;
     if state.len != p {
@@ -192,7 +229,7 @@ fn check_state<S: Real, const P: usize, const W: usize>(
             found: state.len,
         });
     }
-    State::<S, P, W>::check_capacity(model)
+    State::<S, P, W, H>::check_capacity(model)
 }
 
 /// Steps 1–6 of §5 on `q_store[..p]` given φa and φo; `scratch` holds the three regions and

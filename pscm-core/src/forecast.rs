@@ -1,6 +1,7 @@
 //! The k-step forecast (ALGORITHM.md §6):
-//! `[ô_t..ô_{t+k−1}] = reshape(W_hᵀ(q_t ⊗ φ_fa(ā_t)), k×d_o)`, from a state that has not yet
-//! seen `o_t`, given the planned actions `ā_t = [a_t..a_{t+k−1}]` (time-major).
+//! `[ô_t..ô_{t+k−1}] = reshape(W_hᵀ(q_t ⊗ φ_fa(ā_t)) + W_linᵀ x_t, k×d_o)`, from a state that
+//! has not yet seen `o_t`, given the planned actions `ā_t = [a_t..a_{t+k−1}]` (time-major);
+//! the second term is the linear path's ([`crate::linear`]), if the model has one.
 
 use crate::filter::check_input;
 use crate::{Error, ModelRef, Real, State};
@@ -8,9 +9,9 @@ use crate::{Error, ModelRef, Real, State};
 /// Writes the forecast of `o_t..o_{t+k−1}` (time-major, `k·d_o` values, original units,
 /// clamped to the training range) into `out`. `future_actions` holds `k·d_a` values,
 /// time-major. Needs no scratch beyond a `P`-vector on the stack.
-pub fn forecast<S: Real, const P: usize, const W: usize>(
+pub fn forecast<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &State<S, P, W>,
+    state: &State<S, P, W, H>,
     future_actions: &[S],
     out: &mut [S],
 ) -> Result<(), Error> {
@@ -51,6 +52,17 @@ pub fn forecast<S: Real, const P: usize, const W: usize>(
             m.w_h.axpy_row(s * d.p_fa + j, qs * pa, out);
         }
     }
+    // ô += W_linᵀ x_t, the linear path's part (crate::linear)
+    let history_len = crate::linear::model_history_len(model);
+    if history_len > H {
+        out.iter_mut().for_each(|x| *x = S::ZERO);
+        return Err(Error::Capacity {
+            what: "linear path history",
+            needed: history_len,
+            available: H,
+        });
+    }
+    crate::linear::add_forecast(model, state.history(model), future_actions, out);
     // Extreme planned actions or states can overflow the products: never return such a
     // forecast as a number.
     if let Some(index) = out.iter().position(|y| !y.is_finite()) {

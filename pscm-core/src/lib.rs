@@ -15,6 +15,7 @@
 //! - [`model`]: [`ModelRef`], a checked view of every parameter tensor;
 //! - [`filter`]: `q_{t+1} = f(q_t, a_t, o_t)`, the kernel-Bayes-rule state update (§5);
 //! - [`mod@forecast`]: the k-step forecast given the planned actions (§6);
+//! - [`linear`]: the linear path beside the state, `W_linᵀ x_t` of the recent pairs and the plan;
 //! - [`increments`]: models of observation increments for drifting observations;
 //! - [`policy`]: the reactive policy over the state, `a_{t+1} = clip(μ(q_t, o_t, o_{t−1}))` (§9).
 #![no_std]
@@ -28,6 +29,7 @@ pub mod filter;
 pub mod forecast;
 pub mod increments;
 pub mod linalg;
+pub mod linear;
 pub mod model;
 pub mod policy;
 pub mod real;

@@ -3,6 +3,7 @@
 //! Parameters are [`Tensor`]s, so the host points them at `f64` memory and a device at the
 //! bytes of a blob in flash. [`ModelRef::new`] checks every shape once; the filter trusts them.
 
+use crate::linear::LinearRef;
 use crate::policy::PolicyRef;
 use crate::{Error, FeatureMapRef, Tensor};
 
@@ -135,6 +136,10 @@ pub struct ModelParts<'a> {
     pub obs_min: Tensor<'a>,
     /// Upper clamp of forecasts, per coordinate (`d_o×1`; training maximum).
     pub obs_max: Tensor<'a>,
+    /// The linear path beside the state ([`crate::linear`]): forecasts add `W_linᵀ x_t` of
+    /// the last `L` (observation, action) pairs and the planned actions; `None` for a PSCM
+    /// alone.
+    pub linear: Option<LinearRef<'a>>,
     /// The reactive policy over the state, for an agent (ALGORITHM.md §9); `None` for a
     /// forecasting model.
     pub policy: Option<PolicyRef<'a>>,
@@ -191,6 +196,9 @@ impl<'a> ModelRef<'a> {
                 name: "state_norm_clamp",
             });
         }
+        if let Some(linear) = &parts.linear {
+            linear.validate(&d)?;
+        }
         if let Some(policy) = &parts.policy {
             policy.validate(&d)?;
         }
@@ -208,7 +216,7 @@ impl<'a> ModelRef<'a> {
     }
 
     /// Bytes of every stored tensor (flash on a device; 0 for regenerated frequencies), the
-    /// policy's included.
+    /// linear path's and the policy's included.
     pub fn stored_bytes(&self) -> usize {
         let m = &self.parts;
         let maps = [&m.obs_map, &m.act_map, &m.fut_act_map];
@@ -239,6 +247,7 @@ impl<'a> ModelRef<'a> {
             .iter()
             .map(|t| t.stored_bytes())
             .sum::<usize>()
+            + m.linear.as_ref().map_or(0, |l| l.w.stored_bytes())
             + m.policy.as_ref().map_or(0, PolicyRef::stored_bytes)
     }
 }

@@ -247,9 +247,9 @@ fn check_action_len(model: &ModelRef<'_>, action: &[impl Real]) -> Result<(), Er
 /// `2·d_o` values, for [`InputLayout::StateAndLastTwoObservations`]; empty for
 /// [`InputLayout::State`]). A model without a policy is [`Error::NoPolicy`]; on any error
 /// `action` is left as it was.
-pub fn act<S: Real, const P: usize, const W: usize>(
+pub fn act<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &State<S, P, W>,
+    state: &State<S, P, W, H>,
     recent: &[S],
     action: &mut [S],
 ) -> Result<(), Error> {
@@ -264,9 +264,9 @@ pub fn act<S: Real, const P: usize, const W: usize>(
 /// A sampled action `clip(μ(x_t) + e^ℓ ⊙ n, a_lo, a_hi)` with the caller's standard-normal
 /// draws `normals` (`d_a`), so exploration on a device is as reproducible as its generator.
 /// Errors as [`act`]; `action` is left as it was on any error.
-pub fn act_sampled<S: Real, const P: usize, const W: usize>(
+pub fn act_sampled<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
-    state: &State<S, P, W>,
+    state: &State<S, P, W, H>,
     recent: &[S],
     normals: &[S],
     action: &mut [S],

@@ -1,6 +1,6 @@
 //! Build script of the Cortex-M conformance firmware: the board's memory map becomes
 //! `memory.x` (for cortex-m-rt's `link.x`), and the blob's dimensions become the state's
-//! compile-time capacities (`State<f32, P_CAP, W_CAP>`), so the firmware holds exactly the
+//! compile-time capacities (`State<f32, P_CAP, W_CAP, H_CAP>`), so the firmware holds exactly the
 //! model it embeds.
 //!
 //! Inputs (environment, set by `pscm-firmware-sim qemu`): `PSCM_FW_BOARD` (stm32f405,
@@ -38,12 +38,15 @@ fn main() {
          pub const P_CAP: usize = {};\n\
          /// Step scratch of the embedded model.\n\
          pub const W_CAP: usize = {};\n\
+         /// History of the embedded model's linear path (0 without one).\n\
+         pub const H_CAP: usize = {};\n\
          /// Largest k·d_o, k·d_a or 2·d_o of the embedded model.\n\
          pub const IO_CAP: usize = {};\n\
          /// The board.\n\
          pub const BOARD: &str = \"{board}\";\n",
         d.max_vector(),
         d.step_scratch(),
+        pscm_core::linear::model_history_len(&model),
         (d.k * d.d_o).max(d.k * d.d_a).max(2 * d.d_o).max(d.d_a),
     );
     std::fs::write(out.join("caps.rs"), caps).expect("OUT_DIR is writable");

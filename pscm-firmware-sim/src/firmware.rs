@@ -14,6 +14,8 @@ use pscm_core::{Error, ModelRef, Real, State, blob, forecast, step};
 pub const STATE_CAPACITY: usize = pscm_core::filter::HOST_STATE_CAPACITY;
 /// Scratch capacity of the simulated firmware.
 pub const SCRATCH_CAPACITY: usize = pscm_core::filter::HOST_SCRATCH_CAPACITY;
+/// History capacity of the simulated firmware's linear path (the host reference's).
+pub const HISTORY_CAPACITY: usize = pscm_core::filter::HOST_HISTORY_CAPACITY;
 /// Identical observations in a row that make a sensor "stuck".
 pub const STUCK_TICKS: usize = 5;
 /// Largest observation or action dimension the firmware's fixed buffers hold.
@@ -169,7 +171,7 @@ pub use pscm_train::device::budget::ram_needed;
 /// to count operations). Every buffer has a fixed capacity: a tick allocates nothing.
 pub struct Firmware<'a, S: Real> {
     model: ModelRef<'a>,
-    state: Box<State<S, STATE_CAPACITY, SCRATCH_CAPACITY>>,
+    state: Box<State<S, STATE_CAPACITY, SCRATCH_CAPACITY, HISTORY_CAPACITY>>,
     lo: Sample<f32>,
     hi: Sample<f32>,
     last_obs: Sample<f32>,

@@ -176,8 +176,14 @@ pub type Outputs = Vec<u32>;
 pub fn host_outputs(blob_bytes: &[u8], input: &Input) -> Result<Outputs> {
     let model = blob::load(blob_bytes)?;
     let d = model.dims();
-    let mut state: Box<State<f32, 64, { 3 * 64 * 64 + 6 * 64 }>> =
-        Box::new(State::initial(&model)?);
+    let mut state: Box<
+        State<
+            f32,
+            { pscm_core::filter::HOST_STATE_CAPACITY },
+            { pscm_core::filter::HOST_SCRATCH_CAPACITY },
+            { pscm_core::filter::HOST_HISTORY_CAPACITY },
+        >,
+    > = Box::new(State::initial(&model)?);
     let mut out = Vec::new();
     let (d_a, d_o) = (d.d_a, d.d_o);
     let n_recent = pscm_core::policy::recent_len(&model);

@@ -1,5 +1,5 @@
 //! `pscm-firmware-sim qemu`: the Cortex-M firmware on every board, for a small synth model in
-//! f32, i16 and i8 and for an agent's blob (states, actions and the forecast), bit for bit
+//! f32, i16 and i8, the same with a linear path (format 4), and for an agent's blob (states, actions and the forecast), bit for bit
 //! against the host core; a blob too large for the board is refused before anything is built.
 //!
 //! Needs Debian's rustc-web, rust-web-src and qemu-system-arm (`scripts/test-tools` installs
@@ -68,14 +68,31 @@ fn fixture() -> &'static Fixture {
                 .unwrap();
         let data = dir.path().join("d.csv");
         std::fs::write(&data, ds.to_csv()).unwrap();
-        let blobs = [WeightType::F32, WeightType::I16, WeightType::I8]
-            .into_iter()
-            .map(|w| {
-                let p = dir.path().join(format!("m-{w:?}.pscm"));
-                std::fs::write(&p, to_blob(&model, w, false).unwrap()).unwrap();
-                (w, p)
-            })
-            .collect();
+        let mut blobs: Vec<(WeightType, PathBuf)> =
+            [WeightType::F32, WeightType::I16, WeightType::I8]
+                .into_iter()
+                .map(|w| {
+                    let p = dir.path().join(format!("m-{w:?}.pscm"));
+                    std::fs::write(&p, to_blob(&model, w, false).unwrap()).unwrap();
+                    (w, p)
+                })
+                .collect();
+        // The same model with a linear path of 3 lags (format 4; its history in the state).
+        let linear_cfg = Config {
+            linear: Some(pscm_train::fit::config::LinearConfig {
+                lags: 3,
+                lambda: 1e-3,
+            }),
+            ..cfg
+        };
+        let linear =
+            pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &linear_cfg, &|_| {})
+                .unwrap();
+        let p = dir.path().join("m-linear-I8.pscm");
+        let bytes = to_blob(&linear, WeightType::I8, false).unwrap();
+        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 4);
+        std::fs::write(&p, bytes).unwrap();
+        blobs.push((WeightType::I8, p));
         let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("smoke/model.pscm");
         Fixture {
             data,

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use std::time::Instant;
 
 /// Every model `bench` knows, in report order.
-pub const MODEL_NAMES: [&str; 10] = [
+pub const MODEL_NAMES: [&str; 11] = [
     "last-obs",
     "arx",
     "rff-arx",
@@ -21,6 +21,7 @@ pub const MODEL_NAMES: [&str; 10] = [
     "pscm-cond",
     "pscm-joint-refined",
     "pscm-cond-refined",
+    "pscm-defaults",
     "pscm-tuned",
 ];
 
@@ -90,12 +91,16 @@ pub struct BenchRun {
 
 /// Trains each named model on `split.train` (validation where a model chooses settings),
 /// scores it on `split.test`. Each PSCM is the best of `restarts` feature seeds on validation;
-/// `pscm-tuned` is `tune`'s search from `cfg` within `tune` on the split's validation set.
+/// `pscm-joint`, `pscm-cond` and their refined variants are fitted with `cfg`,
+/// `pscm-defaults` with `defaults` (`train`'s default preset with the same explicit
+/// settings: what a user's first `train` makes); `pscm-tuned` is `tune`'s search from `cfg`
+/// within `tune` on the split's validation set.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     split: &Split<'_>,
     models: &[String],
     cfg: &Config,
+    defaults: &Config,
     restarts: usize,
     gru: &GruConfig,
     tune: &crate::tune::Limits,
@@ -203,6 +208,27 @@ pub fn run(
                 let m = restarts::choose(fits, &split.train, &split.val, refine_cfg, &|p| {
                     progress(&format!("{name} {p}"))
                 })
+                .with_context(|| name.clone())?
+                .model;
+                (Box::new(m.clone()), Some(m))
+            }
+            "pscm-defaults" => {
+                let fits = restarts::fit_all(
+                    &split.train,
+                    split.d_o,
+                    split.d_a,
+                    defaults,
+                    restarts,
+                    &|p| progress(&format!("{name} {p}")),
+                )
+                .with_context(|| name.clone())?;
+                let m = restarts::choose(
+                    fits,
+                    &split.train,
+                    &split.val,
+                    defaults.refine.as_ref(),
+                    &|p| progress(&format!("{name} {p}")),
+                )
                 .with_context(|| name.clone())?
                 .model;
                 (Box::new(m.clone()), Some(m))

@@ -34,8 +34,8 @@ fn generated(dir: &Path, n: usize, steps: usize, seed: u64) -> PathBuf {
     path
 }
 
-/// The models `bench` and `demo` train without `--refine`, in report order.
-const UNREFINED_MODELS: [&str; 7] = [
+/// The models `demo` trains, in report order.
+const DEMO_MODELS: [&str; 7] = [
     "last-obs",
     "arx",
     "rff-arx",
@@ -45,12 +45,34 @@ const UNREFINED_MODELS: [&str; 7] = [
     "pscm-cond",
 ];
 
+/// The models `bench` trains without `--refine`, in report order: the demo's and
+/// `pscm-defaults`.
+const UNREFINED_MODELS: [&str; 8] = [
+    "last-obs",
+    "arx",
+    "rff-arx",
+    "n4sid",
+    "gru",
+    "pscm-joint",
+    "pscm-cond",
+    "pscm-defaults",
+];
+
 /// Fast settings for tests that only exercise plumbing.
 const SMALL: [&str; 6] = ["--num-freqs", "200", "--p", "8", "--past", "10"];
 
-/// `pscm-train train --data DATA --train IDS [extra] --out OUT` at the SMALL settings.
+/// `pscm-train train --data DATA --train IDS [extra] --out OUT` at the SMALL settings and
+/// the paper's preset (the plumbing of `bench`'s `pscm-joint`; `extra` may add levers).
 fn train_small(data: &Path, ids: &str, extra: &[&str], out: &Path) -> Output {
-    let mut args = vec!["train", "--data", data.to_str().unwrap(), "--train", ids];
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        ids,
+        "--preset",
+        "paper",
+    ];
     args.extend(extra);
     args.extend(["--out", out.to_str().unwrap()]);
     args.extend(SMALL);
@@ -256,7 +278,7 @@ fn same_seed_same_bits_other_seed_other_features() {
         assert_eq!((w, h), size, "{file}");
     }
     let mse_csv = std::fs::read_to_string(plots.join("mse.csv")).unwrap();
-    assert_eq!(mse_csv.lines().count(), 1 + 7 * 10);
+    assert_eq!(mse_csv.lines().count(), 1 + UNREFINED_MODELS.len() * 10);
     let first = v["models"][1]["mse"][0].as_f64().unwrap();
     assert!(mse_csv.contains(&format!("arx,1,{first:?},")), "{mse_csv}");
     // `plot --dir` redraws the same images from report.json and traces.csv.
@@ -324,7 +346,7 @@ fn demo_writes_report_and_models() {
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let models = report["models"].as_array().unwrap();
     let names: Vec<&str> = models.iter().map(|m| m["name"].as_str().unwrap()).collect();
-    assert_eq!(names, UNREFINED_MODELS);
+    assert_eq!(names, DEMO_MODELS);
     // The joint PSCM beats last-observation from horizon 3 on (the demo's point).
     let mse = |i: usize| -> Vec<f64> {
         models[i]["mse"]
@@ -743,6 +765,8 @@ fn train_refuses_an_output_file_that_is_a_folder_before_fitting() {
     std::fs::create_dir_all(out.join("model.json")).unwrap();
     let o = run(&[
         "train",
+        "--preset",
+        "paper",
         "--data",
         data.to_str().unwrap(),
         "--train",
@@ -782,6 +806,8 @@ fn every_number_of_frequencies_train_takes_exports() {
     let train = |d: &str, out: &Path| {
         run(&[
             "train",
+            "--preset",
+            "paper",
             "--data",
             data.to_str().unwrap(),
             "--train",
@@ -823,4 +849,127 @@ fn every_number_of_frequencies_train_takes_exports() {
         "{e}"
     );
     assert!(!too_many.exists());
+}
+
+/// `train` makes pscm's defaults unless told otherwise — a linear path of 5 lags and the
+/// refinement of the filter — and `--preset paper` the paper's PSCM; `control` refuses a
+/// linear path, and `export --regenerate-features` orthogonal features, each saying why.
+#[test]
+fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path(), 5, 60, 4);
+    let config = |out: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(out.join("config.json")).unwrap()).unwrap()
+    };
+    let (pscm, paper) = (dir.path().join("pscm"), dir.path().join("paper"));
+    // Three epochs given explicitly (the preset's 300 take longer than a test should).
+    let o = run(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-3",
+        "--val",
+        "4",
+        "--num-freqs",
+        "40",
+        "--p",
+        "4",
+        "--past",
+        "5",
+        "--horizon",
+        "3",
+        "--refine",
+        "3",
+        "--quiet",
+        "--out",
+        pscm.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let c = config(&pscm);
+    assert_eq!(c["linear"]["lags"], 5, "{c}");
+    assert_eq!(c["refine"]["scope"], "filter", "{c}");
+    assert_eq!(c["refine"]["iterations"], 3, "{c}");
+    let o = run(&[
+        "train",
+        "--preset",
+        "paper",
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-3",
+        "--num-freqs",
+        "40",
+        "--p",
+        "4",
+        "--past",
+        "5",
+        "--horizon",
+        "3",
+        "--quiet",
+        "--orthogonal-features",
+        "--out",
+        paper.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let c = config(&paper);
+    assert!(
+        c.get("linear").is_none() && c.get("refine").is_none(),
+        "{c}"
+    );
+    assert_eq!(c["orthogonal_features"], true, "{c}");
+    let blob = dir.path().join("m.pscm");
+    let o = run(&[
+        "export",
+        "--model",
+        paper.to_str().unwrap(),
+        "--weights",
+        "i8",
+        "--regenerate-features",
+        "--out",
+        blob.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("not the seed's Gaussian draws"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!blob.exists());
+    let o = run(&[
+        "export",
+        "--model",
+        pscm.to_str().unwrap(),
+        "--weights",
+        "i8",
+        "--regenerate-features",
+        "--out",
+        blob.to_str().unwrap(),
+    ]);
+    assert!(
+        o.status.success(),
+        "the filter scope keeps the seed's frequencies: {}",
+        stderr(&o)
+    );
+    let o = run(&[
+        "control",
+        "--env",
+        "pendulum",
+        "--methods",
+        "rpsp",
+        "--iterations",
+        "1",
+        "--samples",
+        "100",
+        "--seeds",
+        "0",
+        "--linear",
+        "5",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("the linear path is a forecasting lever"),
+        "{}",
+        stderr(&o)
+    );
 }

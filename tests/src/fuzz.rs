@@ -5,7 +5,7 @@
 
 use pscm_core::blob::{HEADER_LEN, TRAILER_LEN};
 use pscm_core::crc32::crc32;
-use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
+use pscm_core::filter::{HOST_HISTORY_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{ModelRef, State, blob, forecast, step};
 use pscm_firmware_sim::firmware::Firmware;
 use pscm_train::data::Dataset;
@@ -15,7 +15,7 @@ use std::path::Path;
 pub static SMOKE_BLOB: &[u8] = include_bytes!("../../pscm-firmware-sim/smoke/model.pscm");
 
 /// The device precision with the host's capacities.
-type DeviceState = State<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>;
+type DeviceState = State<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>;
 
 /// Values a sample takes: ordinary, extreme, subnormal and non-finite.
 const SAMPLES: [f32; 10] = [

@@ -11,25 +11,41 @@ use pscm_train::fit::model::Model;
 use pscm_train::fit::two_stage;
 use std::sync::OnceLock;
 
-type DevState = State<f32, 16, 1024>;
+type DevState = State<f32, 16, 1024, 64>;
 
-/// A small trained model (blob of a few kilobytes, so every bit flip can be tried).
+/// A small model (blob of a few kilobytes, so every bit flip can be tried), with the linear
+/// path `linear` if any.
+fn fit_small(linear: Option<pscm_train::fit::config::LinearConfig>) -> Model {
+    let ds = generate(&SynthConfig {
+        trajectories: 4,
+        steps: 60,
+        ..Default::default()
+    });
+    let cfg = Config {
+        num_freqs: 12,
+        p: 3,
+        past: 4,
+        horizon: 3,
+        linear,
+        ..Config::default()
+    };
+    two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap()
+}
+
+/// The small trained model.
 fn model() -> &'static Model {
     static M: OnceLock<Model> = OnceLock::new();
+    M.get_or_init(|| fit_small(None))
+}
+
+/// The small model with a linear path of 3 lags beside its state.
+fn linear_model() -> &'static Model {
+    static M: OnceLock<Model> = OnceLock::new();
     M.get_or_init(|| {
-        let ds = generate(&SynthConfig {
-            trajectories: 4,
-            steps: 60,
-            ..Default::default()
-        });
-        let cfg = Config {
-            num_freqs: 12,
-            p: 3,
-            past: 4,
-            horizon: 3,
-            ..Config::default()
-        };
-        two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &cfg, &|_| {}).unwrap()
+        fit_small(Some(pscm_train::fit::config::LinearConfig {
+            lags: 3,
+            lambda: 1e-3,
+        }))
     })
 }
 
@@ -225,7 +241,7 @@ fn oversized_and_inconsistent_dimensions_are_refused() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let reencode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, None, None, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, None, None, WeightType::F32, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -275,7 +291,7 @@ fn non_finite_parameters_and_zero_dimensions_are_refused_by_name() {
     let payload: Payload<'_> = postcard::from_bytes(payload_bytes).unwrap();
     let encode = |p: &Payload<'_>| {
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(p, None, None, WeightType::I16, false, false, &mut out).unwrap();
+        let n = blob::encode(p, None, None, None, WeightType::I16, false, false, &mut out).unwrap();
         out.truncate(n);
         out
     };
@@ -376,7 +392,7 @@ proptest! {
         prop_assume!(p.dims[which] != value);
         p.dims[which] = value;
         let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, None, None, WeightType::F32, false, false, &mut out).unwrap();
+        let n = blob::encode(&p, None, None, None, WeightType::F32, false, false, &mut out).unwrap();
         let r = blob::load(&out[..n]);
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);
@@ -398,9 +414,9 @@ proptest! {
         b[4..6].copy_from_slice(&version.to_le_bytes());
         let b = crc_fixed(b);
         if !(1..=blob::FORMAT_VERSION).contains(&version) {
-            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 3 }));
+            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 4 }));
         } else if version >= 2 {
-            // A format-1 payload read as format 2 or 3 lacks the policy section's tag.
+            // A format-1 payload read as format 2, 3 or 4 lacks the policy section's tag.
             prop_assert_eq!(blob::load(&b).err(), Some(Error::Payload));
         }
         let mut c = b.clone();
@@ -441,6 +457,24 @@ proptest! {
         let _ = exercise(&crc_fixed(b));
     }
 
+    /// The same for a model with a linear path (format 4): its section's bytes too.
+    #[test]
+    fn corrupt_linear_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..8)) {
+        let mut b = to_blob(linear_model(), WeightType::I8, false).unwrap();
+        let n = b.len();
+        let span = n - blob::HEADER_LEN - blob::TRAILER_LEN;
+        for (at, v, in_linear) in edits {
+            // Half the edits land in the last 200 payload bytes, where the linear path sits.
+            let i = if in_linear {
+                n - blob::TRAILER_LEN - 1 - at.index(200.min(span))
+            } else {
+                blob::HEADER_LEN + at.index(span)
+            };
+            b[i] = v;
+        }
+        let _ = exercise(&crc_fixed(b));
+    }
+
     #[test]
     fn random_payloads_with_valid_header_never_panic(payload in proptest::collection::vec(any::<u8>(), 0..400), flags in 0u16..8) {
         let mut b = Vec::new();
@@ -470,5 +504,79 @@ proptest! {
         let input = if in_obs { "observation" } else { "action" };
         prop_assert_eq!(r, Err(Error::NonFinite { input, index: 0 }));
         prop_assert_eq!(s.as_slice(), &before[..]);
+    }
+}
+
+/// A model with a linear path exports as format 4 whatever its weight type, W_lin in f32
+/// (the model's weights rounded once), and the f32 device path forecasts as the f64
+/// reference does; a non-finite W_lin and every bit flip are refused.
+#[test]
+fn a_linear_path_exports_in_f32_as_format_4_and_forecasts_as_the_reference() {
+    let m = linear_model();
+    let lin = m.linear.as_ref().unwrap();
+    let d = m.dims;
+    assert_eq!(
+        lin.w.len(),
+        (3 * (d.d_o + d.d_a) + d.k * d.d_a + 1) * d.k * d.d_o
+    );
+    let reference = m.as_core().unwrap();
+    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+        let bytes = to_blob(m, kind, false).unwrap();
+        assert_eq!(blob::parse_header(&bytes).unwrap().version, 4);
+        let dev = blob::load(&bytes).unwrap();
+        let w = dev.parts().linear.unwrap();
+        assert_eq!(w.lags, 3);
+        for (i, &x) in lin.w.iter().enumerate() {
+            assert_eq!(w.w.get::<f32>(i), x as f32, "w_lin[{i}]");
+        }
+        if kind != WeightType::F32 {
+            continue;
+        }
+        let mut sd: DevState = State::initial(&dev).unwrap();
+        let mut sr: Box<pscm_core::HostState> =
+            Box::new(pscm_core::HostState::initial(&reference).unwrap());
+        let traj = &generate(&SynthConfig {
+            trajectories: 1,
+            steps: 30,
+            seed: 9,
+            ..Default::default()
+        })
+        .trajectories[0];
+        for t in 0..20 {
+            let (a, o) = (traj.act[t], traj.obs[t]);
+            step(&dev, &mut sd, &[a as f32], &[o as f32]).unwrap();
+            step(&reference, &mut *sr, &[a], &[o]).unwrap();
+        }
+        let plan = &traj.act[20..20 + d.k];
+        let plan32: Vec<f32> = plan.iter().map(|&x| x as f32).collect();
+        let (mut fd, mut fr) = (vec![0.0f32; d.k], vec![0.0f64; d.k]);
+        forecast(&dev, &sd, &plan32, &mut fd).unwrap();
+        forecast(&reference, &*sr, plan, &mut fr).unwrap();
+        for (a, b) in fd.iter().zip(&fr) {
+            assert!((*a as f64 - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} {b}");
+        }
+        // Without the linear path the forecast differs: the path is used.
+        let mut plain = m.clone();
+        plain.linear = None;
+        let pc = plain.as_core().unwrap();
+        let mut fp = vec![0.0f64; d.k];
+        forecast(&pc, &*sr, plan, &mut fp).unwrap();
+        assert!(fp.iter().zip(&fr).any(|(a, b)| (a - b).abs() > 1e-3));
+    }
+    let mut poisoned = m.clone();
+    poisoned.linear.as_mut().unwrap().w[2] = f64::NAN;
+    let bytes = to_blob(&poisoned, WeightType::F32, false).unwrap();
+    assert!(matches!(
+        blob::load(&bytes),
+        Err(Error::NonFiniteParameter {
+            tensor: "w_lin",
+            index: 2
+        })
+    ));
+    let b = to_blob(m, WeightType::I16, false).unwrap();
+    for i in 0..b.len() {
+        let mut c = b.clone();
+        c[i] ^= 1 << 3;
+        assert!(blob::load(&c).is_err(), "flip at byte {i} accepted");
     }
 }

@@ -184,7 +184,7 @@ fn main() -> ! {
     let (steps, plan_len) = (u32_at(INPUT, 0) as usize, u32_at(INPUT, 1) as usize);
     let width = d_a + 2 * d_o;
     let row = |t: usize, c: usize| f32_at(INPUT, 2 + t * width + c);
-    let mut state: State<f32, P_CAP, W_CAP> = match State::initial(&model) {
+    let mut state: State<f32, P_CAP, W_CAP, H_CAP> = match State::initial(&model) {
         Ok(s) => s,
         Err(e) => fail(&mut out, "state", e),
     };

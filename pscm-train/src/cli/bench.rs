@@ -11,7 +11,7 @@ use clap::Args;
 use pscm_train::bench::{self, Split};
 use pscm_train::data::parse_id_ranges;
 use pscm_train::eval::report::Report;
-use pscm_train::fit::config::Config;
+use pscm_train::fit::config::{Config, Preset};
 use pscm_train::output::{check_out_files, write_dir};
 use std::path::PathBuf;
 
@@ -67,6 +67,8 @@ pub struct BenchArgs {
 /// Runs `bench`.
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = a.hyper.config(a.seed.seed)?;
+    // `pscm-defaults`: what `train` makes with the same explicit settings.
+    let defaults = a.hyper.config_with(a.seed.seed, Preset::Pscm)?;
     let gru = a.gru.config()?;
     let tune = a.tune.limits()?;
     let models = bench::parse_models(a.models.as_deref(), cfg.refine.is_some())?;
@@ -124,12 +126,25 @@ pub fn run(a: BenchArgs) -> Result<()> {
             seed,
             ..cfg.clone()
         };
-        let run = bench::run(&split, &models, &cfg, a.seed.restarts, &gru, &tune, &|s| {
-            if let Some(m) = models.iter().position(|m| m == s) {
-                bar.set_position((n * models.len() + m) as u64);
-            }
-            bar.set_message(format!("seed {seed}: {s}"));
-        })?;
+        let defaults = Config {
+            seed,
+            ..defaults.clone()
+        };
+        let run = bench::run(
+            &split,
+            &models,
+            &cfg,
+            &defaults,
+            a.seed.restarts,
+            &gru,
+            &tune,
+            &|s| {
+                if let Some(m) = models.iter().position(|m| m == s) {
+                    bar.set_position((n * models.len() + m) as u64);
+                }
+                bar.set_message(format!("seed {seed}: {s}"));
+            },
+        )?;
         if a.plot.is_some() && panels.is_empty() {
             let two = &split.test[..split.test.len().min(2)];
             panels = bench::traces(&run, two, &[1, cfg.horizon])?;

@@ -133,13 +133,21 @@ pub fn run(a: ControlArgs) -> Result<()> {
     if let Some(dir) = &a.plot {
         check_out_files(dir, &PLOT_FILES)?;
     }
+    let pscm = a.hyper.config(0)?;
+    if pscm.linear.is_some() {
+        bail!(
+            "--linear: the linear path is a forecasting lever, and the agents' PSCM has none — \
+             the policy reads the predictive state, and RPSP's update re-reads the filter's \
+             features, which a linear path's history cannot follow; drop --linear"
+        );
+    }
     let base = ControlConfig {
         iterations: a.iterations,
         samples: a.samples,
         seed: 0,
         explore_trajectories: a.explore,
         explore_std: a.explore_std,
-        pscm: a.hyper.config(0)?,
+        pscm,
         policy_input: a.policy_input,
         hidden: a.hidden,
         gru_hidden: a.gru_hidden,

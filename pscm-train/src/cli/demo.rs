@@ -29,7 +29,12 @@ pub struct DemoArgs {
 
 /// Runs `demo`.
 pub fn run(a: DemoArgs) -> Result<()> {
-    let models = bench::parse_models(None, false)?;
+    // The paper's models beside every reference (the row of `train`'s defaults, which
+    // refines for tens of seconds, is `bench`'s).
+    let models: Vec<String> = bench::parse_models(None, false)?
+        .into_iter()
+        .filter(|m| m != "pscm-defaults")
+        .collect();
     // What the demo writes: the plots, report.md, and each PSCM's model folder.
     let mut names: Vec<PathBuf> = BENCH_PLOT_FILES.iter().map(PathBuf::from).collect();
     names.push("report.md".into());
@@ -62,12 +67,21 @@ pub fn run(a: DemoArgs) -> Result<()> {
         readout: Readout::Observation,
         ..GruConfig::default()
     };
-    let run = bench::run(&split, &models, &cfg, 1, &gru, &Limits::default(), &|s| {
-        if let Some(m) = models.iter().position(|m| m == s) {
-            bar.set_position(m as u64);
-        }
-        bar.set_message(format!("training {s}"));
-    })?;
+    let run = bench::run(
+        &split,
+        &models,
+        &cfg,
+        &cfg,
+        1,
+        &gru,
+        &Limits::default(),
+        &|s| {
+            if let Some(m) = models.iter().position(|m| m == s) {
+                bar.set_position(m as u64);
+            }
+            bar.set_message(format!("training {s}"));
+        },
+    )?;
     bar.set_message("plotting");
     let panels = bench::traces(&run, &split.test[..2], &[1, cfg.horizon])?;
     bar.finish_and_clear();

@@ -3,11 +3,11 @@
 //! reference before anything is written.
 
 use super::{load, outln};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use pscm_core::blob::WeightType;
 use pscm_train::control::agent::Agent;
-use pscm_train::device::export::{self, Footprint};
+use pscm_train::device::export::{self, Footprint, state_type};
 use pscm_train::eval::protocol::{DeviceModel, Protocol, state_error};
 use pscm_train::fit::config::BURN_IN;
 use pscm_train::fit::model::Model;
@@ -93,6 +93,15 @@ pub fn run(a: ExportArgs) -> Result<()> {
         }
         _ => None,
     };
+    if a.regenerate_features && m.has_trained_freqs() {
+        bail!(
+            "{}: its frequencies are not the seed's Gaussian draws (refined by `--refine-scope \
+             all`, or `--orthogonal-features`), so a device cannot regenerate them: export \
+             without --regenerate-features (the blob then stores them), or train with \
+             `--refine-scope filter` and Gaussian features, which leave them the seed's",
+            a.model.display()
+        );
+    }
     let bytes = match (&device_agent, &agent) {
         (Some((_, policy)), Some(agent)) => export::to_agent_blob(
             m,
@@ -137,11 +146,10 @@ pub fn run(a: ExportArgs) -> Result<()> {
     )?;
     outln!("flash: {} bytes", fp.flash)?;
     outln!(
-        "RAM:   {} bytes state q + {} bytes step scratch; State<f32, {}, {}> = {} bytes; stack during a step or forecast ≤ {} bytes",
+        "RAM:   {} bytes state q + {} bytes step scratch; {} = {} bytes; stack during a step or forecast ≤ {} bytes",
         fp.state,
         fp.scratch,
-        loaded.dims().max_vector(),
-        loaded.dims().step_scratch(),
+        state_type(&loaded),
         fp.state_struct,
         fp.stack
     )?;

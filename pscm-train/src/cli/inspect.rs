@@ -3,7 +3,7 @@
 use super::outln;
 use anyhow::{Context, Result};
 use clap::Args;
-use pscm_train::device::export::Footprint;
+use pscm_train::device::export::{Footprint, state_type};
 use std::path::PathBuf;
 
 /// Print a blob's header, dimensions and sizes.
@@ -82,6 +82,16 @@ pub fn run(a: InspectArgs) -> Result<()> {
             f.proj.stored_bytes()
         )?;
     }
+    match &parts.linear {
+        None => outln!("linear path: none")?,
+        Some(l) => outln!(
+            "linear path: {} lags, w_lin {}x{} (f32) {} bytes",
+            l.lags,
+            l.w.rows,
+            l.w.cols,
+            l.w.stored_bytes()
+        )?,
+    }
     match &parts.policy {
         None => outln!("policy: none (a forecasting model; `act` refuses it)")?,
         Some(p) => {
@@ -129,11 +139,10 @@ pub fn run(a: InspectArgs) -> Result<()> {
     }
     let fp = Footprint::of(bytes.len(), &model);
     outln!(
-        "RAM: state {} B, step scratch {} B, State<f32, {}, {}> = {} B",
+        "RAM: state {} B, step scratch {} B, {} = {} B",
         fp.state,
         fp.scratch,
-        d.max_vector(),
-        d.step_scratch(),
+        state_type(&model),
         fp.state_struct
     )?;
     Ok(())

@@ -22,8 +22,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pscm_train::data::Dataset;
 use pscm_train::eval::baselines::{GruConfig, Readout};
 use pscm_train::eval::report::Report;
-use pscm_train::fit::config::RefineConfig;
 use pscm_train::fit::config::{Config, Stage1Method};
+use pscm_train::fit::config::{LinearConfig, Preset, RefineConfig, RefineScope};
 use pscm_train::fit::model::Model;
 use pscm_train::optim::Optimizer;
 use std::path::{Path, PathBuf};
@@ -183,8 +183,9 @@ pub struct HyperArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub state_norm_clamp: Option<f64>,
     /// Refine by back-propagation through time for this many epochs (0 = no refinement).
-    #[arg(long, default_value_t = 0)]
-    pub refine: usize,
+    /// Default: `train`'s preset (300 with `--preset pscm`), 0 in `bench` and `control`.
+    #[arg(long)]
+    pub refine: Option<usize>,
     /// Refinement optimiser.
     #[arg(long, value_enum, default_value_t = Optimizer::Adam)]
     pub optimizer: Optimizer,
@@ -219,6 +220,13 @@ pub struct HyperArgs {
     /// positions); forecasts are summed back onto the last observation.
     #[arg(long)]
     pub increments: bool,
+    /// What the refinement moves: `weights` (W_ex, W_oo, W_h, q_0 and a linear path's
+    /// W_lin), `filter` (also every projection and the filter's λ; the frequencies stay the
+    /// seed's, so `export --regenerate-features` holds) or `all` (also the frequencies).
+    /// Default: `train`'s preset (`filter` with `--preset pscm`), `weights` in `bench` and
+    /// `control`.
+    #[arg(long, value_enum)]
+    pub refine_scope: Option<RefineScope>,
     /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub horizon_weight_power: f64,
@@ -226,6 +234,20 @@ pub struct HyperArgs {
     /// trainer only, the device is unchanged).
     #[arg(long)]
     pub history_linear: bool,
+    /// Orthogonal random features: the frequencies in orthogonal blocks with Gaussian lengths
+    /// (lower kernel variance for the same D; the blob then stores them, no
+    /// `export --regenerate-features`).
+    #[arg(long)]
+    pub orthogonal_features: bool,
+    /// A linear path beside the state: forecasts add a direct linear predictor (ARX's form)
+    /// of the last L observation and action pairs and the planned actions; the PSCM fits
+    /// what it leaves. 0 = none. Default: `train`'s preset (5 with `--preset pscm`), 0 in
+    /// `bench` and `control`.
+    #[arg(long, value_name = "L")]
+    pub linear: Option<usize>,
+    /// Ridge λ of the linear path's regression (standardised units).
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
+    pub linear_lambda: f64,
 }
 
 /// The seed of a fit and its restarts (`train`, `bench`; `control` takes `--seeds` and fits
@@ -242,8 +264,17 @@ pub struct SeedArgs {
 }
 
 impl HyperArgs {
-    /// The checked configuration, every random choice drawn from `seed`.
+    /// The checked configuration, every random choice drawn from `seed`, the settings left
+    /// out at the paper's values (`bench`'s PSCM rows, `control`).
     pub fn config(&self, seed: u64) -> Result<Config> {
+        self.config_with(seed, Preset::Paper)
+    }
+
+    /// [`HyperArgs::config`] with the settings left out at `preset`'s values.
+    pub fn config_with(&self, seed: u64, preset: Preset) -> Result<Config> {
+        let linear = self.linear.unwrap_or(preset.linear_lags());
+        let refine = self.refine.unwrap_or(preset.refine_epochs());
+        let refine_scope = self.refine_scope.unwrap_or(preset.refine_scope());
         let cfg = Config {
             past: self.past,
             horizon: self.horizon,
@@ -261,8 +292,13 @@ impl HyperArgs {
             seed,
             increments: self.increments,
             history_linear: self.history_linear,
-            refine: (self.refine > 0).then_some(RefineConfig {
-                iterations: self.refine,
+            orthogonal_features: self.orthogonal_features,
+            linear: (linear > 0).then_some(LinearConfig {
+                lags: linear,
+                lambda: self.linear_lambda,
+            }),
+            refine: (refine > 0).then_some(RefineConfig {
+                iterations: refine,
                 optimizer: self.optimizer,
                 learning_rate: self.learning_rate,
                 clip_norm: self.clip_norm,
@@ -275,6 +311,7 @@ impl HyperArgs {
                 weight_decay: self.weight_decay,
                 horizon_weight_power: self.horizon_weight_power,
                 seed,
+                scope: refine_scope,
             }),
         };
         cfg.check()?;
@@ -343,4 +380,58 @@ pub fn split_label(
         val.map(|v| format!(" val {v}")).unwrap_or_default(),
         test_path.display()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Hyper {
+        #[command(flatten)]
+        h: HyperArgs,
+    }
+
+    fn config(args: &[&str], preset: Preset) -> Config {
+        Hyper::parse_from(std::iter::once("t").chain(args.iter().copied()))
+            .h
+            .config_with(3, preset)
+            .unwrap()
+    }
+
+    /// A preset fills in the linear path and the refinement a user leaves out; a flag given
+    /// explicitly, even at the other preset's value, wins; `config` is the paper's.
+    #[test]
+    fn presets_fill_in_what_is_left_out_and_explicit_flags_win() {
+        let pscm = config(&[], Preset::Pscm);
+        assert_eq!(pscm.linear.as_ref().map(|l| l.lags), Some(5));
+        let r = pscm.refine.as_ref().unwrap();
+        assert_eq!(
+            (r.iterations, r.scope, r.seed),
+            (300, RefineScope::Filter, 3)
+        );
+        let paper = config(&[], Preset::Paper);
+        assert!(paper.linear.is_none() && paper.refine.is_none());
+        let paper_again = Hyper::parse_from(["t"]).h.config(3).unwrap();
+        assert_eq!(paper, paper_again);
+        let off = config(&["--linear", "0", "--refine", "0"], Preset::Pscm);
+        assert!(off.linear.is_none() && off.refine.is_none());
+        let refined = config(&["--refine", "7"], Preset::Paper);
+        let r = refined.refine.as_ref().unwrap();
+        assert_eq!((r.iterations, r.scope), (7, RefineScope::Weights));
+        assert!(refined.linear.is_none());
+        let all = config(&["--refine-scope", "all", "--linear", "2"], Preset::Pscm);
+        assert_eq!(all.refine.as_ref().unwrap().scope, RefineScope::All);
+        assert_eq!(all.linear.as_ref().map(|l| l.lags), Some(2));
+        // Everything else is common to both presets.
+        assert_eq!(
+            Config {
+                linear: None,
+                refine: None,
+                ..pscm
+            },
+            paper
+        );
+    }
 }

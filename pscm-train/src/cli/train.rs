@@ -9,6 +9,7 @@ use anyhow::Result;
 use clap::Args;
 use pscm_train::eval::protocol::{Protocol, test_variance};
 use pscm_train::eval::report::{ModelScore, Report};
+use pscm_train::fit::config::Preset;
 use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::tune::restarts;
 use std::path::PathBuf;
@@ -30,6 +31,12 @@ pub struct TrainArgs {
     allow_overlap: bool,
     #[command(flatten)]
     hyper: HyperArgs,
+    /// The values of the settings left out: `pscm` (a linear path of 5 lags and 300 epochs
+    /// of refinement of the whole filter but its frequencies: the most accurate defaults
+    /// found, docs/ACCURACY.md) or `paper` (the paper's PSCM: no linear path, no
+    /// refinement).
+    #[arg(long, value_enum, default_value_t = Preset::Pscm)]
+    preset: Preset,
     #[command(flatten)]
     seed: SeedArgs,
     /// Output folder for the model.
@@ -41,7 +48,7 @@ pub struct TrainArgs {
 
 /// Runs `train`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    let cfg = a.hyper.config(a.seed.seed)?;
+    let cfg = a.hyper.config_with(a.seed.seed, a.preset)?;
     let restarts = a.seed.restarts;
     let mut names = MODEL_FILES.to_vec();
     if restarts > 1 {

@@ -280,10 +280,11 @@ fn phase_name(p: Phase) -> String {
     }
 }
 
-/// The searched settings of `c` as the `train` flags that give the same model.
+/// The searched settings of `c` as the `train` flags that give the same model (from the
+/// paper's preset, so that what `c` leaves out stays out).
 pub fn settings(c: &Config) -> String {
     let mut s = format!(
-        "--past {} --num-freqs {} --p {} --lambda {} --lambda-filter {} --bandwidth-percentile {} --method {}",
+        "--preset paper --past {} --num-freqs {} --p {} --lambda {} --lambda-filter {} --bandwidth-percentile {} --method {}",
         c.past,
         c.num_freqs,
         c.p,
@@ -301,10 +302,25 @@ pub fn settings(c: &Config) -> String {
     if c.history_linear {
         s.push_str(" --history-linear");
     }
+    if c.orthogonal_features {
+        s.push_str(" --orthogonal-features");
+    }
+    if let Some(l) = &c.linear {
+        s.push_str(&format!(
+            " --linear {} --linear-lambda {}",
+            l.lags, l.lambda
+        ));
+    }
     if let Some(r) = &c.refine {
         s.push_str(&format!(
-            " --refine {} --learning-rate {} --weight-decay {} --batch {} --patience {} --max-halvings {}",
-            r.iterations, r.learning_rate, r.weight_decay, r.batch, r.patience, r.max_halvings
+            " --refine {} --learning-rate {} --weight-decay {} --batch {} --patience {} --max-halvings {} --refine-scope {}",
+            r.iterations,
+            r.learning_rate,
+            r.weight_decay,
+            r.batch,
+            r.patience,
+            r.max_halvings,
+            format!("{:?}", r.scope).to_lowercase()
         ));
     }
     s

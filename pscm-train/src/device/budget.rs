@@ -3,7 +3,7 @@
 
 use super::counted::{Counted, OpCounts, counts};
 use super::profiles::Profile;
-use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
+use pscm_core::filter::{HOST_HISTORY_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{Error, State, Storage, blob};
 use serde::Serialize;
 
@@ -37,10 +37,13 @@ fn regenerated(t: &pscm_core::Tensor<'_>) -> u64 {
     }
 }
 
-/// RAM of a loaded model in precision `S`: `size_of::<S>()·(P + W) + size_of::<usize>()`.
+/// RAM of a loaded model in precision `S`: `size_of::<S>()·(P + W + H) + size_of::<usize>()`
+/// (H the linear path's history, 0 without one).
 pub fn ram_needed<S>(model: &pscm_core::ModelRef<'_>) -> usize {
     let d = model.dims();
-    std::mem::size_of::<S>() * (d.max_vector() + d.step_scratch()) + std::mem::size_of::<usize>()
+    let history = pscm_core::linear::model_history_len(model);
+    std::mem::size_of::<S>() * (d.max_vector() + d.step_scratch() + history)
+        + std::mem::size_of::<usize>()
 }
 
 /// Counts one step (from q_0, the observation at the training mean — a model of increments
@@ -50,8 +53,9 @@ pub fn budget(blob_bytes: &[u8]) -> Result<Budget, Error> {
     let model = blob::load(blob_bytes)?;
     let d = model.dims();
     let p = *model.parts();
-    let mut state: Box<State<Counted, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>> =
-        Box::new(State::initial(&model)?);
+    let mut state: Box<
+        State<Counted, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>,
+    > = Box::new(State::initial(&model)?);
     let input: Vec<Counted> = (0..d.d_o)
         .map(|i| match p.increments {
             true => Counted(0.0),

@@ -6,7 +6,7 @@ use crate::control::agent::{AgentEnvironment, DevicePolicy};
 use crate::fit::features::FeatureMap;
 use crate::fit::model::Model;
 use pscm_core::blob::{
-    self, EnvironmentWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
+    self, EnvironmentWire, LinearWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
 };
 use pscm_core::{Error, ModelRef};
 
@@ -186,6 +186,14 @@ fn encode_blob(
     regenerate: bool,
 ) -> Result<Vec<u8>, Error> {
     let d = model.dims;
+    if regenerate && model.has_trained_freqs() {
+        // Refined or orthogonal frequencies are not the seed's Gaussian draws: a device
+        // regenerating them would run another model (`pscm-train export` says so in words
+        // before it gets here).
+        return Err(Error::InvalidParameter {
+            name: "regenerate_features (the frequencies are not the seed's draws: store them)",
+        });
+    }
     let maps: Vec<MapBytes> = [&model.obs_map, &model.act_map, &model.fut_act_map]
         .iter()
         .map(|m| map_bytes(m, kind, regenerate))
@@ -213,7 +221,7 @@ fn encode_blob(
     .map(|x| x as u32);
     let payload = Payload {
         dims,
-        lambda: model.config.lambda_filter,
+        lambda: model.lambda_filter(),
         state_norm_clamp: model.config.state_norm_clamp,
         seed: model.obs_map.seed,
         obs_map: map_wire(&model.obs_map, &maps[0]),
@@ -265,11 +273,21 @@ fn encode_blob(
     let bound = bound
         + policy_bytes.as_ref().map_or(0, |(b, _)| b.len() + 64)
         + environment.map_or(0, |e| e.name.len() + observe.len() + 16);
+    // The linear path is few weights, kept in f32 whatever the weight type (BLOB.md).
+    let linear_bytes = model
+        .linear
+        .as_ref()
+        .map(|l| (l.lags as u32, f32_bytes(&l.w)));
+    let linear_wire = linear_bytes
+        .as_ref()
+        .map(|(lags, w)| LinearWire { lags: *lags, w });
+    let bound = bound + linear_bytes.as_ref().map_or(0, |(_, w)| w.len() + 16);
     let mut out = vec![0u8; bound];
     let n = blob::encode(
         &payload,
         policy_wire.as_ref(),
         environment_wire.as_ref(),
+        linear_wire.as_ref(),
         kind,
         regenerate,
         model.config.increments,
@@ -288,11 +306,22 @@ pub struct Footprint {
     pub state: usize,
     /// Bytes of the step scratch (`4·step_scratch`).
     pub scratch: usize,
-    /// Bytes of the smallest `State<f32, P, W>` that holds the model (`P` = largest
-    /// feature/state dimension, `W` = step scratch, plus the length field).
+    /// Bytes of the smallest `State<f32, P, W, H>` that holds the model (`P` = largest
+    /// feature/state dimension, `W` = step scratch, `H` = the linear path's history, plus the
+    /// length field).
     pub state_struct: usize,
     /// Stack the core adds during a step or forecast (standardised input and one P-vector).
     pub stack: usize,
+}
+
+/// The smallest f32 state type that holds `model`, as firmware names it:
+/// `State<f32, P, W>`, or `State<f32, P, W, H>` for a model with a linear path.
+pub fn state_type(model: &ModelRef<'_>) -> String {
+    let d = model.dims();
+    match pscm_core::linear::model_history_len(model) {
+        0 => format!("State<f32, {}, {}>", d.max_vector(), d.step_scratch()),
+        h => format!("State<f32, {}, {}, {h}>", d.max_vector(), d.step_scratch()),
+    }
 }
 
 impl Footprint {
@@ -304,7 +333,9 @@ impl Footprint {
             flash: blob_len,
             state: 4 * d.p,
             scratch: 4 * d.step_scratch(),
-            state_struct: 4 * (p_cap + d.step_scratch()) + std::mem::size_of::<usize>(),
+            state_struct: 4
+                * (p_cap + d.step_scratch() + pscm_core::linear::model_history_len(model))
+                + std::mem::size_of::<usize>(),
             stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT + p_cap),
         }
     }

@@ -9,7 +9,7 @@
 use crate::data::{Trajectory, observation_range};
 use crate::fit::config::BURN_IN;
 use crate::fit::model::Model;
-use pscm_core::filter::{HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
+use pscm_core::filter::{HOST_HISTORY_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{HostState, ModelRef, Real, State, forecast, step};
 
 /// Something that forecasts k steps along a trajectory.
@@ -201,7 +201,7 @@ pub fn coordinate_variance(test: &[&Trajectory], d_o: usize, c: usize) -> f64 {
 /// Filters `traj` with the core in precision `S` from q_0 and visits every forecast of the
 /// protocol (in f64): the one loop behind the reference and the device-path forecasters.
 /// A model of increments is fed Δo_t and its forecasts are summed onto o_{i−1}.
-fn core_forecasts<S: Real, const P: usize, const W: usize>(
+fn core_forecasts<S: Real, const P: usize, const W: usize, const H: usize>(
     core: &ModelRef<'_>,
     traj: &Trajectory,
     burn_in: usize,
@@ -227,7 +227,7 @@ fn core_forecasts<S: Real, const P: usize, const W: usize>(
         });
     }
     // Boxed: the host capacities make the state about 100 KB.
-    let mut state: Box<State<S, P, W>> = Box::new(State::initial(core).map_err(core_err(0))?);
+    let mut state: Box<State<S, P, W, H>> = Box::new(State::initial(core).map_err(core_err(0))?);
     let cast = |x: &[f64]| x.iter().map(|&v| S::from_f64(v)).collect::<Vec<S>>();
     let (raw, act) = (cast(&traj.obs), cast(&traj.act));
     let fed = increments.then(|| cast(&traj.increments(d.d_o).obs));
@@ -273,7 +273,7 @@ impl Forecaster for Model {
             step: 0,
             source,
         })?;
-        core_forecasts::<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
+        core_forecasts::<f64, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>(
             &core, traj, burn_in, visit,
         )
     }
@@ -291,6 +291,7 @@ type DeviceState = pscm_core::State<
     f32,
     { pscm_core::filter::HOST_STATE_CAPACITY },
     { pscm_core::filter::HOST_SCRATCH_CAPACITY },
+    { pscm_core::filter::HOST_HISTORY_CAPACITY },
 >;
 
 impl Forecaster for DeviceModel {
@@ -305,7 +306,7 @@ impl Forecaster for DeviceModel {
             step: 0,
             source,
         })?;
-        core_forecasts::<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY>(
+        core_forecasts::<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>(
             &core, traj, burn_in, visit,
         )
     }

@@ -8,6 +8,46 @@ use serde::{Deserialize, Serialize};
 /// i ≥ `BURN_IN`, and the refinement's loss skips the same steps by default.
 pub const BURN_IN: usize = 10;
 
+/// The values of the settings a user leaves out (`train --preset`): pscm's defaults, the
+/// best combination of the accuracy levers found on validation (docs/ACCURACY.md), or the
+/// paper's settings. Both share every other default (L = 20, k = 10, D = 1000, p = 20,
+/// λ = 1e-3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// A linear path of 5 lags beside the state, and 300 epochs of refinement of the whole
+    /// filter but its frequencies (`--linear 5 --refine 300 --refine-scope filter`).
+    Pscm,
+    /// The paper's PSCM: no linear path, no refinement.
+    Paper,
+}
+
+impl Preset {
+    /// Lags of the linear path (0: none).
+    pub fn linear_lags(self) -> usize {
+        match self {
+            Preset::Pscm => 5,
+            Preset::Paper => 0,
+        }
+    }
+
+    /// Epochs of refinement (0: none).
+    pub fn refine_epochs(self) -> usize {
+        match self {
+            Preset::Pscm => 300,
+            Preset::Paper => 0,
+        }
+    }
+
+    /// What the refinement moves.
+    pub fn refine_scope(self) -> RefineScope {
+        match self {
+            Preset::Pscm => RefineScope::Filter,
+            Preset::Paper => RefineScope::Weights,
+        }
+    }
+}
+
 /// Which stage-1 regression estimates the conditional operators (ALGORITHM.md §3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -71,10 +111,31 @@ pub struct Config {
     /// on a device. Omitted from `config.json` when off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub history_linear: bool,
+    /// Orthogonal random features (blocks of orthogonal directions with Gaussian lengths,
+    /// [`crate::fit::features::orthogonal_frequencies`]) instead of i.i.d. Gaussian
+    /// frequencies: the kernel estimate's variance is lower for the same D. A device cannot
+    /// regenerate them (the blob stores them). Omitted from `config.json` when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub orthogonal_features: bool,
+    /// The linear path beside the state ([`pscm_core::linear`]), if any: fitted first, the
+    /// horizon predictor then fitted on what it leaves (omitted from `config.json` when
+    /// absent, so other models keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear: Option<LinearConfig>,
     /// Local refinement by BPTT after the two-stage regression, if any (omitted from
     /// `config.json` when absent, so unrefined models keep their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refine: Option<RefineConfig>,
+}
+
+/// Settings of the linear path (`--linear L`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinearConfig {
+    /// Lags L: the last L (observation, action) pairs are regressors.
+    pub lags: usize,
+    /// Ridge λ of its regression (standardised units).
+    pub lambda: f64,
 }
 
 impl Default for Config {
@@ -96,6 +157,8 @@ impl Default for Config {
             seed: 0,
             increments: false,
             history_linear: false,
+            orthogonal_features: false,
+            linear: None,
             refine: None,
         }
     }
@@ -135,6 +198,33 @@ pub struct RefineConfig {
     pub horizon_weight_power: f64,
     /// Seed of the mini-batch order.
     pub seed: u64,
+    /// Which parameters the refinement moves (omitted from `config.json` at the default,
+    /// [`RefineScope::Weights`], so earlier models keep their bytes).
+    #[serde(default, skip_serializing_if = "RefineScope::is_weights")]
+    pub scope: RefineScope,
+}
+
+/// Which parameters a refinement moves (`--refine-scope`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum RefineScope {
+    /// W_ex, W_oo, W_h, q_0 (and the linear path's W_lin): the paper's refinement.
+    #[default]
+    Weights,
+    /// Also every projection the filter and forecast use — U_ξa, U_oo, U_ξo, U_st and the
+    /// projections of φ_o, φ_a, φ_fa — and the kernel-Bayes-rule regulariser (through its
+    /// logarithm). The frequencies stay the seed's, so `export --regenerate-features` holds.
+    Filter,
+    /// Also the frequencies of φ_o, φ_a and φ_fa: the whole filter. The device can no
+    /// longer regenerate them from the seed; the blob stores them.
+    All,
+}
+
+impl RefineScope {
+    /// The default scope (for `skip_serializing_if`).
+    pub fn is_weights(&self) -> bool {
+        *self == RefineScope::Weights
+    }
 }
 
 impl Default for RefineConfig {
@@ -153,6 +243,7 @@ impl Default for RefineConfig {
             weight_decay: 0.0,
             horizon_weight_power: 0.0,
             seed: 0,
+            scope: RefineScope::Weights,
         }
     }
 }
@@ -230,6 +321,22 @@ impl Config {
                 self.bandwidth_percentile.to_string(),
                 "must be in (0, 100]",
             );
+        }
+        if let Some(l) = &self.linear {
+            if l.lags == 0 || l.lags > pscm_core::linear::MAX_LAGS {
+                return fail(
+                    "linear.lags",
+                    l.lags.to_string(),
+                    "must be in 1..=256 (the lags a blob's linear path may have)",
+                );
+            }
+            if !(l.lambda > 0.0 && l.lambda.is_finite()) {
+                return fail(
+                    "linear.lambda",
+                    l.lambda.to_string(),
+                    "must be a positive finite number",
+                );
+            }
         }
         if let Some(r) = &self.refine {
             if !(r.learning_rate > 0.0 && r.learning_rate.is_finite()) {

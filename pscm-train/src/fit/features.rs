@@ -27,6 +27,9 @@ pub struct FeatureConfig {
     pub rsvd: RsvdConfig,
     /// Model seed.
     pub seed: u64,
+    /// Orthogonal random features ([`orthogonal_frequencies`]) instead of i.i.d. Gaussian
+    /// frequencies.
+    pub orthogonal: bool,
 }
 
 /// Largest `z` matrix (bytes) kept in memory across the passes of the randomised SVD;
@@ -55,11 +58,19 @@ pub struct FeatureMap {
     /// Frequencies `D×d` row-major (already divided by σ); regenerated from seed, not stored.
     #[serde(skip)]
     pub freqs: Vec<f64>,
+    /// Frequencies a refinement moved away from the seed's (`--refine-scope all`): stored in
+    /// `model.json`, and what [`FeatureMap::regenerate`] restores. Omitted when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trained_freqs: Option<Vec<f64>>,
     /// `z` also holds the linear features `s/√d` after the cos and sin blocks (kernel
     /// Gaussian + linear; `proj` is then `(2D+d)×p`). Only the history map, which the core
     /// never runs, is fitted so; omitted from JSON when off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub linear: bool,
+    /// The frequencies are orthogonal random features ([`orthogonal_frequencies`]), which a
+    /// device cannot regenerate (it draws i.i.d. Gaussians); omitted from JSON when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub orthogonal: bool,
 }
 
 /// Frequencies `ω_{j,i} = n_{j·d+i}/σ`, `n` the core's portable standard normals.
@@ -68,6 +79,64 @@ pub fn frequencies(seed: u64, stream: u64, d: usize, num_freqs: usize, sigma: f6
         .map(|idx| standard_normal(seed, stream, idx as u64) / sigma)
         .collect()
 }
+
+/// Orthogonal random features (Yu et al., NIPS 2016; Choromanski et al., ICLR 2018): the
+/// frequencies in blocks of `d`, each block the Gram–Schmidt orthonormalisation of a `d×d`
+/// matrix of the core's portable normals (block b: indices `b·d²..(b+1)·d²` of the stream),
+/// row r scaled by the norm of an independent normal `d`-vector (the same indices of the
+/// stream `stream ^ 0x0C41_0000`), so each row has a Gaussian vector's length, divided by σ.
+/// Rows within a block are orthogonal: the kernel estimate's variance falls below i.i.d.
+/// frequencies' for the same D. With d = 1 every row is `±|n|/σ`, Gaussian in distribution.
+pub fn orthogonal_frequencies(
+    seed: u64,
+    stream: u64,
+    d: usize,
+    num_freqs: usize,
+    sigma: f64,
+) -> Vec<f64> {
+    let mut out = Vec::with_capacity(num_freqs * d);
+    let blocks = num_freqs.div_ceil(d.max(1));
+    for b in 0..blocks {
+        let base = (b * d * d) as u64;
+        let normal = |i: usize| standard_normal(seed, stream, base + i as u64);
+        let mut q: Vec<Vec<f64>> = Vec::with_capacity(d);
+        for r in 0..d {
+            let raw: Vec<f64> = (0..d).map(|c| normal(r * d + c)).collect();
+            // Modified Gram–Schmidt against the rows before: v ← v − (v·q_i)q_i.
+            let mut v = raw.clone();
+            for prev in &q {
+                let dot: f64 = v.iter().zip(prev).map(|(a, b)| a * b).sum();
+                v.iter_mut().zip(prev).for_each(|(x, p)| *x -= dot * p);
+            }
+            let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            // A draw in the span of the rows before has probability 0; keep it Gaussian then.
+            let unit: Vec<f64> = if norm > 1e-12 {
+                v.iter().map(|x| x / norm).collect()
+            } else {
+                let n = raw.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-300);
+                raw.iter().map(|x| x / n).collect()
+            };
+            q.push(unit);
+        }
+        for (r, row) in q.iter().enumerate() {
+            if out.len() == num_freqs * d {
+                break;
+            }
+            let chi = (0..d)
+                .map(|c| {
+                    standard_normal(seed, stream ^ CHI_STREAM, base + (r * d + c) as u64).powi(2)
+                })
+                .sum::<f64>()
+                .sqrt();
+            out.extend(row.iter().map(|x| x * chi / sigma));
+        }
+    }
+    out
+}
+
+/// Stream offset of the row lengths of [`orthogonal_frequencies`] (independent of the
+/// directions' draws).
+const CHI_STREAM: u64 = 0x0C41_0000;
 
 /// σ = sqrt(percentile of pairwise squared distances) over at most `max_rows` random rows.
 pub fn bandwidth(x: MatRef<'_, f64>, percentile: f64, max_rows: usize, seed: u64) -> f64 {
@@ -140,7 +209,12 @@ impl FeatureMap {
             cfg.bandwidth_rows,
             cfg.seed ^ (stream << 32) ^ 0xB1,
         );
-        let freqs = frequencies(cfg.seed, stream, d, cfg.num_freqs, sigma);
+        let draw = if cfg.orthogonal {
+            orthogonal_frequencies
+        } else {
+            frequencies
+        };
+        let freqs = draw(cfg.seed, stream, d, cfg.num_freqs, sigma);
         let mut map = FeatureMap {
             seed: cfg.seed,
             stream,
@@ -151,7 +225,9 @@ impl FeatureMap {
             out_dim: 0,
             proj: Vec::new(),
             freqs,
+            trained_freqs: None,
             linear,
+            orthogonal: cfg.orthogonal,
         };
         // z(x) is recomputed on every pass of the randomised SVD unless it fits the cache.
         let n = x.nrows();
@@ -182,15 +258,30 @@ impl FeatureMap {
         2 * self.num_freqs + if self.linear { self.input_dim() } else { 0 }
     }
 
-    /// Regenerates the frequencies after deserialisation.
+    /// Regenerates the frequencies after deserialisation (the trained ones, if a refinement
+    /// moved them).
     pub fn regenerate(&mut self) {
-        self.freqs = frequencies(
-            self.seed,
-            self.stream,
-            self.input_dim(),
-            self.num_freqs,
-            self.sigma,
-        );
+        let draw = if self.orthogonal {
+            orthogonal_frequencies
+        } else {
+            frequencies
+        };
+        self.freqs = match &self.trained_freqs {
+            Some(f) => f.clone(),
+            None => draw(
+                self.seed,
+                self.stream,
+                self.input_dim(),
+                self.num_freqs,
+                self.sigma,
+            ),
+        };
+    }
+
+    /// Replaces the frequencies by refined ones, which `model.json` then keeps.
+    pub fn set_trained_freqs(&mut self, freqs: Vec<f64>) {
+        self.freqs.clone_from(&freqs);
+        self.trained_freqs = Some(freqs);
     }
 
     /// The unprojected features `z(s)` (`N×z_dim`) of standardised rows, chunk by chunk:
@@ -254,6 +345,7 @@ mod tests {
                 power_iters: 2,
             },
             seed: 9,
+            orthogonal: false,
         }
     }
 
@@ -338,5 +430,61 @@ mod tests {
         // Points 0, 1, 3 on a line: squared distances 1, 4, 9 → median 4 → σ = 2.
         let x = Mat::<f64>::from_fn(3, 1, |i, _| [0.0, 1.0, 3.0][i]);
         assert_eq!(bandwidth(x.as_ref(), 50.0, 10, 0), 2.0);
+    }
+
+    /// Orthogonal features: rows of a block orthogonal, each row's length the norm of its own
+    /// normal vector over σ, a last partial block cut at D, the same bits from the same seed;
+    /// and the kernel estimate of a pair at d = 10 closer to exp(−‖x−y‖²/2σ²) than i.i.d.
+    /// frequencies' over 200 seeds.
+    #[test]
+    fn orthogonal_frequencies_are_orthogonal_blocks_of_gaussian_lengths() {
+        let (d, nf, sigma) = (4, 10, 2.0);
+        let w = orthogonal_frequencies(5, 3, d, nf, sigma);
+        assert_eq!(w.len(), nf * d);
+        assert_eq!(w, orthogonal_frequencies(5, 3, d, nf, sigma));
+        let row = |j: usize| &w[j * d..(j + 1) * d];
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        for block in 0..2 {
+            for r in 0..d {
+                for q in 0..r {
+                    let (a, b) = (row(block * d + r), row(block * d + q));
+                    assert!(
+                        dot(a, b).abs() < 1e-12 * (1.0 + dot(a, a)),
+                        "{block} {r} {q}"
+                    );
+                }
+                let chi = (0..d)
+                    .map(|c| {
+                        standard_normal(5, 3 ^ CHI_STREAM, (block * d * d + r * d + c) as u64)
+                            .powi(2)
+                    })
+                    .sum::<f64>()
+                    .sqrt();
+                let len = dot(row(block * d + r), row(block * d + r)).sqrt();
+                assert!((len - chi / sigma).abs() < 1e-12, "{len} {chi}");
+            }
+        }
+        // Rows of different blocks are not orthogonal in general.
+        assert!(dot(row(0), row(4)).abs() > 1e-6);
+        // The kernel estimate k̂ = (1/D)Σ cos(ω_jᵀ(x − y)) against exp(−‖x−y‖²/2σ²).
+        let (d, nf) = (10, 20);
+        let delta: Vec<f64> = (0..d).map(|i| 0.3 * ((i as f64) * 0.7).sin()).collect();
+        let truth = (-dot(&delta, &delta) / 2.0).exp();
+        let mse = |draw: fn(u64, u64, usize, usize, f64) -> Vec<f64>| {
+            (0..200u64)
+                .map(|seed| {
+                    let w = draw(seed, 1, d, nf, 1.0);
+                    let k = (0..nf)
+                        .map(|j| dot(&w[j * d..(j + 1) * d], &delta).cos())
+                        .sum::<f64>()
+                        / nf as f64;
+                    (k - truth).powi(2)
+                })
+                .sum::<f64>()
+                / 200.0
+        };
+        let (iid, orf) = (mse(frequencies), mse(orthogonal_frequencies));
+        eprintln!("ORF {orf:.3e}, i.i.d. {iid:.3e}");
+        assert!(orf < 0.8 * iid, "ORF {orf:.3e}, i.i.d. {iid:.3e}");
     }
 }

@@ -5,11 +5,13 @@
 //! - [`windows`]: training windows (history, futures, shifts) and standardisation;
 //! - [`features`]: random Fourier feature maps compressed by randomised SVD;
 //! - [`stage1`]: the per-sample conditional operators regressed on history;
+//! - [`linear`]: the linear path beside the state, fitted before the horizon predictor;
 //! - [`two_stage`]: the whole fit, stage 1 → state projection → stage 2 → horizon predictor;
 //! - [`model`]: the fitted model as the host keeps it (`model.json`) and the core views it.
 
 pub mod config;
 pub mod features;
+pub mod linear;
 pub mod model;
 pub mod stage1;
 pub mod two_stage;

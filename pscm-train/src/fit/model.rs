@@ -3,6 +3,7 @@
 
 use crate::fit::config::Config;
 use crate::fit::features::FeatureMap;
+use pscm_core::linear::LinearRef;
 use pscm_core::model::ModelParts;
 use pscm_core::{Dims, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
@@ -91,6 +92,24 @@ pub struct Model {
     /// `obs_min`/`obs_max`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub level_range: Option<(Vec<f64>, Vec<f64>)>,
+    /// The linear path beside the state ([`pscm_core::linear`]), if the model has one
+    /// (omitted from `model.json` otherwise, so other models keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear: Option<LinearPath>,
+    /// The filter's regulariser λ as a refinement of scope `filter` or `all` left it (the
+    /// configured `lambda_filter` otherwise; omitted from `model.json` then).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refined_lambda_filter: Option<f64>,
+}
+
+/// The linear path of a model: `ô_std += W_linᵀ x_t` of the last `lags` standardised
+/// (observation, action) pairs, the standardised planned actions and a constant.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LinearPath {
+    /// Lags `L`.
+    pub lags: usize,
+    /// `W_lin` (`L·(d_o+d_a) + k·d_a + 1 × k·d_o`), row-major.
+    pub w: Vec<f64>,
 }
 
 /// Failure to read or use a model file.
@@ -133,7 +152,7 @@ impl Model {
         let d = self.dims;
         ModelRef::new(ModelParts {
             dims: d.into(),
-            lambda: self.config.lambda_filter,
+            lambda: self.lambda_filter(),
             state_norm_clamp: self.config.state_norm_clamp,
             increments: self.config.increments,
             obs_map: self.obs_map.as_core(),
@@ -151,8 +170,27 @@ impl Model {
             obs_scale: Tensor::vector(&self.obs_scale),
             obs_min: Tensor::vector(&self.obs_min),
             obs_max: Tensor::vector(&self.obs_max),
+            linear: self.linear.as_ref().map(|l| LinearRef {
+                lags: l.lags,
+                w: matrix(&l.w, l.w.len() / (d.k * d.d_o).max(1)),
+            }),
             policy: None,
         })
+    }
+
+    /// The filter's kernel-Bayes-rule regulariser λ: the refined one, or the configured.
+    pub fn lambda_filter(&self) -> f64 {
+        self.refined_lambda_filter
+            .unwrap_or(self.config.lambda_filter)
+    }
+
+    /// Some frequencies are not the core's i.i.d. draws from the seed — refined
+    /// ([`crate::fit::config::RefineScope::All`]) or orthogonal — so a device cannot
+    /// regenerate them: the blob must store them.
+    pub fn has_trained_freqs(&self) -> bool {
+        [&self.obs_map, &self.act_map, &self.fut_act_map]
+            .iter()
+            .any(|m| m.trained_freqs.is_some() || m.orthogonal)
     }
 
     /// Training range `(min, max)` of the observations per coordinate: the clamp of the
@@ -190,6 +228,29 @@ impl Model {
             map.regenerate();
         }
         let d_o = m.dims.d_o;
+        if let Some(l) = m.refined_lambda_filter {
+            if !(l > 0.0 && l.is_finite()) {
+                return Err(ModelError::Parse {
+                    path: p,
+                    message: format!(
+                        "`refined_lambda_filter` = {l}: must be a positive finite number"
+                    ),
+                });
+            }
+        }
+        for map in [&m.obs_map, &m.act_map, &m.fut_act_map] {
+            let expected = map.num_freqs * map.input_dim();
+            if let Some(f) = map.trained_freqs.as_ref().filter(|f| f.len() != expected) {
+                return Err(ModelError::Parse {
+                    path: p,
+                    message: format!(
+                        "`trained_freqs` of the stream-{} map has {} values, expected D·d = {expected}",
+                        map.stream,
+                        f.len()
+                    ),
+                });
+            }
+        }
         match &m.level_range {
             None if m.config.increments => {
                 return Err(ModelError::Parse {

@@ -4,7 +4,8 @@
 use crate::data::{Trajectory, observation_range};
 use crate::fit::config::{Config, ConfigError};
 use crate::fit::features::{FeatureConfig, FeatureMap};
-use crate::fit::model::{DimsRecord, MODEL_FORMAT, Model};
+use crate::fit::linear::{self, Shape as LinearShape, Standardise};
+use crate::fit::model::{DimsRecord, LinearPath, MODEL_FORMAT, Model};
 use crate::fit::stage1::Stage1Op;
 use crate::fit::windows::{Standardizer, Windows};
 use crate::linalg::rows::{Rows, kron_into, row_of};
@@ -121,6 +122,7 @@ pub fn fit(
         bandwidth_rows: cfg.bandwidth_rows,
         rsvd,
         seed: cfg.seed,
+        orthogonal: cfg.orthogonal_features,
     };
     let inv = |s: &[f64]| s.iter().map(|x| 1.0 / x).collect::<Vec<f64>>();
     let repeat = |v: &[f64], n: usize| {
@@ -243,19 +245,61 @@ pub fn fit(
         .map(|j| (0..n).map(|t| q[(t, j)]).sum::<f64>() / n as f64)
         .collect();
 
-    // Horizon predictor W_h = W_h1·W_dec: W_h1 = ridge(q⊗ψa → ψo), W_dec = ridge(ψo → ō).
-    progress("horizon predictor");
     let qa_rows = Rows::from_fn(p * p_fa, n, |t, out| {
         kron_into(&row_of(&q, t), &row_of(&psi_a, t), out)
     });
-    let w_h1 = ridge(&qa_rows, &Rows::of(&psi_o), cfg.lambda, "W_h1")?;
-    let w_dec = ridge(
-        &Rows::of(&psi_o),
-        &Rows::of(&w.fut_obs),
-        cfg.lambda,
-        "W_dec",
-    )?;
-    let w_h = &w_h1 * &w_dec;
+    let (w_h, linear) = match &cfg.linear {
+        // Horizon predictor W_h = W_h1·W_dec: W_h1 = ridge(q⊗ψa → ψo), W_dec = ridge(ψo → ō).
+        None => {
+            progress("horizon predictor");
+            let w_h1 = ridge(&qa_rows, &Rows::of(&psi_o), cfg.lambda, "W_h1")?;
+            let w_dec = ridge(
+                &Rows::of(&psi_o),
+                &Rows::of(&w.fut_obs),
+                cfg.lambda,
+                "W_dec",
+            )?;
+            (&w_h1 * &w_dec, None)
+        }
+        // The linear path first, W_lin = ridge(x_t → ō); then the horizon predictor on what
+        // it leaves, W_h = ridge(q⊗ψa → ō − W_linᵀx).
+        Some(lin) => {
+            progress("linear path");
+            let shape = LinearShape {
+                d_o,
+                d_a,
+                k,
+                lags: lin.lags,
+            };
+            let history = lin.lags.saturating_mul(d_o + d_a);
+            if history > pscm_core::filter::HOST_HISTORY_CAPACITY {
+                return Err(LearnError::Config(ConfigError {
+                    field: "linear.lags",
+                    value: lin.lags.to_string(),
+                    expected: "too many for these dimensions: L·(d_o + d_a) must be at most 4096 (the host state's history capacity)",
+                }));
+            }
+            let z = Standardise {
+                obs: &obs_map,
+                act: &act_map,
+            };
+            let w_lin = linear::fit(shape, z, train, &w.index, &w.fut_obs, lin.lambda)?;
+            let left = linear::residuals(shape, z, train, &w.index, &w.fut_obs, &w_lin);
+            progress("horizon predictor");
+            let w_h = ridge(
+                &qa_rows,
+                &Rows::of(&left),
+                cfg.lambda,
+                "W_h on the residuals",
+            )?;
+            let path = LinearPath {
+                lags: lin.lags,
+                w: row_major(&w_lin),
+            };
+            check_finite("W_lin", &path.w)?;
+            (w_h, Some(path))
+        }
+    };
 
     // The range of what the filter took (Δo for a model of increments): the core's clamp.
     let (obs_min, obs_max) = observation_range(train, d_o);
@@ -293,6 +337,8 @@ pub fn fit(
         obs_min,
         obs_max,
         level_range,
+        linear,
+        refined_lambda_filter: None,
     };
     for (what, t) in [
         ("W_ex", &model.w_ex),

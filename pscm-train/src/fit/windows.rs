@@ -110,6 +110,8 @@ pub struct Windows {
     pub fut_obs_next: Mat<f64>,
     /// ā_{t+1}.
     pub fut_act_next: Mat<f64>,
+    /// The window of each row: (trajectory, t).
+    pub index: Vec<(usize, usize)>,
 }
 
 impl Windows {
@@ -166,6 +168,7 @@ impl Windows {
             fut_act: window(false, 0, k),
             fut_obs_next: window(true, 1, k),
             fut_act_next: window(false, 1, k),
+            index: idx,
         }
     }
 }

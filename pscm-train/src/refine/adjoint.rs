@@ -3,7 +3,7 @@
 //! (`d(G⁻¹) = −G⁻¹·dG·G⁻¹`), with an optional adjoint of the states from the caller (the
 //! policy's loss in RPSP). Checked against central finite differences.
 
-use super::tape::{Fixed, Params, Sequence, Tape, forward_step_into, zeroed};
+use super::tape::{Fixed, MapView, Params, Sequence, Tape, forward_step_into, zeroed};
 use crate::fit::config::RefineConfig;
 use crate::fit::model::Model;
 use pscm_core::linalg::cholesky_solve_in_place;
@@ -18,10 +18,17 @@ struct Reverse {
     g_coo: Vec<f64>,
     g_cvec: Vec<f64>,
     g_cxi: Vec<f64>,
+    /// ∂L/∂B (`p_ξa × p_fa`), for the refinement of the projections.
+    g_b: Vec<f64>,
+    /// ∂L/∂φa_t and ∂L/∂φo_t of the step (the projections' and maps' refinement).
+    g_phi_a: Vec<f64>,
+    g_phi_o: Vec<f64>,
 }
 
 /// Reverse of [`forward_step`]: given ∂L/∂q_{t+1}, accumulates ∂L/∂W_ex, ∂L/∂W_oo into `grad`
-/// and writes ∂L/∂q_t (the part through this step) into `g_q`.
+/// and writes ∂L/∂q_t (the part through this step) into `g_q`. When `grad` refines the
+/// projections ([`Params::refines_filter`]), also accumulates ∂L/∂U_st, ∂L/∂U_ξo, ∂L/∂U_oo,
+/// ∂L/∂U_ξa and ∂L/∂log λ, and writes ∂L/∂φa_t, ∂L/∂φo_t into `work.g_phi_a`, `work.g_phi_o`.
 #[allow(clippy::too_many_arguments)]
 fn backward_step(
     f: &Fixed<'_>,
@@ -36,6 +43,7 @@ fn backward_step(
 ) -> Result<(), pscm_core::Error> {
     let d = f.d;
     let n = d.p_o;
+    let full = grad.refines_filter();
     let Reverse {
         g_ac,
         g_a,
@@ -44,6 +52,9 @@ fn backward_step(
         g_coo,
         g_cvec,
         g_cxi,
+        g_b,
+        g_phi_a,
+        g_phi_o,
     } = work;
     // 6. gAC[i, j] = U_st[(i, j), :]·g;  gA = gAC·Cᵀ;  gC = Aᵀ·gAC
     zeroed(g_ac, d.p_fo * d.p_fa);
@@ -62,6 +73,30 @@ fn backward_step(
             g_a[i * d.p_xo + m] = acc;
         }
     }
+    if full {
+        // q' = U_stᵀ vec(A·C): ∂L/∂U_st[(i, j), s] += (A·C)[i, j]·g_s
+        for i in 0..d.p_fo {
+            for j in 0..d.p_fa {
+                let ac: f64 = (0..d.p_xo)
+                    .map(|m| tape.a[i * d.p_xo + m] * tape.c[m * d.p_fa + j])
+                    .sum();
+                let row = &mut grad.u_st[(i * d.p_fa + j) * d.p..(i * d.p_fa + j + 1) * d.p];
+                for (gw, &gs) in row.iter_mut().zip(g_next) {
+                    *gw += ac * gs;
+                }
+            }
+        }
+        // A[i, m] = Σ_j v_j·U_ξo[(i, j), m]: ∂L/∂U_ξo[(i, j), m] += v_j·gA[i, m]
+        for i in 0..d.p_fo {
+            for j in 0..n {
+                let vj = tape.v[j];
+                let row = &mut grad.u_xo[(i * n + j) * d.p_xo..(i * n + j + 1) * d.p_xo];
+                for (gw, &ga) in row.iter_mut().zip(&g_a[i * d.p_xo..(i + 1) * d.p_xo]) {
+                    *gw += vj * ga;
+                }
+            }
+        }
+    }
     // 5. gv_j = Σ_{i,m} gA[i, m]·U_ξo[(i, j), m]
     zeroed(g_r, n);
     for i in 0..d.p_fo {
@@ -75,6 +110,16 @@ fn backward_step(
     // 4. v = G⁻¹r: gr = G⁻¹gv; gG = −gr·vᵀ;  r = C_ooᵀφo: gC_oo += φo·grᵀ;
     //    G = C_ooᵀC_oo + λI: gC_oo += C_oo·(gG + gGᵀ)
     cholesky_solve_in_place(&tape.chol, n, g_r)?;
+    if full {
+        // dv = −G⁻¹·v·dλ: ∂L/∂λ = −grᵀv, and λ = e^ℓ: ∂L/∂ℓ = λ·∂L/∂λ
+        let g_lambda: f64 = -(0..n).map(|i| g_r[i] * tape.v[i]).sum::<f64>();
+        grad.log_lambda[0] += f.lambda * g_lambda;
+        // r = C_ooᵀφo: ∂L/∂φo_j = Σ_l C_oo[j, l]·gr_l
+        zeroed(g_phi_o, n);
+        for (j, x) in g_phi_o.iter_mut().enumerate() {
+            *x = (0..n).map(|l| tape.c_oo[j * n + l] * g_r[l]).sum();
+        }
+    }
     zeroed(g_coo, n * n);
     for j in 0..n {
         for l in 0..n {
@@ -94,6 +139,26 @@ fn backward_step(
         }
     }
     let n_oo = d.p_oo * d.p_a;
+    if full {
+        // C_oo = mat(U_oo·c): ∂L/∂U_oo[jl, r] += gC_oo[jl]·c_r
+        for (jl, &gx) in g_coo.iter().enumerate() {
+            let row = &mut grad.u_oo[jl * d.p_oo..(jl + 1) * d.p_oo];
+            for (gw, &cr) in row.iter_mut().zip(&tape.c_vec) {
+                *gw += gx * cr;
+            }
+        }
+        // c_r = Σ_{s,i} q_s·W_oo[s, (r, i)]·φa_i: ∂L/∂φa_i += Σ_{s,r} gc_r·q_s·W_oo[s, (r, i)]
+        zeroed(g_phi_a, d.p_a);
+        for s in 0..d.p {
+            let (qs, row) = (tape.q[s], &p.w_oo[s * n_oo..(s + 1) * n_oo]);
+            for r in 0..d.p_oo {
+                let f = g_cvec[r] * qs;
+                for i in 0..d.p_a {
+                    g_phi_a[i] += f * row[r * d.p_a + i];
+                }
+            }
+        }
+    }
     zeroed(g_q, d.p);
     for s in 0..d.p {
         let (qs, row) = (tape.q[s], &p.w_oo[s * n_oo..(s + 1) * n_oo]);
@@ -115,6 +180,33 @@ fn backward_step(
             g_cxi[m * d.p_xa + e] = (0..d.p_fa)
                 .map(|j| g_c[m * d.p_fa + j] * tape.b[e * d.p_fa + j])
                 .sum();
+        }
+    }
+    if full {
+        // C = C_ξ·B: gB[e, j] = Σ_m C_ξ[m, e]·gC[m, j]; B[e, j] = Σ_i φa_i·U_ξa[(i, j), e]:
+        // ∂L/∂U_ξa[(i, j), e] += φa_i·gB[e, j], ∂L/∂φa_i += Σ_{j,e} gB[e, j]·U_ξa[(i, j), e]
+        zeroed(g_b, d.p_xa * d.p_fa);
+        for m in 0..d.p_xo {
+            for e in 0..d.p_xa {
+                let w = tape.c_xi[m * d.p_xa + e];
+                for j in 0..d.p_fa {
+                    g_b[e * d.p_fa + j] += w * g_c[m * d.p_fa + j];
+                }
+            }
+        }
+        for i in 0..d.p_a {
+            for j in 0..d.p_fa {
+                let at = (i * d.p_fa + j) * d.p_xa;
+                let row = &f.u_xa[at..at + d.p_xa];
+                let grow = &mut grad.u_xa[at..at + d.p_xa];
+                let mut acc = 0.0;
+                for e in 0..d.p_xa {
+                    let gb = g_b[e * d.p_fa + j];
+                    grow[e] += phi_a[i] * gb;
+                    acc += gb * row[e];
+                }
+                g_phi_a[i] += acc;
+            }
         }
     }
     let n_ex = d.p_xo * d.p_xa;
@@ -158,9 +250,16 @@ pub fn loss_and_grad_with_state_adjoint(
     mut grad: Option<&mut Params>,
     state_adjoint: Option<&[&[f64]]>,
 ) -> Result<f64, pscm_core::Error> {
-    let f = Fixed::of(m, cfg);
+    let f = Fixed::with(m, cfg, Some(p));
     let d = f.d;
+    // A refinement of the maps recomputes the features from the standardised inputs.
+    let maps = MapView::of(m, p);
+    let full = p.refines_filter();
+    let (mut feat_a, mut feat_o, mut feat_psi) = (Vec::new(), Vec::new(), Vec::new());
+    let mut g_psi = vec![0.0; d.p_fa];
     let (k, p_fa, n_out) = (d.k, d.p_fa, d.k * d.d_o);
+    // Regressors of the linear path per step (0 without one).
+    let n_lin = p.w_lin.len() / n_out.max(1);
     let windows: usize = seqs
         .iter()
         .map(|s| (cfg.burn_in..=s.len.saturating_sub(k)).count())
@@ -178,6 +277,34 @@ pub fn loss_and_grad_with_state_adjoint(
     let (mut g_yhat, mut has_window): (Vec<f64>, Vec<bool>) = (Vec::new(), Vec::new());
     for (index, s) in seqs.iter().enumerate() {
         let adjoint = state_adjoint.and_then(|a| a.get(index).copied());
+        if full {
+            zeroed(&mut feat_a, s.len * d.p_a);
+            zeroed(&mut feat_o, s.len * d.p_o);
+            zeroed(&mut feat_psi, s.len * p_fa);
+            let n_fa = d.k * d.d_a;
+            for t in 0..s.len {
+                let [mo, ma, mf] = maps;
+                ma.forward(
+                    &s.s_a[t * d.d_a..(t + 1) * d.d_a],
+                    &mut feat_a[t * d.p_a..(t + 1) * d.p_a],
+                );
+                mo.forward(
+                    &s.s_o[t * d.d_o..(t + 1) * d.d_o],
+                    &mut feat_o[t * d.p_o..(t + 1) * d.p_o],
+                );
+                if t + k <= s.len {
+                    mf.forward(
+                        &s.s_fa[t * n_fa..(t + 1) * n_fa],
+                        &mut feat_psi[t * p_fa..(t + 1) * p_fa],
+                    );
+                }
+            }
+        }
+        let (phi_a_all, phi_o_all, psi_all): (&[f64], &[f64], &[f64]) = if full {
+            (&feat_a, &feat_o, &feat_psi)
+        } else {
+            (&s.phi_a, &s.phi_o, &s.psi_a)
+        };
         let mut q = p.q0.clone();
         zeroed(&mut g_yhat, s.len * n_out);
         has_window.clear();
@@ -189,7 +316,7 @@ pub fn loss_and_grad_with_state_adjoint(
         for t in 0..s.len {
             if t >= cfg.burn_in && t + k <= s.len {
                 // ŷ = W_hᵀ(q ⊗ ψa_t)
-                let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
+                let psi = &psi_all[t * p_fa..(t + 1) * p_fa];
                 y.iter_mut().for_each(|v| *v = 0.0);
                 for (si, &qs) in q.iter().enumerate() {
                     for (j, &pa) in psi.iter().enumerate() {
@@ -198,6 +325,14 @@ pub fn loss_and_grad_with_state_adjoint(
                         for c in 0..n_out {
                             y[c] += x * row[c];
                         }
+                    }
+                }
+                // ŷ += W_linᵀ x_t, the linear path's part
+                let x_lin = &s.lin_x[t * n_lin..(t + 1) * n_lin];
+                for (r, &x) in x_lin.iter().enumerate() {
+                    let row = &p.w_lin[r * n_out..(r + 1) * n_out];
+                    for c in 0..n_out {
+                        y[c] += x * row[c];
                     }
                 }
                 let target = &s.target[t * n_out..(t + 1) * n_out];
@@ -232,8 +367,8 @@ pub fn loss_and_grad_with_state_adjoint(
                 &f,
                 p,
                 &q,
-                &s.phi_a[t * d.p_a..(t + 1) * d.p_a],
-                &s.phi_o[t * d.p_o..(t + 1) * d.p_o],
+                &phi_a_all[t * d.p_a..(t + 1) * d.p_a],
+                &phi_o_all[t * d.p_o..(t + 1) * d.p_o],
                 tape,
                 &mut c_vec,
                 &mut next,
@@ -250,8 +385,8 @@ pub fn loss_and_grad_with_state_adjoint(
         zeroed(&mut g_q, d.p);
         for t in (0..s.len).rev() {
             // q_{t+1} = f(q_t): the incoming g_q is ∂L/∂q_{t+1}.
-            let phi_a = &s.phi_a[t * d.p_a..(t + 1) * d.p_a];
-            let phi_o = &s.phi_o[t * d.p_o..(t + 1) * d.p_o];
+            let phi_a = &phi_a_all[t * d.p_a..(t + 1) * d.p_a];
+            let phi_o = &phi_o_all[t * d.p_o..(t + 1) * d.p_o];
             backward_step(
                 &f,
                 p,
@@ -267,7 +402,8 @@ pub fn loss_and_grad_with_state_adjoint(
             if has_window[t] {
                 let gy = &g_yhat[t * n_out..(t + 1) * n_out];
                 let q_t = &tapes[t].q;
-                let psi = &s.psi_a[t * p_fa..(t + 1) * p_fa];
+                let psi = &psi_all[t * p_fa..(t + 1) * p_fa];
+                g_psi.iter_mut().for_each(|x| *x = 0.0);
                 for (si, &qs) in q_t.iter().enumerate() {
                     for (j, &pa) in psi.iter().enumerate() {
                         let base = (si * p_fa + j) * n_out;
@@ -277,8 +413,43 @@ pub fn loss_and_grad_with_state_adjoint(
                             acc += p.w_h[base + c] * gy[c];
                         }
                         g_prev[si] += pa * acc;
+                        // ŷ = W_hᵀ(q⊗ψa): ∂L/∂ψa_j = Σ_s q_s·W_h[(s, j), :]·gy
+                        g_psi[j] += qs * acc;
                     }
                 }
+                if full {
+                    let n_fa = d.k * d.d_a;
+                    let [_, _, mf] = maps;
+                    mf.backward(
+                        &s.s_fa[t * n_fa..(t + 1) * n_fa],
+                        &g_psi,
+                        &mut g.fa_freqs,
+                        &mut g.fa_proj,
+                    );
+                }
+                // ∂L/∂W_lin[r, :] += x_r·∂L/∂ŷ
+                let x_lin = &s.lin_x[t * n_lin..(t + 1) * n_lin];
+                for (r, &x) in x_lin.iter().enumerate() {
+                    for (gw, &gc) in g.w_lin[r * n_out..(r + 1) * n_out].iter_mut().zip(gy) {
+                        *gw += x * gc;
+                    }
+                }
+            }
+            if full {
+                // The filter's features of step t: ∂L/∂φa_t, ∂L/∂φo_t into their maps.
+                let [mo, ma, _] = maps;
+                ma.backward(
+                    &s.s_a[t * d.d_a..(t + 1) * d.d_a],
+                    &reverse.g_phi_a,
+                    &mut g.act_freqs,
+                    &mut g.act_proj,
+                );
+                mo.backward(
+                    &s.s_o[t * d.d_o..(t + 1) * d.d_o],
+                    &reverse.g_phi_o,
+                    &mut g.obs_freqs,
+                    &mut g.obs_proj,
+                );
             }
             // The caller's ∂L_x/∂q_t.
             if let Some(row) = adjoint.and_then(|a| a.get(t * d.p..(t + 1) * d.p)) {
@@ -302,15 +473,25 @@ pub fn loss_and_grad_with_state_adjoint(
 mod tests {
     use super::*;
     use crate::refine::fixture::small;
-    use crate::refine::tape::forward_step;
+    use crate::refine::tape::{BLOCK_NAMES, forward_step};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     /// Central finite differences against the analytic gradient, per parameter block.
     #[test]
     fn gradient_matches_finite_differences_per_block() {
-        // Seed 3 also weighs the horizons (α = 1.5); seed 7 is a model of increments.
-        for (seed, power) in [(2, 0.0), (3, 1.5), (6, 0.5)] {
+        // Seed 3 also weighs the horizons (α = 1.5); seed 6 is a model of increments, seed 8
+        // has a linear path; the scope `all` checks every projection, λ and frequency too.
+        use crate::fit::config::RefineScope;
+        for (seed, power, scope) in [
+            (2, 0.0, RefineScope::Weights),
+            (3, 1.5, RefineScope::Weights),
+            (6, 0.5, RefineScope::Weights),
+            (8, 0.0, RefineScope::Weights),
+            (2, 0.0, RefineScope::All),
+            (6, 0.5, RefineScope::All),
+            (8, 0.0, RefineScope::All),
+        ] {
             let (m, trajs) = small(seed);
             let seqs: Vec<Sequence> = trajs
                 .iter()
@@ -319,39 +500,50 @@ mod tests {
             let refs: Vec<&Sequence> = seqs.iter().collect();
             let cfg = RefineConfig {
                 // From t = 0 on, so that q_0's gradient is large enough to check.
-                burn_in: if m.config.increments { 0 } else { 2 },
+                burn_in: if m.config.increments || m.linear.is_some() {
+                    0
+                } else {
+                    2
+                },
                 horizon_weight_power: power,
                 ..RefineConfig::default()
             };
-            let p = Params::of(&m);
+            let p = Params::of_scope(&m, scope);
+            // The linear path leaves the other blocks gradients of 1e-4…1e-3, where differences
+            // of step 1e-5 round off to 1e-5 relative (measured: the error falls as the step
+            // grows to 1e-3): the larger step there.
+            let step = if seed == 8 { 1e-3 } else { 1e-5 };
             let mut g = p.zeros_like();
             loss_and_grad(&m, &p, &refs, &cfg, Some(&mut g)).unwrap();
-            let names = ["W_ex", "W_oo", "W_h", "q0"];
-            for b in 0..4 {
+            assert_eq!(seed == 8, !p.w_lin.is_empty());
+            assert_eq!(scope == RefineScope::All, !p.fa_freqs.is_empty());
+            for (b, name) in BLOCK_NAMES.iter().enumerate() {
                 let n = p.blocks()[b].len();
+                if n == 0 {
+                    continue;
+                }
                 let (mut diff2, mut norm2) = (0.0, 0.0);
                 for i in 0..n {
-                    let h = 1e-5 * p.blocks()[b][i].abs().max(1e-2);
-                    let mut plus = p.clone();
-                    plus.blocks_mut()[b][i] += h;
-                    let mut minus = p.clone();
-                    minus.blocks_mut()[b][i] -= h;
-                    let fd = (loss_and_grad(&m, &plus, &refs, &cfg, None).unwrap()
-                        - loss_and_grad(&m, &minus, &refs, &cfg, None).unwrap())
-                        / (2.0 * h);
+                    let h = step * p.blocks()[b][i].abs().max(1e-2);
+                    let at = |delta: f64| {
+                        let mut q = p.clone();
+                        q.blocks_mut()[b][i] += delta;
+                        loss_and_grad(&m, &q, &refs, &cfg, None).unwrap()
+                    };
+                    // Fourth-order central differences: truncation O(h⁴) lets the larger
+                    // step keep round-off down.
+                    let fd = (8.0 * (at(h) - at(-h)) - (at(2.0 * h) - at(-2.0 * h))) / (12.0 * h);
                     diff2 += (fd - g.blocks()[b][i]).powi(2);
                     norm2 += fd * fd;
                 }
                 let rel = (diff2 / norm2).sqrt();
                 eprintln!(
-                    "gradient check seed {seed} {}: relative error {rel:.2e} (|g| {:.2e})",
-                    names[b],
+                    "gradient check seed {seed} {scope:?} {name}: relative error {rel:.2e} (|g| {:.2e})",
                     norm2.sqrt()
                 );
                 assert!(
                     rel < 1e-6,
-                    "seed {seed} {}: relative error {rel:e}",
-                    names[b]
+                    "seed {seed} {scope:?} {name}: relative error {rel:e}"
                 );
             }
         }

@@ -6,7 +6,8 @@
 //! `L = (1/N) Σ_t Σ_{h,c} w_h·s_c²·(W_hᵀ(q_t⊗ψa_t) − ō_t)_{h,c}²`, s_c = obs_scale_c (raw
 //! units), w_h = h^α / mean_h(h^α) (α = `horizon_weight_power`, 0: every horizon alike),
 //!
-//! where q_t runs the filter of §5 from q_0, with respect to W_ex, W_oo, W_h and q_0. The
+//! where q_t runs the filter of §5 from q_0 (and ŷ adds the linear path's W_linᵀx_t, if the
+//! model has one), with respect to W_ex, W_oo, W_h, q_0 and W_lin. The
 //! gradient is exact reverse mode through every step, the regularised solve included
 //! (`d(G⁻¹) = −G⁻¹·dG·G⁻¹`). The forward pass here keeps every intermediate of the core's step
 //! on a tape; a test holds it equal to `pscm_core::step`.
@@ -21,7 +22,7 @@ pub mod tape;
 
 pub use adjoint::{loss_and_grad, loss_and_grad_with_state_adjoint};
 pub use run::{CurvePoint, RefineReport, RefineRun, refine};
-pub use tape::{Params, Sequence, horizon_weights};
+pub use tape::{BLOCK_NAMES, Params, Sequence, horizon_weights};
 
 /// The small perturbed model every test of the refinement starts from.
 #[cfg(test)]
@@ -49,14 +50,21 @@ mod fixture {
             past: 4,
             horizon: 3,
             seed,
-            // Seed 7 models increments (the loss on their running sums).
+            // Seed 6 models increments (the loss on their running sums), seed 8 has a
+            // linear path.
             increments: seed == 6,
+            linear: (seed == 8).then_some(crate::fit::config::LinearConfig {
+                lags: 2,
+                lambda: 1e-3,
+            }),
             ..Config::default()
         };
         let refs: Vec<&Trajectory> = ds.trajectories.iter().collect();
         let mut m = crate::fit::two_stage::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
-        for block in [&mut m.w_ex, &mut m.w_oo, &mut m.w_h, &mut m.q0] {
+        let lin = m.linear.as_mut().map(|l| &mut l.w);
+        let blocks = [&mut m.w_ex, &mut m.w_oo, &mut m.w_h, &mut m.q0];
+        for block in blocks.into_iter().chain(lin) {
             for w in block.iter_mut() {
                 *w *= 1.0 + 0.1 * rng.random_range(-1.0..1.0);
             }

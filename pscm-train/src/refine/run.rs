@@ -3,7 +3,7 @@
 //! and the learning curve it leaves.
 
 use super::adjoint::loss_and_grad;
-use super::tape::{Params, Sequence};
+use super::tape::{DECAYED, Params, Sequence};
 use crate::data::Trajectory;
 use crate::fit::config::RefineConfig;
 use crate::fit::model::Model;
@@ -95,7 +95,7 @@ impl RefineRun {
         let d_o = model.dims.d_o;
         let view =
             |t: &&Trajectory| Sequence::new(model, &t.filter_input(d_o, model.config.increments));
-        let params = Params::of(model);
+        let params = Params::of_scope(model, cfg.scope);
         let n_params: usize = params.blocks().iter().map(|b| b.len()).sum();
         let mut run = RefineRun {
             model: model.clone(),
@@ -180,17 +180,13 @@ impl RefineRun {
                     g.q0.iter_mut().for_each(|x| *x = 0.0);
                 }
                 let clip = clip_scale(global_norm(g.blocks().map(|b| &b[..])), cfg.clip_norm);
-                // Decay the weight matrices, not the initial state (block 3).
+                // Decay the weight matrices, not q_0, λ or the frequencies.
                 let decay = self.schedule.lr * cfg.weight_decay;
+                let decays = DECAYED.map(|on| if on { decay } else { 0.0 });
                 let grads = g.blocks().map(|b| &b[..]);
                 let mut blocks = self.params.blocks_mut().map(|b| &mut b[..]);
-                self.stepper.step(
-                    &mut blocks,
-                    &grads,
-                    self.schedule.lr,
-                    clip,
-                    &[decay, decay, decay, 0.0],
-                );
+                self.stepper
+                    .step(&mut blocks, &grads, self.schedule.lr, clip, &decays);
             }
             let (tr, va) = match self.eval() {
                 Ok(x) => x,

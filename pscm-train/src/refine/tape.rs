@@ -4,7 +4,8 @@
 //! A test holds it equal to `pscm_core::step`.
 
 use crate::data::Trajectory;
-use crate::fit::config::RefineConfig;
+use crate::fit::config::{RefineConfig, RefineScope};
+use crate::fit::linear::{Shape as LinearShape, Standardise, regressors};
 use crate::fit::model::Model;
 use pscm_core::linalg::{cholesky_in_place, cholesky_solve_in_place};
 
@@ -15,7 +16,9 @@ pub fn horizon_weights(k: usize, power: f64) -> Vec<f64> {
     raw.iter().map(|w| w / mean).collect()
 }
 
-/// The refined parameter blocks, flattened.
+/// The refined parameter blocks, flattened. The blocks a scope leaves alone are empty
+/// (`W_lin` without a linear path; the projections, λ and frequencies under
+/// [`RefineScope::Weights`]; the frequencies under [`RefineScope::Filter`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Params {
     /// `W_ex` (`p × p_ξo·p_ξa`).
@@ -26,45 +29,308 @@ pub struct Params {
     pub w_h: Vec<f64>,
     /// `q_0` (`p`).
     pub q0: Vec<f64>,
+    /// `W_lin` of the linear path (`L·(d_o+d_a) + k·d_a + 1 × k·d_o`; empty without one).
+    pub w_lin: Vec<f64>,
+    /// `U_ξa` (`p_a·p_fa × p_ξa`).
+    pub u_xa: Vec<f64>,
+    /// `U_oo` (`p_o² × p_oo`).
+    pub u_oo: Vec<f64>,
+    /// `U_ξo` (`p_fo·p_o × p_ξo`).
+    pub u_xo: Vec<f64>,
+    /// `U_st` (`p_fo·p_fa × p`).
+    pub u_st: Vec<f64>,
+    /// `[log λ]`, the filter's kernel-Bayes-rule regulariser.
+    pub log_lambda: Vec<f64>,
+    /// Projection of φ_o (`2D × p_o`).
+    pub obs_proj: Vec<f64>,
+    /// Projection of φ_a (`2D × p_a`).
+    pub act_proj: Vec<f64>,
+    /// Projection of φ_fa (`2D × p_fa`).
+    pub fa_proj: Vec<f64>,
+    /// Frequencies of φ_o (`D × d_o`, divided by σ).
+    pub obs_freqs: Vec<f64>,
+    /// Frequencies of φ_a (`D × d_a`).
+    pub act_freqs: Vec<f64>,
+    /// Frequencies of φ_fa (`D × k·d_a`).
+    pub fa_freqs: Vec<f64>,
 }
 
+/// Names of the blocks of [`Params::blocks`], in order.
+pub const BLOCK_NAMES: [&str; BLOCKS] = [
+    "W_ex",
+    "W_oo",
+    "W_h",
+    "q0",
+    "W_lin",
+    "U_xa",
+    "U_oo",
+    "U_xo",
+    "U_st",
+    "log_lambda",
+    "obs_proj",
+    "act_proj",
+    "fa_proj",
+    "obs_freqs",
+    "act_freqs",
+    "fa_freqs",
+];
+
+/// Number of parameter blocks.
+pub const BLOCKS: usize = 16;
+
+/// Whether each block of [`Params::blocks`] is a weight matrix, which weight decay shrinks
+/// (not q_0, λ or the frequencies).
+pub const DECAYED: [bool; BLOCKS] = [
+    true, true, true, false, true, true, true, true, true, false, true, true, true, false, false,
+    false,
+];
+
 impl Params {
-    /// The blocks of a model.
+    /// The blocks of a model that [`RefineScope::Weights`] refines.
     pub fn of(m: &Model) -> Params {
+        Params::of_scope(m, RefineScope::Weights)
+    }
+
+    /// The blocks of a model that `scope` refines (the others empty).
+    pub fn of_scope(m: &Model, scope: RefineScope) -> Params {
+        let filter = scope != RefineScope::Weights;
+        let all = scope == RefineScope::All;
+        let take = |v: &Vec<f64>, on: bool| if on { v.clone() } else { Vec::new() };
         Params {
             w_ex: m.w_ex.clone(),
             w_oo: m.w_oo.clone(),
             w_h: m.w_h.clone(),
             q0: m.q0.clone(),
+            w_lin: m.linear.as_ref().map_or(Vec::new(), |l| l.w.clone()),
+            u_xa: take(&m.u_xa, filter),
+            u_oo: take(&m.u_oo, filter),
+            u_xo: take(&m.u_xo, filter),
+            u_st: take(&m.u_st, filter),
+            log_lambda: if filter {
+                vec![m.lambda_filter().ln()]
+            } else {
+                Vec::new()
+            },
+            obs_proj: take(&m.obs_map.proj, filter),
+            act_proj: take(&m.act_map.proj, filter),
+            fa_proj: take(&m.fut_act_map.proj, filter),
+            obs_freqs: take(&m.obs_map.freqs, all),
+            act_freqs: take(&m.act_map.freqs, all),
+            fa_freqs: take(&m.fut_act_map.freqs, all),
         }
     }
 
     /// Zeros in the shapes of these parameters (a gradient to accumulate into).
     pub fn zeros_like(&self) -> Params {
+        let z = |v: &Vec<f64>| vec![0.0; v.len()];
         Params {
-            w_ex: vec![0.0; self.w_ex.len()],
-            w_oo: vec![0.0; self.w_oo.len()],
-            w_h: vec![0.0; self.w_h.len()],
-            q0: vec![0.0; self.q0.len()],
+            w_ex: z(&self.w_ex),
+            w_oo: z(&self.w_oo),
+            w_h: z(&self.w_h),
+            q0: z(&self.q0),
+            w_lin: z(&self.w_lin),
+            u_xa: z(&self.u_xa),
+            u_oo: z(&self.u_oo),
+            u_xo: z(&self.u_xo),
+            u_st: z(&self.u_st),
+            log_lambda: z(&self.log_lambda),
+            obs_proj: z(&self.obs_proj),
+            act_proj: z(&self.act_proj),
+            fa_proj: z(&self.fa_proj),
+            obs_freqs: z(&self.obs_freqs),
+            act_freqs: z(&self.act_freqs),
+            fa_freqs: z(&self.fa_freqs),
         }
     }
 
-    /// The blocks in a fixed order (for optimisers and norms).
-    pub fn blocks_mut(&mut self) -> [&mut Vec<f64>; 4] {
-        [&mut self.w_ex, &mut self.w_oo, &mut self.w_h, &mut self.q0]
+    /// The blocks in a fixed order (for optimisers and norms; names in [`BLOCK_NAMES`]).
+    pub fn blocks_mut(&mut self) -> [&mut Vec<f64>; BLOCKS] {
+        [
+            &mut self.w_ex,
+            &mut self.w_oo,
+            &mut self.w_h,
+            &mut self.q0,
+            &mut self.w_lin,
+            &mut self.u_xa,
+            &mut self.u_oo,
+            &mut self.u_xo,
+            &mut self.u_st,
+            &mut self.log_lambda,
+            &mut self.obs_proj,
+            &mut self.act_proj,
+            &mut self.fa_proj,
+            &mut self.obs_freqs,
+            &mut self.act_freqs,
+            &mut self.fa_freqs,
+        ]
     }
 
     /// The blocks in a fixed order.
-    pub fn blocks(&self) -> [&Vec<f64>; 4] {
-        [&self.w_ex, &self.w_oo, &self.w_h, &self.q0]
+    pub fn blocks(&self) -> [&Vec<f64>; BLOCKS] {
+        [
+            &self.w_ex,
+            &self.w_oo,
+            &self.w_h,
+            &self.q0,
+            &self.w_lin,
+            &self.u_xa,
+            &self.u_oo,
+            &self.u_xo,
+            &self.u_st,
+            &self.log_lambda,
+            &self.obs_proj,
+            &self.act_proj,
+            &self.fa_proj,
+            &self.obs_freqs,
+            &self.act_freqs,
+            &self.fa_freqs,
+        ]
     }
 
-    /// Writes the blocks into a model.
+    /// The projections, λ and the maps' projections are refined ([`RefineScope::Filter`]
+    /// or wider): the features change with the parameters.
+    pub fn refines_filter(&self) -> bool {
+        !self.obs_proj.is_empty()
+    }
+
+    /// Writes the blocks into a model (the empty ones leave the model's tensors as they
+    /// are; refined frequencies are marked so that `model.json` keeps them).
     pub fn store(&self, m: &mut Model) {
         m.w_ex.clone_from(&self.w_ex);
         m.w_oo.clone_from(&self.w_oo);
         m.w_h.clone_from(&self.w_h);
         m.q0.clone_from(&self.q0);
+        if let Some(l) = m.linear.as_mut() {
+            l.w.clone_from(&self.w_lin);
+        }
+        let put = |to: &mut Vec<f64>, from: &Vec<f64>| {
+            if !from.is_empty() {
+                to.clone_from(from);
+            }
+        };
+        put(&mut m.u_xa, &self.u_xa);
+        put(&mut m.u_oo, &self.u_oo);
+        put(&mut m.u_xo, &self.u_xo);
+        put(&mut m.u_st, &self.u_st);
+        put(&mut m.obs_map.proj, &self.obs_proj);
+        put(&mut m.act_map.proj, &self.act_proj);
+        put(&mut m.fut_act_map.proj, &self.fa_proj);
+        if let Some(&l) = self.log_lambda.first() {
+            m.refined_lambda_filter = Some(l.exp());
+        }
+        for (map, freqs) in [
+            (&mut m.obs_map, &self.obs_freqs),
+            (&mut m.act_map, &self.act_freqs),
+            (&mut m.fut_act_map, &self.fa_freqs),
+        ] {
+            if !freqs.is_empty() {
+                map.set_trained_freqs(freqs.clone());
+            }
+        }
+    }
+}
+
+/// One feature map as a refinement sees it: its frequencies and projection, the model's or
+/// the refined ones.
+#[derive(Clone, Copy)]
+pub(super) struct MapView<'a> {
+    /// `D × d`, divided by σ.
+    pub(super) freqs: &'a [f64],
+    /// `2D × p`.
+    pub(super) proj: &'a [f64],
+    /// Input dimension d.
+    pub(super) d: usize,
+    /// Output dimension p.
+    pub(super) p: usize,
+}
+
+impl<'a> MapView<'a> {
+    /// The model's maps φ_o, φ_a, φ_fa with the refined blocks of `p` where it has them.
+    pub(super) fn of(m: &'a Model, p: &'a Params) -> [MapView<'a>; 3] {
+        let pick = |own: &'a Vec<f64>, refined: &'a Vec<f64>| -> &'a [f64] {
+            if refined.is_empty() { own } else { refined }
+        };
+        let d = m.dims;
+        [
+            MapView {
+                freqs: pick(&m.obs_map.freqs, &p.obs_freqs),
+                proj: pick(&m.obs_map.proj, &p.obs_proj),
+                d: d.d_o,
+                p: d.p_o,
+            },
+            MapView {
+                freqs: pick(&m.act_map.freqs, &p.act_freqs),
+                proj: pick(&m.act_map.proj, &p.act_proj),
+                d: d.d_a,
+                p: d.p_a,
+            },
+            MapView {
+                freqs: pick(&m.fut_act_map.freqs, &p.fa_freqs),
+                proj: pick(&m.fut_act_map.proj, &p.fa_proj),
+                d: d.k * d.d_a,
+                p: d.p_fa,
+            },
+        ]
+    }
+
+    fn num_freqs(&self) -> usize {
+        self.freqs.len() / self.d.max(1)
+    }
+
+    /// `out = φ(s) = D^{−1/2}·Σ_j (cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :])`, `u_j = ω_jᵀs`,
+    /// for a standardised input `s` (the core's map, in the same order of operations).
+    pub(super) fn forward(&self, s: &[f64], out: &mut [f64]) {
+        let nf = self.num_freqs();
+        let r = 1.0 / (nf as f64).sqrt();
+        out.iter_mut().for_each(|x| *x = 0.0);
+        for j in 0..nf {
+            let u: f64 = self.freqs[j * self.d..(j + 1) * self.d]
+                .iter()
+                .zip(s)
+                .fold(0.0, |acc, (&w, &x)| acc + x * w);
+            let (sin, cos) = u.sin_cos();
+            let (a, b) = (cos * r, sin * r);
+            let uc = &self.proj[j * self.p..(j + 1) * self.p];
+            let us = &self.proj[(nf + j) * self.p..(nf + j + 1) * self.p];
+            for (o, (&wc, &ws)) in out.iter_mut().zip(uc.iter().zip(us)) {
+                *o += a * wc;
+                *o += b * ws;
+            }
+        }
+    }
+
+    /// Reverse of [`MapView::forward`] at `s` given `g = ∂L/∂φ`: `∂L/∂U[j, :] +=
+    /// D^{−1/2}·(cos u_j, sin u_j)·g` into `g_proj`, and, when `g_freqs` is not empty,
+    /// `∂L/∂ω_j += D^{−1/2}·(−sin u_j·U[j, :]·g + cos u_j·U[D+j, :]·g)·s`.
+    pub(super) fn backward(&self, s: &[f64], g: &[f64], g_freqs: &mut [f64], g_proj: &mut [f64]) {
+        let nf = self.num_freqs();
+        let r = 1.0 / (nf as f64).sqrt();
+        for j in 0..nf {
+            let row = &self.freqs[j * self.d..(j + 1) * self.d];
+            let u: f64 = row.iter().zip(s).fold(0.0, |acc, (&w, &x)| acc + x * w);
+            let (sin, cos) = u.sin_cos();
+            let (a, b) = (cos * r, sin * r);
+            let (gc, gs) = g_proj.split_at_mut(nf * self.p);
+            for (c, &gi) in g.iter().enumerate() {
+                gc[j * self.p + c] += a * gi;
+                gs[j * self.p + c] += b * gi;
+            }
+            if !g_freqs.is_empty() {
+                let uc = &self.proj[j * self.p..(j + 1) * self.p];
+                let us = &self.proj[(nf + j) * self.p..(nf + j + 1) * self.p];
+                let (dc, ds) = uc
+                    .iter()
+                    .zip(us)
+                    .zip(g)
+                    .fold((0.0, 0.0), |(x, y), ((&wc, &ws), &gi)| {
+                        (x + wc * gi, y + ws * gi)
+                    });
+                let gu = r * (-sin * dc + cos * ds);
+                for (gw, &x) in g_freqs[j * self.d..(j + 1) * self.d].iter_mut().zip(s) {
+                    *gw += gu * x;
+                }
+            }
+        }
     }
 }
 
@@ -80,6 +346,15 @@ pub struct Sequence {
     pub(super) psi_a: Vec<f64>,
     /// ō_t in standardised units, `T×k·d_o` (zero beyond).
     pub(super) target: Vec<f64>,
+    /// The linear path's regressors x_t for t + k ≤ T, `T×n_lin` (zero beyond; empty
+    /// without a linear path).
+    pub(super) lin_x: Vec<f64>,
+    /// The maps' standardised inputs z(a_t) (`T×d_a`), z(o_t) (`T×d_o`) and z(ā_t)
+    /// (`T×k·d_a`, zero beyond t + k ≤ T): what a refinement of the maps recomputes the
+    /// features from.
+    pub(super) s_a: Vec<f64>,
+    pub(super) s_o: Vec<f64>,
+    pub(super) s_fa: Vec<f64>,
 }
 
 impl Sequence {
@@ -114,14 +389,52 @@ impl Sequence {
         let computed = given.is_none();
         let (phi_a, phi_o) =
             given.unwrap_or_else(|| (vec![0.0; len * d.p_a], vec![0.0; len * d.p_o]));
+        let lin_shape = m.linear.as_ref().map(|l| LinearShape {
+            d_o: d.d_o,
+            d_a: d.d_a,
+            k: d.k,
+            lags: l.lags,
+        });
+        let n_lin = lin_shape.map_or(0, |s| s.dim());
         let mut s = Sequence {
             len,
             phi_a,
             phi_o,
             psi_a: vec![0.0; len * d.p_fa],
             target: vec![0.0; len * d.k * d.d_o],
+            lin_x: vec![0.0; len * n_lin],
+            s_a: vec![0.0; len * d.d_a],
+            s_o: vec![0.0; len * d.d_o],
+            s_fa: vec![0.0; len * d.k * d.d_a],
+        };
+        let standardise = |map: &crate::fit::features::FeatureMap, x: &[f64], out: &mut [f64]| {
+            for (i, (o, &v)) in out.iter_mut().zip(x).enumerate() {
+                *o = (v - map.offset[i]) * map.inv_scale[i];
+            }
+        };
+        let z = Standardise {
+            obs: &m.obs_map,
+            act: &m.act_map,
         };
         for i in 0..len {
+            standardise(
+                &m.act_map,
+                &t.act[i * d.d_a..(i + 1) * d.d_a],
+                &mut s.s_a[i * d.d_a..(i + 1) * d.d_a],
+            );
+            standardise(
+                &m.obs_map,
+                &t.obs[i * d.d_o..(i + 1) * d.d_o],
+                &mut s.s_o[i * d.d_o..(i + 1) * d.d_o],
+            );
+            if i + d.k <= len {
+                let n = d.k * d.d_a;
+                standardise(
+                    &m.fut_act_map,
+                    &t.act[i * d.d_a..(i + d.k) * d.d_a],
+                    &mut s.s_fa[i * n..(i + 1) * n],
+                );
+            }
             if computed {
                 parts.act_map.apply(
                     &t.act[i * d.d_a..(i + 1) * d.d_a],
@@ -142,6 +455,9 @@ impl Sequence {
                         s.target[(i * d.k + h) * d.d_o + c] =
                             (t.obs[(i + h) * d.d_o + c] - m.obs_mean[c]) / m.obs_scale[c];
                     }
+                }
+                if let Some(shape) = lin_shape {
+                    regressors(shape, z, t, i, &mut s.lin_x[i * n_lin..(i + 1) * n_lin]);
                 }
             }
         }
@@ -164,16 +480,33 @@ pub(super) struct Fixed<'a> {
 }
 
 impl<'a> Fixed<'a> {
+    /// The model's tensors.
+    #[cfg(test)]
     pub(super) fn of(m: &'a Model, cfg: &RefineConfig) -> Fixed<'a> {
+        Self::with(m, cfg, None)
+    }
+
+    /// The model's tensors, the refined ones of `p` in their place where it has them.
+    pub(super) fn with(m: &'a Model, cfg: &RefineConfig, p: Option<&'a Params>) -> Fixed<'a> {
         let (k, d_o) = (m.dims.k, m.dims.d_o);
         let wh = horizon_weights(k, cfg.horizon_weight_power);
+        let pick = |own: &'a Vec<f64>, refined: Option<&'a Vec<f64>>| -> &'a [f64] {
+            match refined {
+                Some(r) if !r.is_empty() => r,
+                _ => own,
+            }
+        };
+        let lambda = match p.and_then(|p| p.log_lambda.first()) {
+            Some(l) => l.exp(),
+            None => m.lambda_filter(),
+        };
         Fixed {
             d: m.dims,
-            u_xa: &m.u_xa,
-            u_oo: &m.u_oo,
-            u_xo: &m.u_xo,
-            u_st: &m.u_st,
-            lambda: m.config.lambda_filter,
+            u_xa: pick(&m.u_xa, p.map(|p| &p.u_xa)),
+            u_oo: pick(&m.u_oo, p.map(|p| &p.u_oo)),
+            u_xo: pick(&m.u_xo, p.map(|p| &p.u_xo)),
+            u_st: pick(&m.u_st, p.map(|p| &p.u_st)),
+            lambda,
             weight: (0..k * d_o)
                 .map(|i| wh[i / d_o] * m.obs_scale[i % d_o].powi(2))
                 .collect(),
@@ -190,6 +523,8 @@ pub(super) struct Tape {
     pub(super) b: Vec<f64>,
     pub(super) c: Vec<f64>,
     pub(super) c_oo: Vec<f64>,
+    /// c = mat(W_ooᵀq)·φa (`p_oo`).
+    pub(super) c_vec: Vec<f64>,
     pub(super) chol: Vec<f64>,
     pub(super) v: Vec<f64>,
     pub(super) a: Vec<f64>,
@@ -269,6 +604,8 @@ pub(super) fn forward_step_into(
             c_vec[r] += qs * dot;
         }
     }
+    tape.c_vec.clear();
+    tape.c_vec.extend_from_slice(c_vec);
     let n = d.p_o;
     zeroed(&mut tape.c_oo, n * n);
     for (jl, x) in tape.c_oo.iter_mut().enumerate() {

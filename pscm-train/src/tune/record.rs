@@ -21,9 +21,12 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
         "method",
         "increments",
         "history_linear",
+        "linear",
+        "orthogonal_features",
         "learning_rate",
         "weight_decay",
         "batch",
+        "refine_scope",
         "status",
         "val_mse_mean",
     ]
@@ -66,9 +69,12 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
             },
             c.increments.to_string(),
             c.history_linear.to_string(),
+            c.linear.as_ref().map_or(0, |l| l.lags).to_string(),
+            c.orthogonal_features.to_string(),
             opt(r.map(|r| r.learning_rate.to_string())),
             opt(r.map(|r| r.weight_decay.to_string())),
             opt(r.map(|r| r.batch.to_string())),
+            opt(r.map(|r| format!("{:?}", r.scope).to_lowercase())),
             t.status.word().into(),
             if t.val_mean.is_finite() {
                 format!("{:e}", t.val_mean)

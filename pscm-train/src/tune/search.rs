@@ -371,9 +371,15 @@ mod tests {
             method: vec![crate::fit::config::Stage1Method::Joint],
             increments: vec![false, true],
             history_linear: vec![false, true],
+            linear: vec![0, 3],
+            orthogonal: vec![false],
             learning_rate: vec![1e-3, 3e-3],
             weight_decay: vec![0.0, 1.0],
             batch: vec![1, 0],
+            scope: vec![
+                crate::fit::config::RefineScope::Weights,
+                crate::fit::config::RefineScope::Filter,
+            ],
         }
     }
 
@@ -524,7 +530,11 @@ mod tests {
             1,
             1,
             &base(),
-            &small_space(),
+            // p = 4 alone, so that the screen draws structures on both sides of the bound.
+            &Space {
+                p: vec![4],
+                ..small_space()
+            },
             &lim,
             Some(&target),
             &|_| {},
@@ -587,9 +597,11 @@ mod tests {
             past: vec![5],
             increments: vec![false],
             history_linear: vec![false, true],
+            linear: vec![0],
             learning_rate: vec![1e-3],
             weight_decay: vec![0.0, 1.0],
             batch: vec![0],
+            scope: vec![crate::fit::config::RefineScope::Weights],
             ..small_space()
         };
         let lim = Limits {

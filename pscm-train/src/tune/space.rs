@@ -1,8 +1,7 @@
 //! The search space of `tune`: a list of values per setting, and a trial's settings as one
 //! index into each list (so that trials can be drawn, mutated and told apart exactly).
 
-use crate::fit::config::RefineConfig;
-use crate::fit::config::{Config, Stage1Method};
+use crate::fit::config::{Config, LinearConfig, RefineConfig, RefineScope, Stage1Method};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -10,14 +9,14 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Structure(pub [usize; STRUCTURE_AXES]);
 
-/// The refinement's settings: step, weight decay, batch.
+/// The refinement's settings: step, weight decay, batch, scope.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Refinement(pub [usize; REFINEMENT_AXES]);
 
 /// Number of structural settings searched.
-pub const STRUCTURE_AXES: usize = 9;
+pub const STRUCTURE_AXES: usize = 11;
 /// Number of refinement settings searched.
-pub const REFINEMENT_AXES: usize = 3;
+pub const REFINEMENT_AXES: usize = 4;
 
 /// The values each setting may take. The defaults bracket the paper's settings and the
 /// README's hand-found ones by a factor of a few on each side; p stops at 50 because a
@@ -42,12 +41,18 @@ pub struct Space {
     pub increments: Vec<bool>,
     /// Linear history kernel.
     pub history_linear: Vec<bool>,
+    /// Lags of the linear path beside the state (0 = none).
+    pub linear: Vec<usize>,
+    /// Orthogonal random features.
+    pub orthogonal: Vec<bool>,
     /// Refinement step size.
     pub learning_rate: Vec<f64>,
     /// Refinement weight decay.
     pub weight_decay: Vec<f64>,
     /// Refinement batch (trajectories; 0 = all).
     pub batch: Vec<usize>,
+    /// What the refinement moves.
+    pub scope: Vec<RefineScope>,
 }
 
 impl Space {
@@ -72,9 +77,14 @@ impl Space {
             method: vec![Stage1Method::Joint, Stage1Method::Conditional],
             increments: vec![false, true],
             history_linear: vec![false, true],
+            linear: vec![0, 2, 5, 10, 20],
+            orthogonal: vec![false, true],
             learning_rate: vec![3e-4, 1e-3, 3e-3],
             weight_decay: vec![0.0, 0.1, 1.0],
             batch: vec![1, 2, 0],
+            // `all` is left out: it gives up regenerated frequencies, for no gain on
+            // validation over `filter` on average (docs/ACCURACY.md).
+            scope: vec![RefineScope::Weights, RefineScope::Filter],
         })
     }
 
@@ -89,6 +99,8 @@ impl Space {
             self.method.len(),
             self.increments.len(),
             self.history_linear.len(),
+            self.linear.len(),
+            self.orthogonal.len(),
         ]
     }
 
@@ -97,6 +109,7 @@ impl Space {
             self.learning_rate.len(),
             self.weight_decay.len(),
             self.batch.len(),
+            self.scope.len(),
         ]
     }
 
@@ -129,6 +142,12 @@ impl Space {
             }),
             near(&self.history_linear, |v| {
                 f64::from(u8::from(v != cfg.history_linear))
+            }),
+            near(&self.linear, |v| {
+                (v as f64 - cfg.linear.as_ref().map_or(0, |l| l.lags) as f64).abs()
+            }),
+            near(&self.orthogonal, |v| {
+                f64::from(u8::from(v != cfg.orthogonal_features))
             }),
         ])
     }
@@ -170,9 +189,23 @@ impl Space {
         child
     }
 
-    /// `base` with the structure's settings (refinement off).
+    /// `base` with the structure's settings (refinement off; a linear path's λ is `base`'s,
+    /// or 1e-3).
     pub fn config(&self, base: &Config, s: Structure) -> Config {
-        let [p, lambda, lambda_filter, d, past, bw, method, inc, lin] = s.0;
+        let [
+            p,
+            lambda,
+            lambda_filter,
+            d,
+            past,
+            bw,
+            method,
+            inc,
+            hist,
+            lin,
+            orth,
+        ] = s.0;
+        let linear_lambda = base.linear.as_ref().map_or(1e-3, |l| l.lambda);
         Config {
             p: self.p[p],
             lambda: self.lambda[lambda],
@@ -182,7 +215,12 @@ impl Space {
             bandwidth_percentile: self.bandwidth_percentile[bw],
             method: self.method[method],
             increments: self.increments[inc],
-            history_linear: self.history_linear[lin],
+            history_linear: self.history_linear[hist],
+            orthogonal_features: self.orthogonal[orth],
+            linear: (self.linear[lin] > 0).then(|| LinearConfig {
+                lags: self.linear[lin],
+                lambda: linear_lambda,
+            }),
             refine: None,
             ..base.clone()
         }
@@ -191,12 +229,13 @@ impl Space {
     /// The refinement settings of `r` for `epochs` epochs (patience 10, 10 halvings: the
     /// README's hand-found schedule; the batch order seeded by `seed`).
     pub fn refine_config(&self, r: Refinement, epochs: usize, seed: u64) -> RefineConfig {
-        let [lr, wd, batch] = r.0;
+        let [lr, wd, batch, scope] = r.0;
         RefineConfig {
             iterations: epochs,
             learning_rate: self.learning_rate[lr],
             weight_decay: self.weight_decay[wd],
             batch: self.batch[batch],
+            scope: self.scope[scope],
             patience: 10,
             max_halvings: 10,
             seed,
