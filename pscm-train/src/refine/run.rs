@@ -363,6 +363,65 @@ mod tests {
         assert_eq!(model, whole);
     }
 
+    /// The scopes `filter` and `all` lower the validation loss and move the projections and
+    /// λ (`all` the frequencies too, which `model.json` then keeps); `filter` leaves the
+    /// frequencies the seed's. What is refined survives `model.json`, bit for bit.
+    #[test]
+    fn a_refinement_of_the_whole_filter_moves_what_its_scope_names() {
+        use crate::fit::config::RefineScope;
+        let (m, trajs) = small(5);
+        let (train, val): (Vec<&Trajectory>, Vec<&Trajectory>) =
+            (trajs[..2].iter().collect(), trajs[2..].iter().collect());
+        let dir = tempfile::tempdir().unwrap();
+        for scope in [RefineScope::Filter, RefineScope::All] {
+            let cfg = RefineConfig {
+                iterations: 8,
+                learning_rate: 3e-3,
+                burn_in: 2,
+                scope,
+                ..RefineConfig::default()
+            };
+            let mut r = m.clone();
+            let rep = refine(&mut r, &train, &val, &cfg, &|_, _, _| {
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+            let best = rep
+                .curve
+                .iter()
+                .filter_map(|c| c.val_loss)
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                best < rep.curve[0].val_loss.unwrap(),
+                "{scope:?}: {:?}",
+                rep.curve
+            );
+            assert!(rep.best_iteration > 0);
+            for (a, b) in [
+                (&r.u_xa, &m.u_xa),
+                (&r.u_oo, &m.u_oo),
+                (&r.u_xo, &m.u_xo),
+                (&r.u_st, &m.u_st),
+                (&r.obs_map.proj, &m.obs_map.proj),
+                (&r.act_map.proj, &m.act_map.proj),
+                (&r.fut_act_map.proj, &m.fut_act_map.proj),
+            ] {
+                assert_ne!(a, b, "{scope:?}");
+            }
+            assert!(
+                r.refined_lambda_filter
+                    .is_some_and(|l| l != m.config.lambda_filter)
+            );
+            let moved = r.obs_map.freqs != m.obs_map.freqs;
+            assert_eq!(moved, scope == RefineScope::All);
+            assert_eq!(r.has_trained_freqs(), scope == RefineScope::All);
+            let path = dir.path().join(format!("{scope:?}.json"));
+            std::fs::write(&path, r.to_json()).unwrap();
+            let back = Model::load(&path).unwrap();
+            assert_eq!(back, r, "{scope:?}: model.json keeps what was refined");
+        }
+    }
+
     #[test]
     fn truncated_bptt_and_frozen_q0() {
         let (m, trajs) = small(4);
