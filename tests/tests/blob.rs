@@ -398,9 +398,31 @@ proptest! {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);
         } else if value == 0 {
             prop_assert!(matches!(r, Err(Error::ZeroDimension { .. })), "{:?}", r);
+        } else if which <= 2 && r.as_ref().is_err_and(|e| matches!(e, Error::Capacity { .. })) {
+            // d_o, d_a and k size the feature maps' inputs: one above the maps' bound (128)
+            // is refused naming the map, before the shapes are compared.
+            let d = p.dims;
+            let inputs = [d[0], d[1], d[2].saturating_mul(d[1])];
+            prop_assert!(
+                inputs.iter().any(|&x| x as usize > pscm_core::features::MAX_FEATURE_INPUT),
+                "{:?}", r
+            );
+            prop_assert!(matches!(r, Err(Error::Capacity { what: "obs_map" | "act_map" | "fut_act_map", .. })), "{:?}", r);
         } else {
             prop_assert!(matches!(r, Err(Error::Dimension { .. })), "{:?}", r);
         }
+    }
+
+    /// The case proptest found: d_o = 129, one above the maps' input bound.
+    #[test]
+    fn a_map_input_above_its_bound_is_refused_naming_the_map(which in 0usize..3) {
+        let good = blob_of(WeightType::F32, false);
+        let mut p: Payload<'_> = postcard::from_bytes(&good[blob::HEADER_LEN..good.len() - blob::TRAILER_LEN]).unwrap();
+        p.dims[which] = 129;
+        let mut out = vec![0u8; good.len() + 256];
+        let n = blob::encode(&p, None, None, None, WeightType::F32, false, false, &mut out).unwrap();
+        let r = blob::load(&out[..n]);
+        prop_assert!(matches!(r, Err(Error::Capacity { needed, available: 128, .. }) if needed >= 129), "{:?}", r);
     }
 
     #[test]
