@@ -380,6 +380,32 @@ fn a_forecast_is_finite_or_an_error() {
     }
 }
 
+/// The small model's f32 blob with declared dimension `which` set to `value`, re-encoded
+/// (`None` when it already has that value), and the dimensions it declares.
+fn with_dimension(which: usize, value: u32) -> (Option<Vec<u8>>, [u32; 11]) {
+    let good = blob_of(WeightType::F32, false);
+    let mut p: Payload<'_> =
+        postcard::from_bytes(&good[blob::HEADER_LEN..good.len() - blob::TRAILER_LEN]).unwrap();
+    if p.dims[which] == value {
+        return (None, p.dims);
+    }
+    p.dims[which] = value;
+    let mut out = vec![0u8; good.len() + 256];
+    let n = blob::encode(
+        &p,
+        None,
+        None,
+        None,
+        WeightType::F32,
+        false,
+        false,
+        &mut out,
+    )
+    .unwrap();
+    out.truncate(n);
+    (Some(out), p.dims)
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 4000, .. ProptestConfig::default() })]
 
@@ -387,13 +413,9 @@ proptest! {
     /// other value that disagrees with the tensors is refused by the shape checks.
     #[test]
     fn wrong_dimensions_are_refused(which in 0usize..11, value in any::<u32>()) {
-        let good = blob_of(WeightType::F32, false);
-        let mut p: Payload<'_> = postcard::from_bytes(&good[blob::HEADER_LEN..good.len() - blob::TRAILER_LEN]).unwrap();
-        prop_assume!(p.dims[which] != value);
-        p.dims[which] = value;
-        let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, None, None, None, WeightType::F32, false, false, &mut out).unwrap();
-        let r = blob::load(&out[..n]);
+        let (bytes, dims) = with_dimension(which, value);
+        prop_assume!(bytes.is_some());
+        let r = blob::load(bytes.as_deref().unwrap_or(&[]));
         if value > blob::MAX_DIM {
             prop_assert!(matches!(r, Err(Error::Capacity { what: "blob dimension", .. })), "{:?}", r);
         } else if value == 0 {
@@ -401,7 +423,7 @@ proptest! {
         } else if which <= 2 && r.as_ref().is_err_and(|e| matches!(e, Error::Capacity { .. })) {
             // d_o, d_a and k size the feature maps' inputs: one above the maps' bound (128)
             // is refused naming the map, before the shapes are compared.
-            let d = p.dims;
+            let d = dims;
             let inputs = [d[0], d[1], d[2].saturating_mul(d[1])];
             prop_assert!(
                 inputs.iter().any(|&x| x as usize > pscm_core::features::MAX_FEATURE_INPUT),
@@ -416,12 +438,8 @@ proptest! {
     /// The case proptest found: d_o = 129, one above the maps' input bound.
     #[test]
     fn a_map_input_above_its_bound_is_refused_naming_the_map(which in 0usize..3) {
-        let good = blob_of(WeightType::F32, false);
-        let mut p: Payload<'_> = postcard::from_bytes(&good[blob::HEADER_LEN..good.len() - blob::TRAILER_LEN]).unwrap();
-        p.dims[which] = 129;
-        let mut out = vec![0u8; good.len() + 256];
-        let n = blob::encode(&p, None, None, None, WeightType::F32, false, false, &mut out).unwrap();
-        let r = blob::load(&out[..n]);
+        let (bytes, _) = with_dimension(which, 129);
+        let r = blob::load(bytes.as_deref().unwrap_or(&[]));
         prop_assert!(matches!(r, Err(Error::Capacity { needed, available: 128, .. }) if needed >= 129), "{:?}", r);
     }
 
