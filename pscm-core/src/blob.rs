@@ -33,7 +33,9 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: [u8; 4] = *b"PSCM";
 /// The newest format version this build reads and writes (it reads every one from 1): the
 /// sections of format 3 followed by the linear path's, for a model with one.
-pub const FORMAT_VERSION: u16 = 4;
+pub const FORMAT_VERSION: u16 = 5;
+/// Format of a blob whose linear path has the direct form (format 5 adds the recursive form's map).
+pub const LINEAR_VERSION: u16 = 4;
 /// The version of an agent whose policy section is followed by the environment it was
 /// trained on, and no linear path.
 pub const ENVIRONMENT_VERSION: u16 = 3;
@@ -196,9 +198,15 @@ pub struct PolicyWire<'a> {
 pub struct LinearWire<'a> {
     /// Lags `L`.
     pub lags: u32,
-    /// `W_lin` (`(L·(d_o+d_a) + k·d_a + 1) × k·d_o`), f32 LE, row-major.
+    /// `W_lin` (direct form: `(L·(d_o+d_a) + k·d_a + 1) × k·d_o`; recursive form: `W_1`,
+    /// `(L·(d_o+d_a) + d_a + 1) × d_o`), f32 LE, row-major.
     #[serde(borrow)]
     pub w: &'a [u8],
+    /// The recursive form's one-step map (format 5: its own section after this one, its
+    /// weights `U_r` f32 whatever the blob's weight type, its frequencies stored or
+    /// regenerated as the maps' are); `None` for the direct form.
+    #[serde(skip)]
+    pub recursive: Option<MapWire<'a>>,
 }
 
 /// The environment an agent was trained on (format 3, after the policy section), so that a
@@ -337,13 +345,23 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     } else {
         (None, rest)
     };
-    let (linear, rest): (Option<LinearWire<'_>>, &[u8]) = if header.version >= 4 {
+    let (mut linear, rest): (Option<LinearWire<'_>>, &[u8]) = if header.version >= LINEAR_VERSION {
         postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
     } else {
         (None, rest)
     };
-    // Nothing may follow; an environment needs a policy, and format 4 exists for a linear path.
-    let bad_version = header.version == 4 && linear.is_none();
+    let (recursive, rest): (Option<MapWire<'_>>, &[u8]) = if header.version >= FORMAT_VERSION {
+        postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
+    } else {
+        (None, rest)
+    };
+    // Nothing may follow; an environment needs a policy; format 4 exists for a linear path
+    // and format 5 for a recursive one.
+    let bad_version = (header.version == LINEAR_VERSION && linear.is_none())
+        || (header.version == FORMAT_VERSION && (linear.is_none() || recursive.is_none()));
+    if let Some(l) = linear.as_mut() {
+        l.recursive = recursive;
+    }
     if !rest.is_empty() || (environment.is_some() && policy.is_none()) || bad_version {
         return Err(Error::Payload);
     }
@@ -518,14 +536,42 @@ pub fn model_from_payload<'a>(
         obs_scale: vector(v[2], d_o),
         obs_min: vector(v[3], d_o),
         obs_max: vector(v[4], d_o),
-        linear: linear.map(|l| LinearRef {
-            lags: l.lags as usize,
-            w: Tensor {
-                storage: Storage::F32(l.w),
-                rows: LinearRef::regressor_dim(&dims, l.lags as usize),
-                cols: k.saturating_mul(d_o),
-            },
-        }),
+        linear: match linear {
+            None => None,
+            Some(l) => {
+                let lags = l.lags as usize;
+                let (rows, cols, recursive) = match &l.recursive {
+                    None => (
+                        LinearRef::regressor_dim(&dims, lags),
+                        k.saturating_mul(d_o),
+                        None,
+                    ),
+                    Some(r) => {
+                        let n = LinearRef::step_regressor_dim(&dims, lags);
+                        // U_r is f32 in every weight type, as W_lin is.
+                        if !r.proj.scales.is_empty() {
+                            return Err(Error::Dimension {
+                                tensor: "recursive path map scales",
+                                expected: 0,
+                                found: r.proj.scales.len(),
+                            });
+                        }
+                        let mut m = map(r, n, d_o)?;
+                        m.proj.storage = Storage::F32(r.proj.data);
+                        (n.saturating_add(1), d_o, Some(m))
+                    }
+                };
+                Some(LinearRef {
+                    lags,
+                    w: Tensor {
+                        storage: Storage::F32(l.w),
+                        rows,
+                        cols,
+                    },
+                    recursive,
+                })
+            }
+        },
         policy,
     })
 }
@@ -535,7 +581,8 @@ pub fn model_from_payload<'a>(
 /// format 2 with the policy section after the model, and with an environment too, format 3
 /// with its record after the policy (an environment without a policy is refused). A linear
 /// path makes it format 4: the sections of format 3 (policy and environment each possibly
-/// absent), then the linear path's. Each blob is the oldest format that holds it.
+/// absent), then the linear path's; a recursive linear path format 5, its map's section
+/// after. Each blob is the oldest format that holds it.
 #[allow(clippy::too_many_arguments)]
 pub fn encode(
     payload: &Payload<'_>,
@@ -569,7 +616,8 @@ pub fn encode(
         e.validate(payload.dims[0] as usize)?;
     }
     let version = match (policy, environment, linear) {
-        (_, _, Some(_)) => FORMAT_VERSION,
+        (_, _, Some(l)) if l.recursive.is_some() => FORMAT_VERSION,
+        (_, _, Some(_)) => LINEAR_VERSION,
         (None, _, None) => MODEL_ONLY_VERSION,
         (Some(_), None, None) => POLICY_ONLY_VERSION,
         (Some(_), Some(_), None) => ENVIRONMENT_VERSION,
@@ -585,8 +633,14 @@ pub fn encode(
             .map_err(|_| full())?
             .len();
     }
-    if version >= FORMAT_VERSION {
+    if version >= LINEAR_VERSION {
         n += postcard::to_slice(&linear.copied(), &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
+    if version >= FORMAT_VERSION {
+        let recursive = linear.and_then(|l| l.recursive);
+        n += postcard::to_slice(&recursive, &mut body[n..])
             .map_err(|_| full())?
             .len();
     }
@@ -722,13 +776,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 5] {
+        for v in [0, 6] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 4
+                    supported: 5
                 })
             );
         }
@@ -943,7 +997,11 @@ mod tests {
 
     fn tiny_linear() -> ([u8; 512], usize) {
         let w = w_lin_bytes();
-        let lin = LinearWire { lags: 1, w: &w };
+        let lin = LinearWire {
+            lags: 1,
+            w: &w,
+            recursive: None,
+        };
         let mut out = [0u8; 512];
         let n = encode(
             &tiny_payload(),
@@ -987,7 +1045,11 @@ mod tests {
             &tiny_payload(),
             None,
             None,
-            Some(&LinearWire { lags: 1, w: &short }),
+            Some(&LinearWire {
+                lags: 1,
+                w: &short,
+                recursive: None,
+            }),
             WeightType::F32,
             false,
             false,
@@ -1002,7 +1064,11 @@ mod tests {
                 ..
             })
         ));
-        let none = LinearWire { lags: 0, w: &[] };
+        let none = LinearWire {
+            lags: 0,
+            w: &[],
+            recursive: None,
+        };
         let k = encode(
             &tiny_payload(),
             None,
@@ -1015,6 +1081,153 @@ mod tests {
         )
         .unwrap();
         assert!(matches!(load(&bad[..k]), Err(Error::Capacity { .. })));
+    }
+
+    /// W_1 of the tiny recursive path (lags 1: rows z(o_{t−1}), z(a_{t−1}), z(a_t), 1).
+    const W_ONE: [f32; 4] = [0.75, -0.5, 0.25, 0.125];
+    /// Its map: one frequency over the 3 regressors, U_r = [0.5, −1].
+    const R_FREQS: [f32; 3] = [0.5, -1.0, 2.0];
+    const R_PROJ: [f32; 2] = [0.5, -1.0];
+    const R_OFFSET: [f32; 3] = [0.0, 0.0, 0.0];
+    const R_INV: [f32; 3] = [1.0, 1.0, 1.0];
+
+    fn le<const N: usize, const B: usize>(v: [f32; N]) -> [u8; B] {
+        let mut b = [0u8; B];
+        for (i, w) in v.iter().enumerate() {
+            b[4 * i..4 * i + 4].copy_from_slice(&w.to_le_bytes());
+        }
+        b
+    }
+
+    /// What format 5 appends to the tiny model's payload: no policy, no environment, the
+    /// linear section (lags 1, W_1's 16 bytes), then `Some` map: 1 frequency, stream 5,
+    /// σ = 1 (f64), offset, inverse scale and frequencies (12 bytes each), U_r (8 bytes, no
+    /// scales, then the empty scales).
+    #[rustfmt::skip]
+    const GOLDEN_RECURSIVE_TAIL: [u8; 81] = [
+        0x00, 0x00, 0x01, 0x01, 0x10,
+        0x00, 0x00, 0x40, 0x3f, 0x00, 0x00, 0x00, 0xbf, 0x00, 0x00, 0x80, 0x3e, 0x00, 0x00, 0x00, 0x3e,
+        0x01, 0x01, 0x05, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xf0, 0x3f,
+        0x0c, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+        0x0c, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x80, 0x3f,
+        0x0c, 0x00, 0x00, 0x00, 0x3f, 0x00, 0x00, 0x80, 0xbf, 0x00, 0x00, 0x00, 0x40,
+        0x08, 0x00, 0x00, 0x00, 0x3f, 0x00, 0x00, 0x80, 0xbf, 0x00,
+    ];
+
+    #[test]
+    fn golden_recursive_bytes_are_format_5_and_the_path_rolls_its_step_out() {
+        let (w1, freqs, proj): ([u8; 16], [u8; 12], [u8; 8]) = (le(W_ONE), le(R_FREQS), le(R_PROJ));
+        let (offset, inv): ([u8; 12], [u8; 12]) = (le(R_OFFSET), le(R_INV));
+        let map = MapWire {
+            num_freqs: 1,
+            stream: 5,
+            sigma: 1.0,
+            offset: &offset,
+            inv_scale: &inv,
+            freqs: &freqs,
+            proj: WeightWire {
+                data: &proj,
+                scales: &[],
+            },
+        };
+        let lin = LinearWire {
+            lags: 1,
+            w: &w1,
+            recursive: Some(map),
+        };
+        let mut out = [0u8; 600];
+        let n = encode(
+            &tiny_payload(),
+            None,
+            None,
+            Some(&lin),
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(u16_at(&out, 4), 5, "a recursive linear path is format 5");
+        let model_end = GOLDEN.len() - TRAILER_LEN;
+        assert_eq!(&out[12..model_end], &GOLDEN[12..model_end]);
+        let tail = &out[model_end..n - TRAILER_LEN];
+        assert_eq!(tail, &GOLDEN_RECURSIVE_TAIL[..]);
+        let model = load(&out[..n]).unwrap();
+        let plain = load(&GOLDEN).unwrap();
+        let l = model.parts().linear.unwrap();
+        assert_eq!((l.lags, l.w.rows, l.w.cols), (1, 4, 1));
+        // k = 1: one step of z(ô) = z(o_{t−1}) + W_1ᵀ[r ; 1] + cos(ωᵀr)·U_r[0] + sin(ωᵀr)·U_r[1],
+        // r = [z(o_{t−1}), z(a_{t−1}), z(a_t)] (every z the identity here), D^{−1/2} = 1.
+        let mut s_rec: State<f32, 4, 64, 2> = State::initial(&model).unwrap();
+        let mut s_plain: State<f32, 4, 64> = State::initial(&plain).unwrap();
+        let mut history = [0.0f32; 2];
+        for (a, o) in [(0.0f32, 0.0f32), (0.3, -0.2), (-0.1, 0.6)] {
+            if a != 0.0 {
+                step(&model, &mut s_rec, &[a], &[o]).unwrap();
+                step(&plain, &mut s_plain, &[a], &[o]).unwrap();
+                history = [o, a];
+            }
+            let plan = 0.4f32;
+            let r = [history[0], history[1], plan];
+            let u: f32 = (0..3).map(|i| r[i] * R_FREQS[i]).sum();
+            let dz = (0..3).map(|i| W_ONE[i] * r[i]).sum::<f32>()
+                + W_ONE[3]
+                + libm::cosf(u) * R_PROJ[0]
+                + libm::sinf(u) * R_PROJ[1];
+            let (mut fr, mut fp) = ([0.0f32], [0.0f32]);
+            forecast(&model, &s_rec, &[plan], &mut fr).unwrap();
+            forecast(&plain, &s_plain, &[plan], &mut fp).unwrap();
+            let expected = history[0] + dz;
+            assert!(
+                (fr[0] - fp[0] - expected).abs() < 1e-5,
+                "{} {} {expected}",
+                fr[0],
+                fp[0]
+            );
+        }
+        // Format 5 announces the map: the same bytes without it are refused, and so is a map
+        // whose weights carry scales (U_r is f32 in every weight type).
+        let body_end = n - TRAILER_LEN;
+        let mut body = [0u8; 600];
+        // The model and the linear section: everything before the map's `Some`.
+        let len = body_end - 12 - (GOLDEN_RECURSIVE_TAIL.len() - 21);
+        body[..len].copy_from_slice(&out[12..12 + len]);
+        body[len] = 0;
+        let (refused, r) = rewrap(5, &body[..len + 1]);
+        assert_eq!(load(&refused[..r]).err(), Some(Error::Payload));
+        let (four, r) = rewrap(4, &body[..len]);
+        // Without the map section the bytes are format 4's: a direct path (k = 1 gives W_1 its shape).
+        assert!(
+            load(&four[..r])
+                .unwrap()
+                .parts()
+                .linear
+                .unwrap()
+                .recursive
+                .is_none()
+        );
+        let scaled = LinearWire {
+            recursive: Some(MapWire {
+                proj: WeightWire {
+                    data: &proj,
+                    scales: &ONE,
+                },
+                ..map
+            }),
+            ..lin
+        };
+        let k = encode(
+            &tiny_payload(),
+            None,
+            None,
+            Some(&scaled),
+            WeightType::F32,
+            false,
+            false,
+            &mut out,
+        )
+        .unwrap();
+        assert!(matches!(load(&out[..k]), Err(Error::Dimension { .. })));
     }
 
     /// A blob of `version` around an already encoded body (header and CRC recomputed).

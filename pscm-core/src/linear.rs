@@ -1,30 +1,96 @@
-//! The linear path beside the state: a direct linear
-//! predictor of the forecast window from the last `L` (observation, action) pairs and the
-//! planned actions, in ARX's form, to which the PSCM adds its forecast of what it leaves,
+//! The linear path beside the state: a predictor of the forecast window from the last `L`
+//! (observation, action) pairs and the planned actions, to which the PSCM adds its forecast
+//! of what it leaves. It has two forms.
+//!
+//! **Direct** (ARX's form): one linear map to the whole window,
 //!
 //! `ô_std = W_linᵀ x_t + W_hᵀ(q_t ⊗ φ_fa(ā_t))`,
-//! `x_t = [z(o_{t−L}), z(a_{t−L}), …, z(o_{t−1}), z(a_{t−1}), z(a_t), …, z(a_{t+k−1}), 1]`,
+//! `x_t = [z(o_{t−L}), z(a_{t−L}), …, z(o_{t−1}), z(a_{t−1}), z(a_t), …, z(a_{t+k−1}), 1]`.
 //!
-//! where `z` standardises each coordinate as the feature maps do,
+//! **Recursive** (a nonlinear ARX model rolled out): a one-step predictor of the next
+//! observation's standardised increment from the last `L` pairs and the action of the step,
+//! with random Fourier features of that regressor,
+//!
+//! `r_j = [z(o_{t+j−L}), z(a_{t+j−L}), …, z(o_{t+j−1}), z(a_{t+j−1}), z(a_{t+j})]`,
+//! `z(ô_{t+j}) = z(o_{t+j−1}) + W_1ᵀ[r_j ; 1] + U_rᵀ z_r(r_j)`,
+//!
+//! rolled out over the horizon, j = 0..k−1, each forecast `ô_{t+j}` (clamped to the training
+//! range) taking the place of the observation in the history of the next (there clamped to
+//! the training range widened to the observations the history held; `z_r` the feature map's
+//! `D^{−1/2}[cos(V_rᵀs) ; sin(V_rᵀs)]` of its standardised input, `U_r` its `2D × d_o`
+//! weights in the map's projection slot). A direct map to the window must learn how k planned
+//! actions compound through a nonlinear system from a `k·d_a`-dimensional input; the
+//! recursive form learns one step, in `L·(d_o+d_a) + d_a` dimensions, and lets the rollout
+//! compound it.
+//!
+//! `z` standardises each coordinate as the feature maps do,
 //! `z(o) = (o − offset_o)·inv_scale_o` and `z(a) = (a − offset_a)·inv_scale_a` (the offsets
 //! and inverse scales of `φ_o` and `φ_a`). Before the first step the history holds zeros (the
 //! training mean). The predictive state's update is unchanged; the history rides in the
 //! [`crate::State`], its capacity `H` in the state's type.
 
+use crate::features::{FeatureMapRef, MAX_FEATURE_INPUT};
+use crate::model::ModelParts;
 use crate::{Dims, Error, ModelRef, Real, Tensor};
 
 /// The most lags a linear path may have (far beyond ARX's longest, 20).
 pub const MAX_LAGS: usize = 256;
 
-/// The linear path's parameters: its lags `L` and `W_lin`, an `(L·(d_o+d_a) + k·d_a + 1) ×
-/// k·d_o` matrix (rows: the history pairs oldest first, the planned actions, the constant;
-/// outputs in standardised units, as `W_h`'s).
+/// The linear path's parameters: its lags `L`, `W_lin` and, for the recursive form, the
+/// one-step feature map.
+///
+/// Direct form: `W_lin` is `(L·(d_o+d_a) + k·d_a + 1) × k·d_o` (rows: the history pairs
+/// oldest first, the planned actions, the constant; outputs in standardised units, as
+/// `W_h`'s). Recursive form: `W_lin` is `W_1`, `(L·(d_o+d_a) + d_a + 1) × d_o` (rows: the
+/// history pairs, the step's action, the constant; outputs the increment of `z(o)`), and the
+/// map takes the `L·(d_o+d_a) + d_a` regressors to `d_o` outputs.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LinearRef<'a> {
     /// Lags `L` (≥ 1).
     pub lags: usize,
-    /// `W_lin`.
+    /// `W_lin` (direct) or `W_1` (recursive).
     pub w: Tensor<'a>,
+    /// The recursive form's map `r ↦ U_rᵀ z_r(r)`; `None` for the direct form.
+    pub recursive: Option<FeatureMapRef<'a>>,
+}
+
+/// The standardisations a linear path reads its inputs in and writes its forecast in: the
+/// observation and action maps' `z`, and the forecast's units (`obs_mean`, `obs_scale`) and
+/// clamp (`obs_min`, `obs_max`), each a `d×1` tensor of the model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PathUnits<'a> {
+    /// Offset of `z(o)` (`φ_o`'s).
+    pub obs_offset: Tensor<'a>,
+    /// Inverse scale of `z(o)`.
+    pub obs_inv_scale: Tensor<'a>,
+    /// Offset of `z(a)` (`φ_a`'s).
+    pub act_offset: Tensor<'a>,
+    /// Inverse scale of `z(a)`.
+    pub act_inv_scale: Tensor<'a>,
+    /// Mean of the forecast's standardised units.
+    pub obs_mean: Tensor<'a>,
+    /// Scale of the forecast's standardised units.
+    pub obs_scale: Tensor<'a>,
+    /// Lower clamp of an observation (training minimum).
+    pub obs_min: Tensor<'a>,
+    /// Upper clamp of an observation (training maximum).
+    pub obs_max: Tensor<'a>,
+}
+
+impl<'a> PathUnits<'a> {
+    /// The units of a model's parts.
+    pub fn of(m: &ModelParts<'a>) -> Self {
+        PathUnits {
+            obs_offset: m.obs_map.offset,
+            obs_inv_scale: m.obs_map.inv_scale,
+            act_offset: m.act_map.offset,
+            act_inv_scale: m.act_map.inv_scale,
+            obs_mean: m.obs_mean,
+            obs_scale: m.obs_scale,
+            obs_min: m.obs_min,
+            obs_max: m.obs_max,
+        }
+    }
 }
 
 impl LinearRef<'_> {
@@ -35,7 +101,13 @@ impl LinearRef<'_> {
             .saturating_add(1)
     }
 
-    /// Checks the lags and the shape and finiteness of `W_lin`.
+    /// Inputs of the recursive form's one-step regressor `r`: `L·(d_o + d_a) + d_a`.
+    pub fn step_regressor_dim(d: &Dims, lags: usize) -> usize {
+        history_len(d, lags).saturating_add(d.d_a)
+    }
+
+    /// Checks the lags and the shape and finiteness of `W_lin` (and of the recursive map,
+    /// whose input must fit the feature maps' stack bound).
     pub fn validate(&self, d: &Dims) -> Result<(), Error> {
         if self.lags == 0 || self.lags > MAX_LAGS {
             return Err(Error::Capacity {
@@ -44,11 +116,141 @@ impl LinearRef<'_> {
                 available: MAX_LAGS,
             });
         }
-        self.w.expect(
-            "w_lin",
-            Self::regressor_dim(d, self.lags),
-            d.k.saturating_mul(d.d_o),
-        )
+        match &self.recursive {
+            None => self.w.expect(
+                "w_lin",
+                Self::regressor_dim(d, self.lags),
+                d.k.saturating_mul(d.d_o),
+            ),
+            Some(map) => {
+                let n = Self::step_regressor_dim(d, self.lags);
+                map.validate("recursive path map", n, d.d_o)?;
+                self.w.expect("w_lin", n.saturating_add(1), d.d_o)
+            }
+        }
+    }
+
+    /// `out += ` the path's forecast (standardised units, `k·d_o`) from `history` (the
+    /// newest `L` pairs, [`history_len`] elements) and the planned actions `ā_t` (`k·d_a`,
+    /// time-major), in the form the path has.
+    ///
+    /// Cost, direct: `(L·(d_o+d_a) + k·d_a + 1)·k·d_o` multiply-adds. Recursive, per step
+    /// of the horizon: the map's (`2n + D·n + 2D·d_o`, `D` cos/sin pairs, n =
+    /// `L·(d_o+d_a) + d_a`) and `(n + 1)·d_o` for `W_1`.
+    pub fn add_forecast<S: Real>(
+        &self,
+        d: &Dims,
+        units: &PathUnits<'_>,
+        history: &[S],
+        future_actions: &[S],
+        out: &mut [S],
+    ) {
+        match &self.recursive {
+            None => self.add_direct(d, units, history, future_actions, out),
+            Some(map) => self.add_rollout(map, d, units, history, future_actions, out),
+        }
+    }
+
+    /// The direct form: `out += W_linᵀ x_t`.
+    fn add_direct<S: Real>(
+        &self,
+        d: &Dims,
+        units: &PathUnits<'_>,
+        history: &[S],
+        future_actions: &[S],
+        out: &mut [S],
+    ) {
+        let mut row = 0;
+        for &x in history {
+            self.w.axpy_row(row, x, out);
+            row += 1;
+        }
+        for (j, &a) in future_actions.iter().enumerate() {
+            let i = j % d.d_a.max(1);
+            let z = (a - units.act_offset.get(i)) * units.act_inv_scale.get(i);
+            self.w.axpy_row(row, z, out);
+            row += 1;
+        }
+        self.w.axpy_row(row, S::ONE, out);
+    }
+
+    /// The recursive form: the one-step predictor rolled out over the horizon, each
+    /// forecast fed back into a copy of the history (the state's is left alone).
+    fn add_rollout<S: Real>(
+        &self,
+        map: &FeatureMapRef<'_>,
+        d: &Dims,
+        units: &PathUnits<'_>,
+        history: &[S],
+        future_actions: &[S],
+        out: &mut [S],
+    ) {
+        let (d_o, d_a) = (d.d_o, d.d_a);
+        let pair = d_o + d_a;
+        let n_hist = history.len();
+        let n = n_hist + d_a;
+        // validate() bounds n by the map's input bound; a history shorter than one pair
+        // belongs to another model.
+        if n > MAX_FEATURE_INPUT || n_hist < pair || d_o > MAX_FEATURE_INPUT {
+            return;
+        }
+        // r = [history ; z(a_{t+j})], rolled forward one pair per step.
+        let mut r = [S::ZERO; MAX_FEATURE_INPUT];
+        r[..n_hist].copy_from_slice(history);
+        let mut g = [S::ZERO; MAX_FEATURE_INPUT];
+        let g = &mut g[..d_o];
+        let newest = n_hist - pair;
+        // The range the history may take: the training range, widened to the observations
+        // the history holds (a trajectory that has left the range keeps its dynamics; one
+        // inside it, a bounded signal such as cos θ, stays inside).
+        let mut lo = [S::ZERO; MAX_FEATURE_INPUT];
+        let mut hi = [S::ZERO; MAX_FEATURE_INPUT];
+        for c in 0..d_o {
+            let (inv, off) = (
+                units.obs_inv_scale.get::<S>(c),
+                units.obs_offset.get::<S>(c),
+            );
+            let (mut l, mut h) = (units.obs_min.get::<S>(c), units.obs_max.get::<S>(c));
+            for p in 0..n_hist / pair {
+                let o = history[p * pair + c] / inv + off;
+                if o < l {
+                    l = o;
+                }
+                if o > h {
+                    h = o;
+                }
+            }
+            lo[c] = l;
+            hi[c] = h;
+        }
+        for (j, step_out) in out.chunks_exact_mut(d_o).take(d.k).enumerate() {
+            let Some(action) = future_actions.get(j * d_a..(j + 1) * d_a) else {
+                return;
+            };
+            for (i, &a) in action.iter().enumerate() {
+                r[n_hist + i] = (a - units.act_offset.get(i)) * units.act_inv_scale.get(i);
+            }
+            // Δz = U_rᵀ z_r(r) + W_1ᵀ[r ; 1]
+            map.apply(&r[..n], g);
+            for (row, &x) in r[..n].iter().enumerate() {
+                self.w.axpy_row(row, x, g);
+            }
+            self.w.axpy_row(n, S::ONE, g);
+            // ô = clamp(z⁻¹(z(o_{t+j−1}) + Δz)); out += (ô − mean)/scale; g ← z(ô)
+            for (c, (y, dz)) in step_out.iter_mut().zip(g.iter_mut()).enumerate() {
+                let level = (r[newest + c] + *dz) / units.obs_inv_scale.get::<S>(c)
+                    + units.obs_offset.get::<S>(c);
+                let o = clamp(level, units.obs_min.get::<S>(c), units.obs_max.get::<S>(c));
+                *y += (o - units.obs_mean.get::<S>(c)) / units.obs_scale.get::<S>(c);
+                // The history takes the level within its range (above).
+                let fed = clamp(level, lo[c], hi[c]);
+                *dz = (fed - units.obs_offset.get::<S>(c)) * units.obs_inv_scale.get::<S>(c);
+            }
+            // The history shifts by one pair and takes [z(ô), z(a_{t+j})].
+            r.copy_within(pair..n_hist, 0);
+            r.copy_within(n_hist..n, newest + d_o);
+            r[newest..newest + d_o].copy_from_slice(g);
+        }
     }
 }
 
@@ -64,6 +266,17 @@ pub fn model_history_len(model: &ModelRef<'_>) -> usize {
         .linear
         .as_ref()
         .map_or(0, |l| history_len(&model.dims(), l.lags))
+}
+
+/// `x` clamped to `[lo, hi]` (NaN stays NaN, for the forecast's finiteness check).
+fn clamp<S: Real>(x: S, lo: S, hi: S) -> S {
+    if x < lo {
+        lo
+    } else if x > hi {
+        hi
+    } else {
+        x
+    }
 }
 
 /// Shifts `history` (length [`model_history_len`]) by one pair and appends
@@ -87,10 +300,9 @@ pub fn push<S: Real>(model: &ModelRef<'_>, history: &mut [S], action: &[S], obs:
     }
 }
 
-/// `out += W_linᵀ x_t` (standardised units) for the history and the planned actions
-/// `ā_t` (`k·d_a`, time-major); nothing without a linear path.
-///
-/// Cost: `(L·(d_o+d_a) + k·d_a + 1)·k·d_o` multiply-adds.
+/// `out += ` the linear path's forecast (standardised units) for the history and the planned
+/// actions `ā_t` (`k·d_a`, time-major), in its form ([`LinearRef::add_forecast`]); nothing
+/// without a linear path.
 pub fn add_forecast<S: Real>(
     model: &ModelRef<'_>,
     history: &[S],
@@ -100,18 +312,106 @@ pub fn add_forecast<S: Real>(
     let Some(lin) = model.parts().linear.as_ref() else {
         return;
     };
-    let d = model.dims();
-    let m = model.parts();
-    let mut row = 0;
-    for &x in history {
-        lin.w.axpy_row(row, x, out);
-        row += 1;
+    let units = PathUnits::of(model.parts());
+    lin.add_forecast(&model.dims(), &units, history, future_actions, out);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The recursive form rolls its one-step equation out, feeding each forecast back into
+    /// the history: checked against the equation written out in f64 for `d_o = 1, d_a = 1,
+    /// L = 2, k = 4`, one frequency, with a clamp that binds (the forecast at the training
+    /// range, the history at the training range widened to the history's observations).
+    #[test]
+    fn the_recursive_form_rolls_its_one_step_equation_out() {
+        let d = Dims {
+            d_o: 1,
+            d_a: 1,
+            k: 4,
+            p: 1,
+            p_o: 1,
+            p_a: 1,
+            p_fo: 1,
+            p_fa: 1,
+            p_xo: 1,
+            p_xa: 1,
+            p_oo: 1,
+        };
+        // r = [z(o_{t−2}), z(a_{t−2}), z(o_{t−1}), z(a_{t−1}), z(a_t)]
+        let (off_r, inv_r) = ([0.1, -0.2, 0.0, 0.3, 0.05], [1.0, 2.0, 0.5, 1.5, 1.0]);
+        let freqs = [0.7, -0.4, 1.1, 0.2, -0.9];
+        let u_r = [0.3, -0.6];
+        let w1 = [0.05, -0.1, 0.9, 0.2, 0.4, 0.01];
+        let map = FeatureMapRef {
+            offset: Tensor::vector(&off_r),
+            inv_scale: Tensor::vector(&inv_r),
+            freqs: Tensor::f64(&freqs, 1, 5),
+            proj: Tensor::f64(&u_r, 2, 1),
+        };
+        let lin = LinearRef {
+            lags: 2,
+            w: Tensor::f64(&w1, 6, 1),
+            recursive: Some(map),
+        };
+        lin.validate(&d).unwrap();
+        let (o_off, o_inv, a_off, a_inv) = ([0.2], [2.0], [-0.1], [4.0]);
+        let (mean, scale, lo, hi) = ([0.25], [0.5], [-1.0], [0.8]);
+        let units = PathUnits {
+            obs_offset: Tensor::vector(&o_off),
+            obs_inv_scale: Tensor::vector(&o_inv),
+            act_offset: Tensor::vector(&a_off),
+            act_inv_scale: Tensor::vector(&a_inv),
+            obs_mean: Tensor::vector(&mean),
+            obs_scale: Tensor::vector(&scale),
+            obs_min: Tensor::vector(&lo),
+            obs_max: Tensor::vector(&hi),
+        };
+        let history = [0.3, -0.5, 0.6, 0.2];
+        let plan = [0.1, -0.3, 0.25, 0.0];
+        let mut out = [1.0; 4];
+        lin.add_forecast(&d, &units, &history, &plan, &mut out);
+
+        let mut h = history;
+        let mut clamped = 0;
+        for (j, &a) in plan.iter().enumerate() {
+            let za = (a - a_off[0]) * a_inv[0];
+            let r = [h[0], h[1], h[2], h[3], za];
+            let u: f64 = (0..5)
+                .map(|i| (r[i] - off_r[i]) * inv_r[i] * freqs[i])
+                .sum();
+            let dz = u.cos() * u_r[0]
+                + u.sin() * u_r[1]
+                + (0..5).map(|i| w1[i] * r[i]).sum::<f64>()
+                + w1[5];
+            let level = (h[2] + dz) / o_inv[0] + o_off[0];
+            let o = level.clamp(lo[0], hi[0]);
+            clamped += usize::from(o != level);
+            let expected = 1.0 + (o - mean[0]) / scale[0];
+            assert!(
+                (out[j] - expected).abs() < 1e-12,
+                "step {j}: {} {expected}",
+                out[j]
+            );
+            // The history's range: the training range and the history's own observations.
+            let seen = history[0] / o_inv[0] + o_off[0];
+            let seen2 = history[2] / o_inv[0] + o_off[0];
+            let fed = level.clamp(lo[0].min(seen).min(seen2), hi[0].max(seen).max(seen2));
+            h = [h[2], h[3], (fed - o_off[0]) * o_inv[0], za];
+        }
+        assert!(clamped > 0, "the clamp binds somewhere in this rollout");
+        // The direct form of the same lags needs another W_lin: refused, naming it.
+        let direct = LinearRef {
+            recursive: None,
+            ..lin
+        };
+        assert!(matches!(
+            direct.validate(&d),
+            Err(Error::Dimension {
+                tensor: "w_lin",
+                ..
+            })
+        ));
     }
-    for (j, &a) in future_actions.iter().enumerate() {
-        let i = j % d.d_a.max(1);
-        let z = (a - m.act_map.offset.get(i)) * m.act_map.inv_scale.get(i);
-        lin.w.axpy_row(row, z, out);
-        row += 1;
-    }
-    lin.w.axpy_row(row, S::ONE, out);
 }

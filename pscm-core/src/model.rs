@@ -247,7 +247,15 @@ impl<'a> ModelRef<'a> {
             .iter()
             .map(|t| t.stored_bytes())
             .sum::<usize>()
-            + m.linear.as_ref().map_or(0, |l| l.w.stored_bytes())
+            + m.linear.as_ref().map_or(0, |l| {
+                l.w.stored_bytes()
+                    + l.recursive.as_ref().map_or(0, |f| {
+                        f.offset.stored_bytes()
+                            + f.inv_scale.stored_bytes()
+                            + f.freqs.stored_bytes()
+                            + f.proj.stored_bytes()
+                    })
+            })
             + m.policy.as_ref().map_or(0, PolicyRef::stored_bytes)
     }
 }

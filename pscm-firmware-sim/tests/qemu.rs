@@ -82,8 +82,9 @@ fn fixture() -> &'static Fixture {
             linear: Some(pscm_train::fit::config::LinearConfig {
                 lags: 3,
                 lambda: 1e-3,
+                recursive: None,
             }),
-            ..cfg
+            ..cfg.clone()
         };
         let linear =
             pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &linear_cfg, &|_| {})
@@ -93,6 +94,32 @@ fn fixture() -> &'static Fixture {
         assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 4);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::I8, p));
+        // With the recursive form (format 5; its map's frequencies regenerated on the
+        // device, its rollout in every forecast).
+        let recursive_cfg = Config {
+            linear: Some(pscm_train::fit::config::LinearConfig {
+                lags: 2,
+                lambda: 1e-3,
+                recursive: Some(pscm_train::fit::config::RecursiveConfig {
+                    features: 16,
+                    lambda: None,
+                }),
+            }),
+            ..cfg
+        };
+        let recursive = pscm_train::fit::two_stage::fit(
+            &ds.select("0-3").unwrap(),
+            1,
+            1,
+            &recursive_cfg,
+            &|_| {},
+        )
+        .unwrap();
+        let p = dir.path().join("m-recursive-F32.pscm");
+        let bytes = to_blob(&recursive, WeightType::F32, true).unwrap();
+        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 5);
+        std::fs::write(&p, bytes).unwrap();
+        blobs.push((WeightType::F32, p));
         let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("smoke/model.pscm");
         Fixture {
             data,

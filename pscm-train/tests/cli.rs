@@ -851,9 +851,11 @@ fn every_number_of_frequencies_train_takes_exports() {
     assert!(!too_many.exists());
 }
 
-/// `train` makes pscm's defaults unless told otherwise — a linear path of 5 lags and the
-/// refinement of the filter — and `--preset paper` the paper's PSCM; `control` refuses a
-/// linear path, and `export --regenerate-features` orthogonal features, each saying why.
+/// `train` makes pscm's defaults unless told otherwise — a recursive linear path of 2 lags
+/// and 2000 features, and the refinement of the filter — and `--preset paper` the paper's
+/// PSCM; `--recursive 0` the direct path of 5 lags; `control` refuses a linear path,
+/// `export --regenerate-features` orthogonal features, and `train` a recursive path without
+/// lags or with increments, each saying why.
 #[test]
 fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     let dir = tempfile::tempdir().unwrap();
@@ -887,9 +889,54 @@ fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let c = config(&pscm);
-    assert_eq!(c["linear"]["lags"], 5, "{c}");
+    assert_eq!(c["linear"]["lags"], 2, "{c}");
+    assert_eq!(c["linear"]["recursive"]["features"], 2000, "{c}");
     assert_eq!(c["refine"]["scope"], "filter", "{c}");
     assert_eq!(c["refine"]["iterations"], 3, "{c}");
+    let small = [
+        "--data",
+        data.to_str().unwrap(),
+        "--train",
+        "0-3",
+        "--num-freqs",
+        "40",
+        "--p",
+        "4",
+        "--past",
+        "5",
+        "--horizon",
+        "3",
+        "--refine",
+        "0",
+        "--quiet",
+    ];
+    let direct = dir.path().join("direct");
+    let o = run(&[
+        &["train"],
+        &small[..],
+        &["--recursive", "0", "--out", direct.to_str().unwrap()],
+    ]
+    .concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let c = config(&direct);
+    assert_eq!(c["linear"]["lags"], 5, "{c}");
+    assert!(c["linear"].get("recursive").is_none(), "{c}");
+    let refused = dir.path().join("refused");
+    for (extra, says) in [
+        (&["--linear", "0"][..], "give it lags with --linear L"),
+        (&["--increments"][..], "drop --increments"),
+    ] {
+        let o = run(&[
+            &["train"],
+            &small[..],
+            extra,
+            &["--out", refused.to_str().unwrap()],
+        ]
+        .concat());
+        assert_eq!(o.status.code(), Some(1), "{extra:?}");
+        assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
+        assert!(!refused.exists());
+    }
     let o = run(&[
         "train",
         "--preset",

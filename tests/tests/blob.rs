@@ -45,6 +45,22 @@ fn linear_model() -> &'static Model {
         fit_small(Some(pscm_train::fit::config::LinearConfig {
             lags: 3,
             lambda: 1e-3,
+            recursive: None,
+        }))
+    })
+}
+
+/// The small model with a recursive linear path (2 lags, 8 random features; format 5).
+fn recursive_model() -> &'static Model {
+    static M: OnceLock<Model> = OnceLock::new();
+    M.get_or_init(|| {
+        fit_small(Some(pscm_train::fit::config::LinearConfig {
+            lags: 2,
+            lambda: 1e-3,
+            recursive: Some(pscm_train::fit::config::RecursiveConfig {
+                features: 8,
+                lambda: None,
+            }),
         }))
     })
 }
@@ -454,9 +470,9 @@ proptest! {
         b[4..6].copy_from_slice(&version.to_le_bytes());
         let b = crc_fixed(b);
         if !(1..=blob::FORMAT_VERSION).contains(&version) {
-            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: 4 }));
+            prop_assert_eq!(blob::load(&b).err(), Some(Error::UnsupportedVersion { found: version, supported: blob::FORMAT_VERSION }));
         } else if version >= 2 {
-            // A format-1 payload read as format 2, 3 or 4 lacks the policy section's tag.
+            // A format-1 payload read as format 2 to 5 lacks the policy section's tag.
             prop_assert_eq!(blob::load(&b).err(), Some(Error::Payload));
         }
         let mut c = b.clone();
@@ -499,8 +515,10 @@ proptest! {
 
     /// The same for a model with a linear path (format 4): its section's bytes too.
     #[test]
-    fn corrupt_linear_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..8)) {
-        let mut b = to_blob(linear_model(), WeightType::I8, false).unwrap();
+    fn corrupt_linear_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..8), recursive in any::<bool>()) {
+        // Either form: format 4's direct path or format 5's recursive one and its map.
+        let m = if recursive { recursive_model() } else { linear_model() };
+        let mut b = to_blob(m, WeightType::I8, false).unwrap();
         let n = b.len();
         let span = n - blob::HEADER_LEN - blob::TRAILER_LEN;
         for (at, v, in_linear) in edits {

@@ -84,13 +84,31 @@ pub fn run(a: InspectArgs) -> Result<()> {
     }
     match &parts.linear {
         None => outln!("linear path: none")?,
-        Some(l) => outln!(
-            "linear path: {} lags, w_lin {}x{} (f32) {} bytes",
-            l.lags,
-            l.w.rows,
-            l.w.cols,
-            l.w.stored_bytes()
-        )?,
+        Some(l) => {
+            outln!(
+                "linear path: {} lags, {} form, w_lin {}x{} (f32) {} bytes",
+                l.lags,
+                if l.recursive.is_some() {
+                    "recursive"
+                } else {
+                    "direct"
+                },
+                l.w.rows,
+                l.w.cols,
+                l.w.stored_bytes()
+            )?;
+            if let Some(f) = &l.recursive {
+                outln!(
+                    "  recursive map: input {}, D = {}, freqs {} bytes, U_r {}x{} (f32) {} bytes",
+                    f.input_dim(),
+                    f.num_freqs(),
+                    f.freqs.stored_bytes(),
+                    f.proj.rows,
+                    f.proj.cols,
+                    f.proj.stored_bytes()
+                )?;
+            }
+        }
     }
     match &parts.policy {
         None => outln!("policy: none (a forecasting model; `act` refuses it)")?,

@@ -23,7 +23,7 @@ use pscm_train::data::Dataset;
 use pscm_train::eval::baselines::{GruConfig, Readout};
 use pscm_train::eval::report::Report;
 use pscm_train::fit::config::{Config, Stage1Method};
-use pscm_train::fit::config::{LinearConfig, Preset, RefineConfig, RefineScope};
+use pscm_train::fit::config::{LinearConfig, Preset, RecursiveConfig, RefineConfig, RefineScope};
 use pscm_train::fit::model::Model;
 use pscm_train::optim::Optimizer;
 use std::path::{Path, PathBuf};
@@ -245,9 +245,20 @@ pub struct HyperArgs {
     /// `bench` and `control`.
     #[arg(long, value_name = "L")]
     pub linear: Option<usize>,
-    /// Ridge λ of the linear path's regression (standardised units).
+    /// Ridge λ of the linear path's regression in its direct form (standardised units).
     #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
     pub linear_lambda: f64,
+    /// The linear path's recursive form with D random Fourier features: a one-step
+    /// nonlinear ARX predictor of the last L pairs and the step's action, rolled out over
+    /// the horizon (each forecast fed back), instead of the direct map to the window. 0 =
+    /// the direct form. Needs a linear path (`--linear L`). Default: `train`'s preset.
+    #[arg(long, value_name = "D")]
+    pub recursive: Option<usize>,
+    /// Ridge λ of the recursive form's one-step regression (unit-variance targets).
+    /// Default: chosen from 1e-5…1e-1 by the rollout's error on the last fifth of the
+    /// training trajectories.
+    #[arg(long, value_name = "LAMBDA", allow_negative_numbers = true)]
+    pub recursive_lambda: Option<f64>,
 }
 
 /// The seed of a fit and its restarts (`train`, `bench`; `control` takes `--seeds` and fits
@@ -272,7 +283,13 @@ impl HyperArgs {
 
     /// [`HyperArgs::config`] with the settings left out at `preset`'s values.
     pub fn config_with(&self, seed: u64, preset: Preset) -> Result<Config> {
-        let linear = self.linear.unwrap_or(preset.linear_lags());
+        let recursive = self.recursive.unwrap_or(preset.recursive_features());
+        let linear = self.linear.unwrap_or(preset.linear_lags(recursive > 0));
+        if recursive > 0 && linear == 0 {
+            anyhow::bail!(
+                "--recursive {recursive}: the recursive form is a form of the linear path; give it lags with --linear L (L ≥ 1)"
+            );
+        }
         let refine = self.refine.unwrap_or(preset.refine_epochs());
         let refine_scope = self.refine_scope.unwrap_or(preset.refine_scope());
         let cfg = Config {
@@ -296,6 +313,10 @@ impl HyperArgs {
             linear: (linear > 0).then_some(LinearConfig {
                 lags: linear,
                 lambda: self.linear_lambda,
+                recursive: (recursive > 0).then_some(RecursiveConfig {
+                    features: recursive,
+                    lambda: self.recursive_lambda,
+                }),
             }),
             refine: (refine > 0).then_some(RefineConfig {
                 iterations: refine,

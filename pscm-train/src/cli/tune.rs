@@ -310,6 +310,12 @@ pub fn settings(c: &Config) -> String {
             " --linear {} --linear-lambda {}",
             l.lags, l.lambda
         ));
+        if let Some(r) = &l.recursive {
+            s.push_str(&format!(" --recursive {}", r.features));
+            if let Some(lambda) = r.lambda {
+                s.push_str(&format!(" --recursive-lambda {lambda}"));
+            }
+        }
     }
     if let Some(r) = &c.refine {
         s.push_str(&format!(

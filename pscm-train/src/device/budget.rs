@@ -92,7 +92,12 @@ pub fn budget(blob_bytes: &[u8]) -> Result<Budget, Error> {
         forecast,
         act,
         normals_step: regenerated(&p.obs_map.freqs) + regenerated(&p.act_map.freqs),
-        normals_forecast: regenerated(&p.fut_act_map.freqs),
+        // A recursive path's map runs once per step of the horizon.
+        normals_forecast: regenerated(&p.fut_act_map.freqs)
+            + p.linear
+                .as_ref()
+                .and_then(|l| l.recursive.as_ref())
+                .map_or(0, |m| regenerated(&m.freqs) * d.k as u64),
     })
 }
 

@@ -278,10 +278,22 @@ fn encode_blob(
         .linear
         .as_ref()
         .map(|l| (l.lags as u32, f32_bytes(&l.w)));
-    let linear_wire = linear_bytes
+    // The recursive form's map: its weights U_r in f32 too, its frequencies as the others'.
+    let recursive = model
+        .linear
         .as_ref()
-        .map(|(lags, w)| LinearWire { lags: *lags, w });
-    let bound = bound + linear_bytes.as_ref().map_or(0, |(_, w)| w.len() + 16);
+        .and_then(|l| l.recursive.as_ref())
+        .map(|m| (m, map_bytes(m, WeightType::F32, regenerate)));
+    let linear_wire = linear_bytes.as_ref().map(|(lags, w)| LinearWire {
+        lags: *lags,
+        w,
+        recursive: recursive.as_ref().map(|(m, b)| map_wire(m, b)),
+    });
+    let bound = bound
+        + linear_bytes.as_ref().map_or(0, |(_, w)| w.len() + 16)
+        + recursive.as_ref().map_or(0, |(_, b)| {
+            b.offset.len() + b.inv_scale.len() + b.freqs.len() + b.proj.data.len() + 64
+        });
     let mut out = vec![0u8; bound];
     let n = blob::encode(
         &payload,

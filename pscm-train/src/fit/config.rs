@@ -15,18 +15,30 @@ pub const BURN_IN: usize = 10;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// A linear path of 5 lags beside the state, and 300 epochs of refinement of the whole
-    /// filter but its frequencies (`--linear 5 --refine 300 --refine-scope filter`).
+    /// A recursive linear path of 2 lags and 2000 random features beside the state, and
+    /// 300 epochs of refinement of the whole filter but its frequencies (`--linear 2
+    /// --recursive 2000 --refine 300 --refine-scope filter`; `--recursive 0` gives the
+    /// direct path, of 5 lags unless `--linear` says otherwise).
     Pscm,
     /// The paper's PSCM: no linear path, no refinement.
     Paper,
 }
 
 impl Preset {
-    /// Lags of the linear path (0: none).
-    pub fn linear_lags(self) -> usize {
+    /// Lags of the linear path (0: none), for its recursive form or its direct one.
+    pub fn linear_lags(self, recursive: bool) -> usize {
+        match (self, recursive) {
+            (Preset::Pscm, false) => 5,
+            (Preset::Pscm, true) => 2,
+            (Preset::Paper, false) => 0,
+            (Preset::Paper, true) => 2,
+        }
+    }
+
+    /// Random features of the linear path's recursive form (0: the direct form).
+    pub fn recursive_features(self) -> usize {
         match self {
-            Preset::Pscm => 5,
+            Preset::Pscm => 2000,
             Preset::Paper => 0,
         }
     }
@@ -134,8 +146,25 @@ pub struct Config {
 pub struct LinearConfig {
     /// Lags L: the last L (observation, action) pairs are regressors.
     pub lags: usize,
-    /// Ridge λ of its regression (standardised units).
+    /// Ridge λ of its regression in the direct form (standardised units).
     pub lambda: f64,
+    /// The recursive form (`--recursive D`): a one-step predictor with D random features,
+    /// rolled out over the horizon ([`crate::fit::recursive`]); `None` for the direct form
+    /// (omitted from `config.json` then).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive: Option<RecursiveConfig>,
+}
+
+/// Settings of the linear path's recursive form.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecursiveConfig {
+    /// Random Fourier features D of the one-step regressor (≥ 1).
+    pub features: usize,
+    /// Ridge λ of the one-step regression (unit-variance targets); `None` chooses it from
+    /// [`crate::fit::recursive::LAMBDAS`] on held-out training trajectories.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda: Option<f64>,
 }
 
 impl Default for Config {
@@ -336,6 +365,29 @@ impl Config {
                     l.lambda.to_string(),
                     "must be a positive finite number",
                 );
+            }
+            if let Some(r) = &l.recursive {
+                if r.features == 0 || r.features > pscm_core::blob::MAX_DIM as usize {
+                    return fail(
+                        "linear.recursive.features",
+                        r.features.to_string(),
+                        "must be in 1..=65536 (the frequencies a blob's map may have)",
+                    );
+                }
+                if r.lambda.is_some_and(|x| !(x > 0.0 && x.is_finite())) {
+                    return fail(
+                        "linear.recursive.lambda",
+                        format!("{:?}", r.lambda),
+                        "must be a positive finite number",
+                    );
+                }
+                if self.increments {
+                    return fail(
+                        "linear.recursive",
+                        format!("{} features", r.features),
+                        "the recursive path forecasts the observations' increments itself: drop --increments",
+                    );
+                }
             }
         }
         if let Some(r) = &self.refine {

@@ -6,6 +6,7 @@
 //! - [`features`]: random Fourier feature maps compressed by randomised SVD;
 //! - [`stage1`]: the per-sample conditional operators regressed on history;
 //! - [`linear`]: the linear path beside the state, fitted before the horizon predictor;
+//! - [`recursive`]: the linear path's recursive form, a one-step nonlinear ARX model rolled out;
 //! - [`two_stage`]: the whole fit, stage 1 → state projection → stage 2 → horizon predictor;
 //! - [`model`]: the fitted model as the host keeps it (`model.json`) and the core views it.
 
@@ -13,6 +14,7 @@ pub mod config;
 pub mod features;
 pub mod linear;
 pub mod model;
+pub mod recursive;
 pub mod stage1;
 pub mod two_stage;
 pub mod windows;

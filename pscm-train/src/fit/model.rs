@@ -108,8 +108,16 @@ pub struct Model {
 pub struct LinearPath {
     /// Lags `L`.
     pub lags: usize,
-    /// `W_lin` (`L·(d_o+d_a) + k·d_a + 1 × k·d_o`), row-major.
+    /// `W_lin` (direct: `L·(d_o+d_a) + k·d_a + 1 × k·d_o`; recursive: `W_1`,
+    /// `L·(d_o+d_a) + d_a + 1 × d_o`), row-major.
     pub w: Vec<f64>,
+    /// The recursive form's map (its projection `U_r`, `2D × d_o`), absent for the direct
+    /// form (and then omitted from `model.json`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive: Option<FeatureMap>,
+    /// The ridge λ the recursive form was fitted with (chosen or given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive_lambda: Option<f64>,
 }
 
 /// Failure to read or use a model file.
@@ -170,9 +178,17 @@ impl Model {
             obs_scale: Tensor::vector(&self.obs_scale),
             obs_min: Tensor::vector(&self.obs_min),
             obs_max: Tensor::vector(&self.obs_max),
-            linear: self.linear.as_ref().map(|l| LinearRef {
-                lags: l.lags,
-                w: matrix(&l.w, l.w.len() / (d.k * d.d_o).max(1)),
+            linear: self.linear.as_ref().map(|l| {
+                let cols = if l.recursive.is_some() {
+                    d.d_o
+                } else {
+                    d.k * d.d_o
+                };
+                LinearRef {
+                    lags: l.lags,
+                    w: matrix(&l.w, l.w.len() / cols.max(1)),
+                    recursive: l.recursive.as_ref().map(FeatureMap::as_core),
+                }
             }),
             policy: None,
         })
@@ -225,6 +241,9 @@ impl Model {
             });
         }
         for map in [&mut m.obs_map, &mut m.act_map, &mut m.fut_act_map] {
+            map.regenerate();
+        }
+        if let Some(map) = m.linear.as_mut().and_then(|l| l.recursive.as_mut()) {
             map.regenerate();
         }
         let d_o = m.dims.d_o;

@@ -6,6 +6,7 @@ use crate::fit::config::{Config, ConfigError};
 use crate::fit::features::{FeatureConfig, FeatureMap};
 use crate::fit::linear::{self, Shape as LinearShape, Standardise};
 use crate::fit::model::{DimsRecord, LinearPath, MODEL_FORMAT, Model};
+use crate::fit::recursive;
 use crate::fit::stage1::Stage1Op;
 use crate::fit::windows::{Standardizer, Windows};
 use crate::linalg::rows::{Rows, kron_into, row_of};
@@ -283,8 +284,56 @@ pub fn fit(
                 obs: &obs_map,
                 act: &act_map,
             };
-            let w_lin = linear::fit(shape, z, train, &w.index, &w.fut_obs, lin.lambda)?;
-            let left = linear::residuals(shape, z, train, &w.index, &w.fut_obs, &w_lin);
+            let (left, path) = match &lin.recursive {
+                None => {
+                    let w_lin = linear::fit(shape, z, train, &w.index, &w.fut_obs, lin.lambda)?;
+                    let left = linear::residuals(shape, z, train, &w.index, &w.fut_obs, &w_lin);
+                    let path = LinearPath {
+                        lags: lin.lags,
+                        w: row_major(&w_lin),
+                        recursive: None,
+                        recursive_lambda: None,
+                    };
+                    (left, path)
+                }
+                // The recursive form: the one-step predictor, then what its rollout leaves
+                // of each window.
+                Some(rc) => {
+                    let setup = recursive::Setup {
+                        d_o,
+                        d_a,
+                        k,
+                        lags: lin.lags,
+                        features: rc.features,
+                        lambda: rc.lambda,
+                        seed: cfg.seed,
+                        bandwidth_percentile: cfg.bandwidth_percentile,
+                        bandwidth_rows: cfg.bandwidth_rows,
+                        z,
+                        obs_mean: &std.obs_mean,
+                        obs_scale: &std.obs_scale,
+                    };
+                    let fitted = recursive::fit(&setup, train)?;
+                    let (lo, hi) = observation_range(train, d_o);
+                    let units = recursive::units(&setup, &lo, &hi);
+                    let core = recursive::linear_ref(&fitted, lin.lags);
+                    let mut left = w.fut_obs.clone();
+                    let mut out = vec![0.0; k * d_o];
+                    for (row, &(i, t)) in w.index.iter().enumerate() {
+                        recursive::window_forecast(&setup, &core, &units, train[i], t, &mut out);
+                        for (c, v) in out.iter().enumerate() {
+                            left[(row, c)] -= v;
+                        }
+                    }
+                    let path = LinearPath {
+                        lags: lin.lags,
+                        w: fitted.w.clone(),
+                        recursive: Some(fitted.map.clone()),
+                        recursive_lambda: Some(fitted.lambda),
+                    };
+                    (left, path)
+                }
+            };
             progress("horizon predictor");
             let w_h = ridge(
                 &qa_rows,
@@ -292,10 +341,6 @@ pub fn fit(
                 cfg.lambda,
                 "W_h on the residuals",
             )?;
-            let path = LinearPath {
-                lags: lin.lags,
-                w: row_major(&w_lin),
-            };
             check_finite("W_lin", &path.w)?;
             (w_h, Some(path))
         }
@@ -398,5 +443,85 @@ mod tests {
                 .unwrap()
                 .contains("history_linear")
         );
+    }
+}
+
+#[cfg(test)]
+mod recursive_tests {
+    use super::*;
+    use crate::data::synth::{SynthConfig, generate};
+    use crate::eval::protocol::{DeviceModel, Protocol};
+    use crate::fit::config::{LinearConfig, RecursiveConfig};
+
+    /// On the nonlinear synthetic oscillator the recursive form (one step with random
+    /// features, rolled out) forecasts the horizon better than the direct form of the same
+    /// lags; its λ comes from the grid; `model.json` keeps it to the bit, and the f32 device
+    /// path of its blob (format 5) stays within 0.1 % of the f64 reference.
+    #[test]
+    fn the_recursive_form_beats_the_direct_one_on_a_nonlinear_system_and_exports() {
+        let ds = generate(&SynthConfig {
+            trajectories: 12,
+            steps: 100,
+            ..SynthConfig::default()
+        });
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let (train, test) = all.split_at(9);
+        let path = |recursive| Config {
+            past: 6,
+            horizon: 8,
+            num_freqs: 100,
+            p: 6,
+            linear: Some(LinearConfig {
+                lags: 2,
+                lambda: 1e-3,
+                recursive,
+            }),
+            ..Config::default()
+        };
+        let direct = fit(train, 1, 1, &path(None), &|_| {}).unwrap();
+        let recursive = fit(
+            train,
+            1,
+            1,
+            &path(Some(RecursiveConfig {
+                features: 200,
+                lambda: None,
+            })),
+            &|_| {},
+        )
+        .unwrap();
+        let lin = recursive.linear.as_ref().unwrap();
+        assert!(recursive::LAMBDAS.contains(&lin.recursive_lambda.unwrap()));
+        let protocol = Protocol::for_model(&recursive);
+        let (d, r) = (
+            protocol.mse(&direct, test).unwrap(),
+            protocol.mse(&recursive, test).unwrap(),
+        );
+        assert!(
+            r[7] < 0.5 * d[7],
+            "h = 8: recursive {} against direct {}",
+            r[7],
+            d[7]
+        );
+
+        let json = serde_json::to_string(&recursive).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("model.json");
+        std::fs::write(&file, json).unwrap();
+        let back = Model::load(&file).unwrap();
+        assert_eq!(protocol.mse(&back, test).unwrap(), r);
+
+        let blob =
+            crate::device::export::to_blob(&recursive, pscm_core::blob::WeightType::F32, true)
+                .unwrap();
+        assert_eq!(pscm_core::blob::parse_header(&blob).unwrap().version, 5);
+        let device = protocol.mse(&DeviceModel { blob }, test).unwrap();
+        for (h, (a, b)) in device.iter().zip(&r).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-3 * b.max(1e-6),
+                "h = {}: f32 {a} against f64 {b}",
+                h + 1
+            );
+        }
     }
 }

@@ -491,6 +491,7 @@ mod tests {
             (2, 0.0, RefineScope::All),
             (6, 0.5, RefineScope::All),
             (8, 0.0, RefineScope::All),
+            (9, 0.0, RefineScope::Filter),
         ] {
             let (m, trajs) = small(seed);
             let seqs: Vec<Sequence> = trajs
@@ -512,7 +513,7 @@ mod tests {
             // The linear path leaves the other blocks gradients of 1e-4…1e-3, where differences
             // of step 1e-5 round off to 1e-5 relative (measured: the error falls as the step
             // grows to 1e-3): the larger step there.
-            let step = if seed == 8 { 1e-3 } else { 1e-5 };
+            let step = if seed >= 8 { 1e-3 } else { 1e-5 };
             let mut g = p.zeros_like();
             loss_and_grad(&m, &p, &refs, &cfg, Some(&mut g)).unwrap();
             assert_eq!(seed == 8, !p.w_lin.is_empty());

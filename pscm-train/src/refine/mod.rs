@@ -51,11 +51,15 @@ mod fixture {
             horizon: 3,
             seed,
             // Seed 6 models increments (the loss on their running sums), seed 8 has a
-            // linear path.
+            // linear path, seed 9 a recursive one (its rollout a fixed part of the targets).
             increments: seed == 6,
-            linear: (seed == 8).then_some(crate::fit::config::LinearConfig {
+            linear: (seed == 8 || seed == 9).then_some(crate::fit::config::LinearConfig {
                 lags: 2,
                 lambda: 1e-3,
+                recursive: (seed == 9).then_some(crate::fit::config::RecursiveConfig {
+                    features: 6,
+                    lambda: None,
+                }),
             }),
             ..Config::default()
         };

@@ -101,7 +101,13 @@ impl Params {
             w_oo: m.w_oo.clone(),
             w_h: m.w_h.clone(),
             q0: m.q0.clone(),
-            w_lin: m.linear.as_ref().map_or(Vec::new(), |l| l.w.clone()),
+            // The recursive form's weights stay as fitted: its rollout is a fixed part of
+            // each window's forecast ([`Sequence::of`] takes it off the targets).
+            w_lin: m
+                .linear
+                .as_ref()
+                .filter(|l| l.recursive.is_none())
+                .map_or(Vec::new(), |l| l.w.clone()),
             u_xa: take(&m.u_xa, filter),
             u_oo: take(&m.u_oo, filter),
             u_xo: take(&m.u_xo, filter),
@@ -200,7 +206,7 @@ impl Params {
         m.w_oo.clone_from(&self.w_oo);
         m.w_h.clone_from(&self.w_h);
         m.q0.clone_from(&self.q0);
-        if let Some(l) = m.linear.as_mut() {
+        if let Some(l) = m.linear.as_mut().filter(|l| l.recursive.is_none()) {
             l.w.clone_from(&self.w_lin);
         }
         let put = |to: &mut Vec<f64>, from: &Vec<f64>| {
@@ -389,12 +395,16 @@ impl Sequence {
         let computed = given.is_none();
         let (phi_a, phi_o) =
             given.unwrap_or_else(|| (vec![0.0; len * d.p_a], vec![0.0; len * d.p_o]));
-        let lin_shape = m.linear.as_ref().map(|l| LinearShape {
-            d_o: d.d_o,
-            d_a: d.d_a,
-            k: d.k,
-            lags: l.lags,
-        });
+        let lin_shape = m
+            .linear
+            .as_ref()
+            .filter(|l| l.recursive.is_none())
+            .map(|l| LinearShape {
+                d_o: d.d_o,
+                d_a: d.d_a,
+                k: d.k,
+                lags: l.lags,
+            });
         let n_lin = lin_shape.map_or(0, |s| s.dim());
         let mut s = Sequence {
             len,
@@ -458,6 +468,29 @@ impl Sequence {
                 }
                 if let Some(shape) = lin_shape {
                     regressors(shape, z, t, i, &mut s.lin_x[i * n_lin..(i + 1) * n_lin]);
+                }
+                // A recursive path's rollout is fixed: the state fits what it leaves.
+                if let Some(lin) = parts.linear.as_ref().filter(|l| l.recursive.is_some()) {
+                    let n_out = d.k * d.d_o;
+                    let lags = lin.lags;
+                    let shape = LinearShape {
+                        d_o: d.d_o,
+                        d_a: d.d_a,
+                        k: d.k,
+                        lags,
+                    };
+                    let mut x = vec![0.0; shape.dim()];
+                    regressors(shape, z, t, i, &mut x);
+                    let mut path = vec![0.0; n_out];
+                    pscm_core::linear::add_forecast(
+                        &core,
+                        &x[..lags * (d.d_o + d.d_a)],
+                        &t.act[i * d.d_a..(i + d.k) * d.d_a],
+                        &mut path,
+                    );
+                    for (y, v) in s.target[i * n_out..(i + 1) * n_out].iter_mut().zip(&path) {
+                        *y -= v;
+                    }
                 }
             }
         }

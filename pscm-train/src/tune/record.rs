@@ -23,6 +23,7 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
         "history_linear",
         "linear",
         "orthogonal_features",
+        "recursive",
         "learning_rate",
         "weight_decay",
         "batch",
@@ -71,6 +72,11 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
             c.history_linear.to_string(),
             c.linear.as_ref().map_or(0, |l| l.lags).to_string(),
             c.orthogonal_features.to_string(),
+            c.linear
+                .as_ref()
+                .and_then(|l| l.recursive.as_ref())
+                .map_or(0, |r| r.features)
+                .to_string(),
             opt(r.map(|r| r.learning_rate.to_string())),
             opt(r.map(|r| r.weight_decay.to_string())),
             opt(r.map(|r| r.batch.to_string())),

@@ -1,7 +1,9 @@
 //! The search space of `tune`: a list of values per setting, and a trial's settings as one
 //! index into each list (so that trials can be drawn, mutated and told apart exactly).
 
-use crate::fit::config::{Config, LinearConfig, RefineConfig, RefineScope, Stage1Method};
+use crate::fit::config::{
+    Config, LinearConfig, RecursiveConfig, RefineConfig, RefineScope, Stage1Method,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -14,7 +16,7 @@ pub struct Structure(pub [usize; STRUCTURE_AXES]);
 pub struct Refinement(pub [usize; REFINEMENT_AXES]);
 
 /// Number of structural settings searched.
-pub const STRUCTURE_AXES: usize = 11;
+pub const STRUCTURE_AXES: usize = 12;
 /// Number of refinement settings searched.
 pub const REFINEMENT_AXES: usize = 4;
 
@@ -45,6 +47,9 @@ pub struct Space {
     pub linear: Vec<usize>,
     /// Orthogonal random features.
     pub orthogonal: Vec<bool>,
+    /// Random features of the linear path's recursive form (0 = the direct form; ignored
+    /// without a linear path or with increments).
+    pub recursive: Vec<usize>,
     /// Refinement step size.
     pub learning_rate: Vec<f64>,
     /// Refinement weight decay.
@@ -79,6 +84,7 @@ impl Space {
             history_linear: vec![false, true],
             linear: vec![0, 2, 5, 10, 20],
             orthogonal: vec![false, true],
+            recursive: vec![0, 500, 1000, 2000],
             learning_rate: vec![3e-4, 1e-3, 3e-3],
             weight_decay: vec![0.0, 0.1, 1.0],
             batch: vec![1, 2, 0],
@@ -101,6 +107,7 @@ impl Space {
             self.history_linear.len(),
             self.linear.len(),
             self.orthogonal.len(),
+            self.recursive.len(),
         ]
     }
 
@@ -148,6 +155,14 @@ impl Space {
             }),
             near(&self.orthogonal, |v| {
                 f64::from(u8::from(v != cfg.orthogonal_features))
+            }),
+            near(&self.recursive, |v| {
+                let c = cfg
+                    .linear
+                    .as_ref()
+                    .and_then(|l| l.recursive.as_ref())
+                    .map_or(0, |r| r.features);
+                log(v as f64 + 1.0, c as f64 + 1.0)
             }),
         ])
     }
@@ -204,6 +219,7 @@ impl Space {
             hist,
             lin,
             orth,
+            rec,
         ] = s.0;
         let linear_lambda = base.linear.as_ref().map_or(1e-3, |l| l.lambda);
         Config {
@@ -220,6 +236,12 @@ impl Space {
             linear: (self.linear[lin] > 0).then(|| LinearConfig {
                 lags: self.linear[lin],
                 lambda: linear_lambda,
+                recursive: (self.recursive[rec] > 0 && !self.increments[inc]).then(|| {
+                    RecursiveConfig {
+                        features: self.recursive[rec],
+                        lambda: None,
+                    }
+                }),
             }),
             refine: None,
             ..base.clone()
