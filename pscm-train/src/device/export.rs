@@ -322,7 +322,9 @@ pub struct Footprint {
     /// feature/state dimension, `W` = step scratch, `H` = the linear path's history, plus the
     /// length field).
     pub state_struct: usize,
-    /// Stack the core adds during a step or forecast (standardised input and one P-vector).
+    /// Stack the core adds during a step or forecast (standardised input and one P-vector;
+    /// a recursive linear path's rollout adds its regressor, one-step output and history
+    /// range, four input-bound vectors, beside the map's standardised input).
     pub stack: usize,
 }
 
@@ -341,6 +343,16 @@ impl Footprint {
     pub fn of(blob_len: usize, model: &ModelRef<'_>) -> Footprint {
         let d = model.dims();
         let p_cap = d.max_vector();
+        // [S; MAX_FEATURE_INPUT] ×4 in `LinearRef::add_forecast`'s rollout.
+        let rollout = match model
+            .parts()
+            .linear
+            .as_ref()
+            .and_then(|l| l.recursive.as_ref())
+        {
+            Some(_) => 4,
+            None => 0,
+        };
         Footprint {
             flash: blob_len,
             state: 4 * d.p,
@@ -348,7 +360,7 @@ impl Footprint {
             state_struct: 4
                 * (p_cap + d.step_scratch() + pscm_core::linear::model_history_len(model))
                 + std::mem::size_of::<usize>(),
-            stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT + p_cap),
+            stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT * (1 + rollout) + p_cap),
         }
     }
 }
