@@ -1015,7 +1015,7 @@ fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(
-        stderr(&o).contains("the linear path is a forecasting lever"),
+        stderr(&o).contains("the linear path (direct or recursive) is a forecasting lever"),
         "{}",
         stderr(&o)
     );

@@ -136,9 +136,10 @@ pub fn run(a: ControlArgs) -> Result<()> {
     let pscm = a.hyper.config(0)?;
     if pscm.linear.is_some() {
         bail!(
-            "--linear: the linear path is a forecasting lever, and the agents' PSCM has none — \
-             the policy reads the predictive state, and RPSP's update re-reads the filter's \
-             features, which a linear path's history cannot follow; drop --linear"
+            "--linear/--recursive: the linear path (direct or recursive) is a forecasting lever, \
+             and the agents' PSCM has none — the policy reads the predictive state, and RPSP's \
+             update re-reads the filter's features, which a linear path's history cannot \
+             follow; drop --linear and --recursive"
         );
     }
     let base = ControlConfig {
