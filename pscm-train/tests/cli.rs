@@ -854,8 +854,8 @@ fn every_number_of_frequencies_train_takes_exports() {
 /// `train` makes pscm's defaults unless told otherwise — a recursive linear path of 2 lags
 /// and 2000 features, and the refinement of the filter — and `--preset paper` the paper's
 /// PSCM; `--recursive 0` the direct path of 5 lags; `control` refuses a linear path,
-/// `export --regenerate-features` orthogonal features, and `train` a recursive path without
-/// lags or with increments, each saying why.
+/// `export --regenerate-features` orthogonal features, and `train` a recursive path given
+/// without lags or with increments, each saying why.
 #[test]
 fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     let dir = tempfile::tempdir().unwrap();
@@ -923,8 +923,14 @@ fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     assert!(c["linear"].get("recursive").is_none(), "{c}");
     let refused = dir.path().join("refused");
     for (extra, says) in [
-        (&["--linear", "0"][..], "give it lags with --linear L"),
-        (&["--increments"][..], "drop --increments"),
+        (
+            &["--linear", "0", "--recursive", "100"][..],
+            "give it lags with --linear L",
+        ),
+        (
+            &["--increments", "--recursive", "100"][..],
+            "drop --increments",
+        ),
     ] {
         let o = run(&[
             &["train"],

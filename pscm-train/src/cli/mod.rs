@@ -251,7 +251,8 @@ pub struct HyperArgs {
     /// The linear path's recursive form with D random Fourier features: a one-step
     /// nonlinear ARX predictor of the last L pairs and the step's action, rolled out over
     /// the horizon (each forecast fed back), instead of the direct map to the window. 0 =
-    /// the direct form. Needs a linear path (`--linear L`). Default: `train`'s preset.
+    /// the direct form. Needs a linear path (`--linear L`). Default: `train`'s preset (2000
+    /// with `--preset pscm`), and 0 with `--increments` or `--linear 0`.
     #[arg(long, value_name = "D")]
     pub recursive: Option<usize>,
     /// Ridge λ of the recursive form's one-step regression (unit-variance targets).
@@ -283,7 +284,14 @@ impl HyperArgs {
 
     /// [`HyperArgs::config`] with the settings left out at `preset`'s values.
     pub fn config_with(&self, seed: u64, preset: Preset) -> Result<Config> {
-        let recursive = self.recursive.unwrap_or(preset.recursive_features());
+        // `--linear 0` without `--recursive` turns the path off, the preset's form with it;
+        // `--increments` takes the direct form (the recursive one forecasts increments itself).
+        let recursive = match (self.recursive, self.linear) {
+            (Some(d), _) => d,
+            (None, Some(0)) => 0,
+            (None, _) if self.increments => 0,
+            (None, _) => preset.recursive_features(),
+        };
         let linear = self.linear.unwrap_or(preset.linear_lags(recursive > 0));
         if recursive > 0 && linear == 0 {
             anyhow::bail!(
@@ -426,7 +434,26 @@ mod tests {
     #[test]
     fn presets_fill_in_what_is_left_out_and_explicit_flags_win() {
         let pscm = config(&[], Preset::Pscm);
-        assert_eq!(pscm.linear.as_ref().map(|l| l.lags), Some(5));
+        let features = |c: &Config| {
+            c.linear
+                .as_ref()
+                .and_then(|l| l.recursive.as_ref())
+                .map(|r| r.features)
+        };
+        assert_eq!(pscm.linear.as_ref().map(|l| l.lags), Some(2));
+        assert_eq!(features(&pscm), Some(2000));
+        let direct = config(&["--recursive", "0"], Preset::Pscm);
+        assert_eq!(direct.linear.as_ref().map(|l| l.lags), Some(5));
+        assert_eq!(features(&direct), None);
+        let five = config(&["--linear", "5"], Preset::Pscm);
+        assert_eq!(five.linear.as_ref().map(|l| l.lags), Some(5));
+        assert_eq!(features(&five), Some(2000));
+        let inc = config(&["--increments"], Preset::Pscm);
+        assert_eq!(inc.linear.as_ref().map(|l| l.lags), Some(5));
+        assert_eq!(features(&inc), None);
+        let rolled = config(&["--recursive", "100"], Preset::Paper);
+        assert_eq!(rolled.linear.as_ref().map(|l| l.lags), Some(2));
+        assert_eq!(features(&rolled), Some(100));
         let r = pscm.refine.as_ref().unwrap();
         assert_eq!(
             (r.iterations, r.scope, r.seed),
