@@ -155,6 +155,9 @@ pub struct LinearConfig {
     pub recursive: Option<RecursiveConfig>,
 }
 
+/// Most random features of the recursive path: its ridge holds (2D + n + 1)² f64 in memory.
+pub const MAX_RECURSIVE_FEATURES: usize = 4096;
+
 /// Settings of the linear path's recursive form.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -367,17 +370,17 @@ impl Config {
                 );
             }
             if let Some(r) = &l.recursive {
-                if r.features == 0 || r.features > pscm_core::blob::MAX_DIM as usize {
+                if r.features == 0 || r.features > MAX_RECURSIVE_FEATURES {
                     return fail(
                         "linear.recursive.features",
                         r.features.to_string(),
-                        "must be in 1..=65536 (the frequencies a blob's map may have)",
+                        "must be in 1..=4096 (the one-step ridge solves a (2D + n + 1)² system in memory: 0.5 GB at 4096)",
                     );
                 }
                 if r.lambda.is_some_and(|x| !(x > 0.0 && x.is_finite())) {
                     return fail(
                         "linear.recursive.lambda",
-                        format!("{:?}", r.lambda),
+                        r.lambda.map_or(String::new(), |x| x.to_string()),
                         "must be a positive finite number",
                     );
                 }

@@ -299,6 +299,14 @@ pub fn fit(
                 // The recursive form: the one-step predictor, then what its rollout leaves
                 // of each window.
                 Some(rc) => {
+                    let n = lin.lags * (d_o + d_a) + d_a;
+                    if n > pscm_core::features::MAX_FEATURE_INPUT {
+                        return Err(LearnError::Config(ConfigError {
+                            field: "linear.lags",
+                            value: lin.lags.to_string(),
+                            expected: "too many for the recursive form: its one-step map takes L·(d_o + d_a) + d_a inputs, at most 128 (the core's feature-map bound); lower --linear or use --recursive 0",
+                        }));
+                    }
                     let setup = recursive::Setup {
                         d_o,
                         d_a,
@@ -492,6 +500,25 @@ mod recursive_tests {
         .unwrap();
         let lin = recursive.linear.as_ref().unwrap();
         assert!(recursive::LAMBDAS.contains(&lin.recursive_lambda.unwrap()));
+        // A one-step regressor above the core's feature-map bound is refused, naming the lags.
+        let wide = Config {
+            linear: Some(LinearConfig {
+                lags: 70,
+                lambda: 1e-3,
+                recursive: Some(RecursiveConfig {
+                    features: 10,
+                    lambda: None,
+                }),
+            }),
+            ..path(None)
+        };
+        assert!(matches!(
+            fit(train, 1, 1, &wide, &|_| {}),
+            Err(LearnError::Config(ConfigError {
+                field: "linear.lags",
+                ..
+            }))
+        ));
         let protocol = Protocol::for_model(&recursive);
         let (d, r) = (
             protocol.mse(&direct, test).unwrap(),
