@@ -22,7 +22,7 @@
 //! [`crate::Tensor`] kernels read in place.
 
 use crate::crc32::crc32;
-use crate::linear::LinearRef;
+use crate::linear::{LinearRef, StepForm};
 use crate::model::ModelParts;
 use crate::policy::{InputLayout, PolicyRef};
 use crate::tensor::Storage;
@@ -33,7 +33,10 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: [u8; 4] = *b"PSCM";
 /// The newest format version this build reads and writes (it reads every one from 1): the
 /// sections of format 3 followed by the linear path's, for a model with one.
-pub const FORMAT_VERSION: u16 = 5;
+pub const FORMAT_VERSION: u16 = 6;
+/// Format of a blob whose recursive linear path sees the history's levels (format 6 adds the
+/// form's code after the map).
+pub const RECURSIVE_VERSION: u16 = 5;
 /// Format of a blob whose linear path has the direct form (format 5 adds the recursive form's map).
 pub const LINEAR_VERSION: u16 = 4;
 /// The version of an agent whose policy section is followed by the environment it was
@@ -207,6 +210,10 @@ pub struct LinearWire<'a> {
     /// regenerated as the maps' are); `None` for the direct form.
     #[serde(skip)]
     pub recursive: Option<MapWire<'a>>,
+    /// How the recursive form sees the history (format 6: a `u8` code after the map's
+    /// section; format 5 is [`StepForm::Levels`]).
+    #[serde(skip)]
+    pub form: StepForm,
 }
 
 /// The environment an agent was trained on (format 3, after the policy section), so that a
@@ -350,17 +357,26 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     } else {
         (None, rest)
     };
-    let (recursive, rest): (Option<MapWire<'_>>, &[u8]) = if header.version >= FORMAT_VERSION {
+    let (recursive, rest): (Option<MapWire<'_>>, &[u8]) = if header.version >= RECURSIVE_VERSION {
         postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
     } else {
         (None, rest)
     };
-    // Nothing may follow; an environment needs a policy; format 4 exists for a linear path
-    // and format 5 for a recursive one.
+    let (form, rest): (StepForm, &[u8]) = if header.version >= FORMAT_VERSION {
+        let (code, rest): (u8, &[u8]) =
+            postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?;
+        (StepForm::from_code(code).ok_or(Error::Payload)?, rest)
+    } else {
+        (StepForm::Levels, rest)
+    };
+    // Nothing may follow; an environment needs a policy; format 4 exists for a linear path,
+    // format 5 for a recursive one and format 6 for a recursive one of another form.
     let bad_version = (header.version == LINEAR_VERSION && linear.is_none())
-        || (header.version == FORMAT_VERSION && (linear.is_none() || recursive.is_none()));
+        || (header.version >= RECURSIVE_VERSION && (linear.is_none() || recursive.is_none()))
+        || (header.version == FORMAT_VERSION && form == StepForm::Levels);
     if let Some(l) = linear.as_mut() {
         l.recursive = recursive;
+        l.form = form;
     }
     if !rest.is_empty() || (environment.is_some() && policy.is_none()) || bad_version {
         return Err(Error::Payload);
@@ -569,6 +585,7 @@ pub fn model_from_payload<'a>(
                         cols,
                     },
                     recursive,
+                    form: l.form,
                 })
             }
         },
@@ -616,7 +633,8 @@ pub fn encode(
         e.validate(payload.dims[0] as usize)?;
     }
     let version = match (policy, environment, linear) {
-        (_, _, Some(l)) if l.recursive.is_some() => FORMAT_VERSION,
+        (_, _, Some(l)) if l.recursive.is_some() && l.form != StepForm::Levels => FORMAT_VERSION,
+        (_, _, Some(l)) if l.recursive.is_some() => RECURSIVE_VERSION,
         (_, _, Some(_)) => LINEAR_VERSION,
         (None, _, None) => MODEL_ONLY_VERSION,
         (Some(_), None, None) => POLICY_ONLY_VERSION,
@@ -638,9 +656,15 @@ pub fn encode(
             .map_err(|_| full())?
             .len();
     }
-    if version >= FORMAT_VERSION {
+    if version >= RECURSIVE_VERSION {
         let recursive = linear.and_then(|l| l.recursive);
         n += postcard::to_slice(&recursive, &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
+    if version >= FORMAT_VERSION {
+        let code = linear.map_or(0, |l| l.form.code());
+        n += postcard::to_slice(&code, &mut body[n..])
             .map_err(|_| full())?
             .len();
     }
@@ -776,13 +800,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 6] {
+        for v in [0, 7] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 5
+                    supported: 6
                 })
             );
         }
@@ -1001,6 +1025,7 @@ mod tests {
             lags: 1,
             w: &w,
             recursive: None,
+            form: StepForm::Levels,
         };
         let mut out = [0u8; 512];
         let n = encode(
@@ -1049,6 +1074,7 @@ mod tests {
                 lags: 1,
                 w: &short,
                 recursive: None,
+                form: StepForm::Levels,
             }),
             WeightType::F32,
             false,
@@ -1068,6 +1094,7 @@ mod tests {
             lags: 0,
             w: &[],
             recursive: None,
+            form: StepForm::Levels,
         };
         let k = encode(
             &tiny_payload(),
@@ -1134,6 +1161,7 @@ mod tests {
             lags: 1,
             w: &w1,
             recursive: Some(map),
+            form: StepForm::Levels,
         };
         let mut out = [0u8; 600];
         let n = encode(
@@ -1228,6 +1256,86 @@ mod tests {
         )
         .unwrap();
         assert!(matches!(load(&out[..k]), Err(Error::Dimension { .. })));
+    }
+
+    /// The differences form is format 6: format 5's bytes and one code byte (1) after the
+    /// map. Format 6 with the levels' code (which format 5 holds) or an unknown code is
+    /// refused; at L = 1 there is no difference to take, so the forecast is format 5's.
+    #[test]
+    fn golden_differences_bytes_are_format_6_with_the_form_after_the_map() {
+        let (w1, freqs, proj): ([u8; 16], [u8; 12], [u8; 8]) = (le(W_ONE), le(R_FREQS), le(R_PROJ));
+        let (offset, inv): ([u8; 12], [u8; 12]) = (le(R_OFFSET), le(R_INV));
+        let map = MapWire {
+            num_freqs: 1,
+            stream: 5,
+            sigma: 1.0,
+            offset: &offset,
+            inv_scale: &inv,
+            freqs: &freqs,
+            proj: WeightWire {
+                data: &proj,
+                scales: &[],
+            },
+        };
+        let levels = LinearWire {
+            lags: 1,
+            w: &w1,
+            recursive: Some(map),
+            form: StepForm::Levels,
+        };
+        let differences = LinearWire {
+            form: StepForm::Differences,
+            ..levels
+        };
+        let enc = |l: &LinearWire<'_>, out: &mut [u8; 600]| {
+            encode(
+                &tiny_payload(),
+                None,
+                None,
+                Some(l),
+                WeightType::F32,
+                false,
+                false,
+                out,
+            )
+            .unwrap()
+        };
+        let (mut five, mut six) = ([0u8; 600], [0u8; 600]);
+        let (n5, n6) = (enc(&levels, &mut five), enc(&differences, &mut six));
+        assert_eq!((u16_at(&five, 4), u16_at(&six, 4)), (5, 6));
+        let model_end = GOLDEN.len() - TRAILER_LEN;
+        assert_eq!(&six[12..model_end], &GOLDEN[12..model_end]);
+        assert_eq!(
+            &six[model_end..n6 - TRAILER_LEN - 1],
+            &GOLDEN_RECURSIVE_TAIL[..]
+        );
+        assert_eq!(six[n6 - TRAILER_LEN - 1], 1, "the form's code");
+        let (m5, m6) = (load(&five[..n5]).unwrap(), load(&six[..n6]).unwrap());
+        assert_eq!(m6.parts().linear.unwrap().form, StepForm::Differences);
+        assert_eq!(m5.parts().linear.unwrap().form, StepForm::Levels);
+        let mut s5: State<f32, 4, 64, 2> = State::initial(&m5).unwrap();
+        let mut s6: State<f32, 4, 64, 2> = State::initial(&m6).unwrap();
+        for (a, o) in [(0.3f32, -0.2f32), (-0.1, 0.6)] {
+            step(&m5, &mut s5, &[a], &[o]).unwrap();
+            step(&m6, &mut s6, &[a], &[o]).unwrap();
+            let (mut f5, mut f6) = ([0.0f32], [0.0f32]);
+            forecast(&m5, &s5, &[0.4], &mut f5).unwrap();
+            forecast(&m6, &s6, &[0.4], &mut f6).unwrap();
+            assert_eq!(f5[0].to_bits(), f6[0].to_bits());
+        }
+        let body = &six[12..n6 - TRAILER_LEN];
+        let mut edited = [0u8; 600];
+        edited[..body.len()].copy_from_slice(body);
+        for code in [0u8, 2, 255] {
+            edited[body.len() - 1] = code;
+            let (b, r) = rewrap(6, &edited[..body.len()]);
+            assert_eq!(load(&b[..r]).err(), Some(Error::Payload), "code {code}");
+        }
+        // Format 6 without the code byte, and format 5 with it, are refused too.
+        let (b, r) = rewrap(6, &body[..body.len() - 1]);
+        assert_eq!(load(&b[..r]).err(), Some(Error::Payload));
+        let (b, r) = rewrap(5, body);
+        assert_eq!(load(&b[..r]).err(), Some(Error::Payload));
     }
 
     /// A blob of `version` around an already encoded body (header and CRC recomputed).

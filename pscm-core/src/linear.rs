@@ -12,8 +12,10 @@
 //! with random Fourier features of that regressor,
 //!
 //! `r_j = [z(o_{t+j−L}), z(a_{t+j−L}), …, z(o_{t+j−1}), z(a_{t+j−1}), z(a_{t+j})]`,
-//! `z(ô_{t+j}) = z(o_{t+j−1}) + W_1ᵀ[r_j ; 1] + U_rᵀ z_r(r_j)`,
+//! `z(ô_{t+j}) = z(o_{t+j−1}) + W_1ᵀ[x_j ; 1] + U_rᵀ z_r(x_j)`,
 //!
+//! `x_j` being `r_j` in the path's [`StepForm`]: as it is, or with each older observation
+//! replaced by its difference to the next one;
 //! rolled out over the horizon, j = 0..k−1, each forecast `ô_{t+j}` (clamped to the training
 //! range) taking the place of the observation in the history of the next (there clamped to
 //! the training range widened to the observations the history held; `z_r` the feature map's
@@ -32,9 +34,66 @@
 use crate::features::{FeatureMapRef, MAX_FEATURE_INPUT};
 use crate::model::ModelParts;
 use crate::{Dims, Error, ModelRef, Real, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// The most lags a linear path may have (far beyond ARX's longest, 20).
 pub const MAX_LAGS: usize = 256;
+
+/// How the recursive form's one-step map and `W_1` see the history's observations.
+///
+/// `Differences` is the same information in a form a random-feature map resolves: the
+/// consecutive observations of a smooth system are nearly equal, so at the median heuristic's
+/// bandwidth the map sees their levels and hardly their difference, the velocity the step
+/// turns on (the swimmer, validation h = 10: 0.73 with levels, 0.40 with differences; the
+/// collected pendulum, test h = 10: 0.67 and 0.0002).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StepForm {
+    /// `r_j` as it is: the `L` observations' levels (blob format 5).
+    #[default]
+    Levels,
+    /// The newest observation's level, and in the observation slot of each older pair `p`
+    /// the difference to the next one, `z(o_{p+1}) − z(o_p)` (blob format 6).
+    Differences,
+}
+
+impl StepForm {
+    /// The code of the form in a blob (format 6).
+    pub const fn code(self) -> u8 {
+        match self {
+            StepForm::Levels => 0,
+            StepForm::Differences => 1,
+        }
+    }
+
+    /// The form of a blob's code, if it is one.
+    pub const fn from_code(code: u8) -> Option<StepForm> {
+        match code {
+            0 => Some(StepForm::Levels),
+            1 => Some(StepForm::Differences),
+            _ => None,
+        }
+    }
+
+    /// Rewrites the regressor `x` (the pairs layout of `r_j`, `L` pairs of `d_o + d_a` then
+    /// the step's action) into this form, in place: for `Differences`,
+    /// `x[p·(d_o+d_a) + c] ← x[(p+1)·(d_o+d_a) + c] − x[p·(d_o+d_a) + c]` for p = 0..L−2
+    /// (oldest first, so each reads a slot not yet rewritten).
+    pub fn rewrite<S: Real>(self, d_o: usize, d_a: usize, lags: usize, x: &mut [S]) {
+        if self == StepForm::Levels {
+            return;
+        }
+        let pair = d_o + d_a;
+        for p in 0..lags.saturating_sub(1) {
+            for c in 0..d_o {
+                let (at, next) = (p * pair + c, (p + 1) * pair + c);
+                if next < x.len() {
+                    x[at] = x[next] - x[at];
+                }
+            }
+        }
+    }
+}
 
 /// The linear path's parameters: its lags `L`, `W_lin` and, for the recursive form, the
 /// one-step feature map.
@@ -52,6 +111,8 @@ pub struct LinearRef<'a> {
     pub w: Tensor<'a>,
     /// The recursive form's map `r ↦ U_rᵀ z_r(r)`; `None` for the direct form.
     pub recursive: Option<FeatureMapRef<'a>>,
+    /// How the recursive form sees the history (the direct form ignores it).
+    pub form: StepForm,
 }
 
 /// The standardisations a linear path reads its inputs in and writes its forecast in: the
@@ -197,6 +258,8 @@ impl LinearRef<'_> {
         // r = [history ; z(a_{t+j})], rolled forward one pair per step.
         let mut r = [S::ZERO; MAX_FEATURE_INPUT];
         r[..n_hist].copy_from_slice(history);
+        // r in the path's form, for the map and W_1 (r itself keeps the levels it rolls).
+        let mut x = [S::ZERO; MAX_FEATURE_INPUT];
         let mut g = [S::ZERO; MAX_FEATURE_INPUT];
         let g = &mut g[..d_o];
         let newest = n_hist - pair;
@@ -230,10 +293,18 @@ impl LinearRef<'_> {
             for (i, &a) in action.iter().enumerate() {
                 r[n_hist + i] = (a - units.act_offset.get(i)) * units.act_inv_scale.get(i);
             }
-            // Δz = U_rᵀ z_r(r) + W_1ᵀ[r ; 1]
-            map.apply(&r[..n], g);
-            for (row, &x) in r[..n].iter().enumerate() {
-                self.w.axpy_row(row, x, g);
+            // Δz = U_rᵀ z_r(x) + W_1ᵀ[x ; 1], x = r in the path's form.
+            let input = match self.form {
+                StepForm::Levels => &r[..n],
+                StepForm::Differences => {
+                    x[..n].copy_from_slice(&r[..n]);
+                    self.form.rewrite(d_o, d_a, n_hist / pair, &mut x[..n]);
+                    &x[..n]
+                }
+            };
+            map.apply(input, g);
+            for (row, &v) in input.iter().enumerate() {
+                self.w.axpy_row(row, v, g);
             }
             self.w.axpy_row(n, S::ONE, g);
             // ô = clamp(z⁻¹(z(o_{t+j−1}) + Δz)); out += (ô − mean)/scale; g ← z(ô)
@@ -323,9 +394,16 @@ mod tests {
     /// The recursive form rolls its one-step equation out, feeding each forecast back into
     /// the history: checked against the equation written out in f64 for `d_o = 1, d_a = 1,
     /// L = 2, k = 4`, one frequency, with a clamp that binds (the forecast at the training
-    /// range, the history at the training range widened to the history's observations).
+    /// range, the history at the training range widened to the history's observations), in
+    /// both forms (`Differences`: the oldest observation's slot holds `z(o_{t−1}) − z(o_{t−2})`).
     #[test]
     fn the_recursive_form_rolls_its_one_step_equation_out() {
+        for form in [StepForm::Levels, StepForm::Differences] {
+            rolls_out(form);
+        }
+    }
+
+    fn rolls_out(form: StepForm) {
         let d = Dims {
             d_o: 1,
             d_a: 1,
@@ -354,6 +432,7 @@ mod tests {
             lags: 2,
             w: Tensor::f64(&w1, 6, 1),
             recursive: Some(map),
+            form,
         };
         lin.validate(&d).unwrap();
         let (o_off, o_inv, a_off, a_inv) = ([0.2], [2.0], [-0.1], [4.0]);
@@ -377,7 +456,11 @@ mod tests {
         let mut clamped = 0;
         for (j, &a) in plan.iter().enumerate() {
             let za = (a - a_off[0]) * a_inv[0];
-            let r = [h[0], h[1], h[2], h[3], za];
+            let first = match form {
+                StepForm::Levels => h[0],
+                StepForm::Differences => h[2] - h[0],
+            };
+            let r = [first, h[1], h[2], h[3], za];
             let u: f64 = (0..5)
                 .map(|i| (r[i] - off_r[i]) * inv_r[i] * freqs[i])
                 .sum();
