@@ -94,15 +94,15 @@ fn fixture() -> &'static Fixture {
         assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 4);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::I8, p));
-        // With the recursive form (format 5; its map's frequencies regenerated on the
-        // device, its rollout in every forecast).
+        // With the recursive form seeing the history's differences (format 6; its map's
+        // frequencies regenerated on the device, its rollout in every forecast).
         let recursive_cfg = Config {
             linear: Some(pscm_train::fit::config::LinearConfig {
                 lags: 2,
                 lambda: 1e-3,
                 recursive: Some(pscm_train::fit::config::RecursiveConfig {
-                    features: 16,
-                    lambda: None,
+                    form: Some(pscm_core::linear::StepForm::Differences),
+                    ..pscm_train::fit::config::RecursiveConfig::new(16)
                 }),
             }),
             ..cfg
@@ -117,7 +117,7 @@ fn fixture() -> &'static Fixture {
         .unwrap();
         let p = dir.path().join("m-recursive-F32.pscm");
         let bytes = to_blob(&recursive, WeightType::F32, true).unwrap();
-        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 5);
+        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 6);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::F32, p));
         let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("smoke/model.pscm");

@@ -180,6 +180,7 @@ pub fn run(
                         };
                         let fits = restarts::fit_all(
                             &split.train,
+                            &split.val,
                             split.d_o,
                             split.d_a,
                             &fit_cfg,
@@ -215,6 +216,7 @@ pub fn run(
             "pscm-defaults" => {
                 let fits = restarts::fit_all(
                     &split.train,
+                    &split.val,
                     split.d_o,
                     split.d_a,
                     defaults,

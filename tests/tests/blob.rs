@@ -50,7 +50,8 @@ fn linear_model() -> &'static Model {
     })
 }
 
-/// The small model with a recursive linear path (2 lags, 8 random features; format 5).
+/// The small model with a recursive linear path (2 lags, 8 random features, the history's
+/// differences; format 6).
 fn recursive_model() -> &'static Model {
     static M: OnceLock<Model> = OnceLock::new();
     M.get_or_init(|| {
@@ -58,8 +59,8 @@ fn recursive_model() -> &'static Model {
             lags: 2,
             lambda: 1e-3,
             recursive: Some(pscm_train::fit::config::RecursiveConfig {
-                features: 8,
-                lambda: None,
+                form: Some(pscm_core::linear::StepForm::Differences),
+                ..pscm_train::fit::config::RecursiveConfig::new(8)
             }),
         }))
     })
@@ -516,7 +517,7 @@ proptest! {
     /// The same for a model with a linear path (format 4): its section's bytes too.
     #[test]
     fn corrupt_linear_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..8), recursive in any::<bool>()) {
-        // Either form: format 4's direct path or format 5's recursive one and its map.
+        // Either form: format 4's direct path or format 6's recursive one, its map and form.
         let m = if recursive { recursive_model() } else { linear_model() };
         let mut b = to_blob(m, WeightType::I8, false).unwrap();
         let n = b.len();

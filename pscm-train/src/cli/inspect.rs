@@ -99,7 +99,11 @@ pub fn run(a: InspectArgs) -> Result<()> {
             )?;
             if let Some(f) = &l.recursive {
                 outln!(
-                    "  recursive map: input {}, D = {}, freqs {} bytes, U_r {}x{} (f32) {} bytes",
+                    "  recursive map: history {}, input {}, D = {}, freqs {} bytes, U_r {}x{} (f32) {} bytes",
+                    match l.form {
+                        pscm_core::linear::StepForm::Levels => "levels",
+                        pscm_core::linear::StepForm::Differences => "differences",
+                    },
                     f.input_dim(),
                     f.num_freqs(),
                     f.freqs.stored_bytes(),

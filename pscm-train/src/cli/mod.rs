@@ -256,10 +256,45 @@ pub struct HyperArgs {
     #[arg(long, value_name = "D")]
     pub recursive: Option<usize>,
     /// Ridge λ of the recursive form's one-step regression (unit-variance targets).
-    /// Default: chosen from 1e-5…1e-1 by the rollout's error on the last fifth of the
-    /// training trajectories.
+    /// Default: chosen from 1e-7…1e-1 by the rollout's error on the validation trajectories
+    /// (without any, on the last fifth of the training trajectories).
     #[arg(long, value_name = "LAMBDA", allow_negative_numbers = true)]
     pub recursive_lambda: Option<f64>,
+    /// Noise σ on the history of the recursive form's one-step rows (standard deviations of
+    /// the standardised observations; 0: none): teaches the step to pull a rolled-out
+    /// forecast that drifts off the data back to it. Default: chosen from 0, 0.003, 0.01 as
+    /// the λ is.
+    #[arg(long, value_name = "SIGMA", allow_negative_numbers = true)]
+    pub recursive_noise: Option<f64>,
+    /// Bandwidth of the recursive form's one-step map, as a multiple of the median
+    /// heuristic's. Default: 1.
+    #[arg(long, value_name = "SCALE", allow_negative_numbers = true)]
+    pub recursive_bandwidth: Option<f64>,
+    /// How the recursive form's one-step map sees the history: `levels` (the L observations
+    /// as they are) or `differences` (the newest observation and the differences of
+    /// consecutive ones: the velocities a random-feature map otherwise hardly resolves).
+    /// Default: chosen on validation as the λ is.
+    #[arg(long, value_name = "FORM")]
+    pub recursive_form: Option<StepFormArg>,
+}
+
+/// `--recursive-form`'s values.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepFormArg {
+    /// The L observations as they are.
+    Levels,
+    /// The newest observation and the differences of consecutive ones.
+    Differences,
+}
+
+impl StepFormArg {
+    /// The core's form.
+    pub fn form(self) -> pscm_core::linear::StepForm {
+        match self {
+            StepFormArg::Levels => pscm_core::linear::StepForm::Levels,
+            StepFormArg::Differences => pscm_core::linear::StepForm::Differences,
+        }
+    }
 }
 
 /// The seed of a fit and its restarts (`train`, `bench`; `control` takes `--seeds` and fits
@@ -324,6 +359,9 @@ impl HyperArgs {
                 recursive: (recursive > 0).then_some(RecursiveConfig {
                     features: recursive,
                     lambda: self.recursive_lambda,
+                    noise: self.recursive_noise,
+                    bandwidth: self.recursive_bandwidth,
+                    form: self.recursive_form.map(StepFormArg::form),
                 }),
             }),
             refine: (refine > 0).then_some(RefineConfig {

@@ -97,7 +97,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         }
         bar.set_message(p.to_string());
     };
-    let fits = restarts::fit_all(&train_set, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
+    let fits = restarts::fit_all(&train_set, &val_refs, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
     let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
     bar.finish_and_clear();
     let mut files = model_files(&chosen.model)?;

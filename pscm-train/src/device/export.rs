@@ -8,6 +8,7 @@ use crate::fit::model::Model;
 use pscm_core::blob::{
     self, EnvironmentWire, LinearWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
 };
+use pscm_core::linear::StepForm;
 use pscm_core::{Error, ModelRef};
 
 /// Owned bytes of one quantised tensor.
@@ -288,6 +289,7 @@ fn encode_blob(
         lags: *lags,
         w,
         recursive: recursive.as_ref().map(|(m, b)| map_wire(m, b)),
+        form: model.linear.as_ref().map_or(StepForm::Levels, |l| l.form),
     });
     let bound = bound
         + linear_bytes.as_ref().map_or(0, |(_, w)| w.len() + 16)

@@ -165,9 +165,34 @@ pub struct RecursiveConfig {
     /// Random Fourier features D of the one-step regressor (≥ 1).
     pub features: usize,
     /// Ridge λ of the one-step regression (unit-variance targets); `None` chooses it from
-    /// [`crate::fit::recursive::LAMBDAS`] on held-out training trajectories.
+    /// [`crate::fit::recursive::LAMBDAS`] on the validation trajectories (or held-out
+    /// training ones).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lambda: Option<f64>,
+    /// σ of the noise on the one-step rows' history (`z` units, 0: none); `None` chooses it
+    /// from [`crate::fit::recursive::NOISES`] as λ is chosen.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<f64>,
+    /// The one-step map's bandwidth as a multiple of the median heuristic's (`None`: 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bandwidth: Option<f64>,
+    /// How the one-step map sees the history ([`pscm_core::linear::StepForm`]); `None`
+    /// chooses it from [`crate::fit::recursive::FORMS`] as λ is chosen.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub form: Option<pscm_core::linear::StepForm>,
+}
+
+impl RecursiveConfig {
+    /// `features` random features, everything else chosen by the fit.
+    pub fn new(features: usize) -> Self {
+        RecursiveConfig {
+            features,
+            lambda: None,
+            noise: None,
+            bandwidth: None,
+            form: None,
+        }
+    }
 }
 
 impl Default for Config {
@@ -382,6 +407,20 @@ impl Config {
                         "linear.recursive.lambda",
                         r.lambda.map_or(String::new(), |x| x.to_string()),
                         "must be a positive finite number",
+                    );
+                }
+                if r.noise.is_some_and(|x| !(0.0..=1.0).contains(&x)) {
+                    return fail(
+                        "linear.recursive.noise",
+                        r.noise.map_or(String::new(), |x| x.to_string()),
+                        "must be a number in 0..=1 (standard deviations of the standardised observations)",
+                    );
+                }
+                if r.bandwidth.is_some_and(|x| !(x > 0.0 && x <= 100.0)) {
+                    return fail(
+                        "linear.recursive.bandwidth",
+                        r.bandwidth.map_or(String::new(), |x| x.to_string()),
+                        "must be a number in (0, 100] (a multiple of the median heuristic's bandwidth)",
                     );
                 }
                 if self.increments {

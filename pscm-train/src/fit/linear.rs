@@ -44,7 +44,8 @@ pub struct Standardise<'a> {
 }
 
 impl Standardise<'_> {
-    fn obs(&self, i: usize, x: f64) -> f64 {
+    /// `z(o)_i`.
+    pub fn obs(&self, i: usize, x: f64) -> f64 {
         (x - self.obs.offset[i]) * self.obs.inv_scale[i]
     }
 

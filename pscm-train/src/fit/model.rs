@@ -3,7 +3,7 @@
 
 use crate::fit::config::Config;
 use crate::fit::features::FeatureMap;
-use pscm_core::linear::LinearRef;
+use pscm_core::linear::{LinearRef, StepForm};
 use pscm_core::model::ModelParts;
 use pscm_core::{Dims, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
@@ -115,9 +115,23 @@ pub struct LinearPath {
     /// form (and then omitted from `model.json`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recursive: Option<FeatureMap>,
+    /// How the recursive form sees the history (`levels` when omitted, as before it could be
+    /// chosen).
+    #[serde(default, skip_serializing_if = "is_levels")]
+    pub form: StepForm,
     /// The ridge λ the recursive form was fitted with (chosen or given).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recursive_lambda: Option<f64>,
+    /// The history noise σ the recursive form was fitted with (chosen or given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive_noise: Option<f64>,
+    /// The bandwidth multiple the recursive form was fitted with (chosen or given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive_bandwidth: Option<f64>,
+}
+
+fn is_levels(f: &StepForm) -> bool {
+    *f == StepForm::Levels
 }
 
 /// Failure to read or use a model file.
@@ -188,6 +202,7 @@ impl Model {
                     lags: l.lags,
                     w: matrix(&l.w, l.w.len() / cols.max(1)),
                     recursive: l.recursive.as_ref().map(FeatureMap::as_core),
+                    form: l.form,
                 }
             }),
             policy: None,

@@ -12,6 +12,7 @@ use crate::fit::windows::{Standardizer, Windows};
 use crate::linalg::rows::{Rows, kron_into, row_of};
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors, ridge};
 use faer::Mat;
+use pscm_core::linear::StepForm;
 
 /// Stream ids of the feature maps' frequencies (part of the model definition).
 pub mod streams {
@@ -89,6 +90,20 @@ fn check_finite(what: &'static str, xs: &[f64]) -> Result<(), LearnError> {
 /// Fits a PSCM on training trajectories. `progress` is told each stage's name.
 pub fn fit(
     train: &[&Trajectory],
+    d_o: usize,
+    d_a: usize,
+    cfg: &Config,
+    progress: &dyn Fn(&str),
+) -> Result<Model, LearnError> {
+    fit_validated(train, &[], d_o, d_a, cfg, progress)
+}
+
+/// [`fit`], with validation trajectories for the settings the fit chooses itself (the
+/// recursive path's λ and history noise, [`recursive::fit`]); without any, it holds out part
+/// of `train` for them.
+pub fn fit_validated(
+    train: &[&Trajectory],
+    val: &[&Trajectory],
     d_o: usize,
     d_a: usize,
     cfg: &Config,
@@ -290,9 +305,12 @@ pub fn fit(
                     let left = linear::residuals(shape, z, train, &w.index, &w.fut_obs, &w_lin);
                     let path = LinearPath {
                         lags: lin.lags,
+                        form: StepForm::Levels,
                         w: row_major(&w_lin),
                         recursive: None,
                         recursive_lambda: None,
+                        recursive_noise: None,
+                        recursive_bandwidth: None,
                     };
                     (left, path)
                 }
@@ -314,6 +332,9 @@ pub fn fit(
                         lags: lin.lags,
                         features: rc.features,
                         lambda: rc.lambda,
+                        noise: rc.noise,
+                        bandwidth_scale: rc.bandwidth,
+                        form: rc.form,
                         seed: cfg.seed,
                         bandwidth_percentile: cfg.bandwidth_percentile,
                         bandwidth_rows: cfg.bandwidth_rows,
@@ -321,7 +342,7 @@ pub fn fit(
                         obs_mean: &std.obs_mean,
                         obs_scale: &std.obs_scale,
                     };
-                    let fitted = recursive::fit(&setup, train)?;
+                    let fitted = recursive::fit(&setup, train, val)?;
                     let (lo, hi) = observation_range(train, d_o);
                     let units = recursive::units(&setup, &lo, &hi);
                     let core = recursive::linear_ref(&fitted, lin.lags);
@@ -335,9 +356,12 @@ pub fn fit(
                     }
                     let path = LinearPath {
                         lags: lin.lags,
+                        form: fitted.form,
                         w: fitted.w.clone(),
                         recursive: Some(fitted.map.clone()),
                         recursive_lambda: Some(fitted.lambda),
+                        recursive_noise: Some(fitted.noise),
+                        recursive_bandwidth: Some(fitted.bandwidth_scale),
                     };
                     (left, path)
                 }
@@ -487,28 +511,20 @@ mod recursive_tests {
             ..Config::default()
         };
         let direct = fit(train, 1, 1, &path(None), &|_| {}).unwrap();
-        let recursive = fit(
-            train,
-            1,
-            1,
-            &path(Some(RecursiveConfig {
-                features: 200,
-                lambda: None,
-            })),
-            &|_| {},
-        )
-        .unwrap();
+        let recursive = fit(train, 1, 1, &path(Some(RecursiveConfig::new(200))), &|_| {}).unwrap();
         let lin = recursive.linear.as_ref().unwrap();
-        assert!(recursive::LAMBDAS.contains(&lin.recursive_lambda.unwrap()));
+        // λ from the grid (or a tenth of it, tried with the history noise).
+        let l = lin.recursive_lambda.unwrap();
+        assert!(
+            recursive::LAMBDAS.iter().any(|&g| g == l || g / 10.0 == l),
+            "{l}"
+        );
         // A one-step regressor above the core's feature-map bound is refused, naming the lags.
         let wide = Config {
             linear: Some(LinearConfig {
                 lags: 70,
                 lambda: 1e-3,
-                recursive: Some(RecursiveConfig {
-                    features: 10,
-                    lambda: None,
-                }),
+                recursive: Some(RecursiveConfig::new(10)),
             }),
             ..path(None)
         };

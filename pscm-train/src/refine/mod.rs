@@ -56,10 +56,7 @@ mod fixture {
             linear: (seed == 8 || seed == 9).then_some(crate::fit::config::LinearConfig {
                 lags: 2,
                 lambda: 1e-3,
-                recursive: (seed == 9).then_some(crate::fit::config::RecursiveConfig {
-                    features: 6,
-                    lambda: None,
-                }),
+                recursive: (seed == 9).then_some(crate::fit::config::RecursiveConfig::new(6)),
             }),
             ..Config::default()
         };

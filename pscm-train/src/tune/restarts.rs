@@ -167,9 +167,11 @@ pub fn check(restarts: usize, val: &[&Trajectory]) -> Result<(), RestartError> {
     }
 }
 
-/// The unrefined two-stage fits of `restarts` seeds (`cfg.refine` is ignored here).
+/// The unrefined two-stage fits of `restarts` seeds (`cfg.refine` is ignored here), with
+/// `val` for what the fit chooses itself ([`two_stage::fit_validated`]).
 pub fn fit_all(
     train: &[&Trajectory],
+    val: &[&Trajectory],
     d_o: usize,
     d_a: usize,
     cfg: &Config,
@@ -185,7 +187,7 @@ pub fn fit_all(
                 ..cfg.clone()
             };
             let start = Instant::now();
-            let model = two_stage::fit(train, d_o, d_a, &fit_cfg, &|stage| {
+            let model = two_stage::fit_validated(train, val, d_o, d_a, &fit_cfg, &|stage| {
                 progress(Progress::Fit { restart, stage })
             })
             .map_err(|source| RestartError::Fit {
@@ -335,7 +337,7 @@ mod tests {
         let train: Vec<&Trajectory> = ds[..4].iter().collect();
         let cfg = small();
         let plain = two_stage::fit(&train, 1, 1, &cfg, &|_| {}).unwrap();
-        let fits = fit_all(&train, 1, 1, &cfg, 1, &|_| {}).unwrap();
+        let fits = fit_all(&train, &[], 1, 1, &cfg, 1, &|_| {}).unwrap();
         let chosen = choose(fits, &train, &[], None, &|_| {}).unwrap();
         assert_eq!(chosen.model, plain);
         assert_eq!(chosen.chosen, 0);
@@ -347,7 +349,7 @@ mod tests {
         let train: Vec<&Trajectory> = ds[..4].iter().collect();
         let val: Vec<&Trajectory> = ds[4..].iter().collect();
         let cfg = small();
-        let fits = fit_all(&train, 1, 1, &cfg, 4, &|_| {}).unwrap();
+        let fits = fit_all(&train, &[], 1, 1, &cfg, 4, &|_| {}).unwrap();
         let chosen = choose(fits, &train, &val, None, &|_| {}).unwrap();
         assert_eq!(chosen.candidates.len(), 4);
         let scores: Vec<f64> = chosen.candidates.iter().map(|c| c.val_mse).collect();
@@ -374,7 +376,7 @@ mod tests {
             iterations: 3,
             ..RefineConfig::default()
         };
-        let fits = fit_all(&train, 1, 1, &cfg, 2, &|_| {}).unwrap();
+        let fits = fit_all(&train, &[], 1, 1, &cfg, 2, &|_| {}).unwrap();
         let second = fits[1].clone();
         let chosen = choose(fits, &train, &val, Some(&r), &|_| {}).unwrap();
         // The second restart refined alone gives its candidate's score.

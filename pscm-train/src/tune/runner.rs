@@ -139,7 +139,14 @@ impl Ctx<'_> {
             device: None,
             seconds: 0.0,
         };
-        let model = match two_stage::fit(self.train, self.d_o, self.d_a, &config, &|_| {}) {
+        let model = match two_stage::fit_validated(
+            self.train,
+            self.val,
+            self.d_o,
+            self.d_a,
+            &config,
+            &|_| {},
+        ) {
             Ok(m) => m,
             Err(e) => {
                 trial.status = Status::Failed(e.to_string());

@@ -454,8 +454,9 @@ mod tests {
         assert_eq!(best.val_mean, lowest);
         assert_eq!(&a.model.config, &best.config);
         // `train` with the chosen settings: the same model, bit for bit.
-        let mut again = two_stage::fit(
+        let mut again = two_stage::fit_validated(
             train,
+            val,
             1,
             1,
             &Config {

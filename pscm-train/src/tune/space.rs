@@ -240,6 +240,9 @@ impl Space {
                     RecursiveConfig {
                         features: self.recursive[rec],
                         lambda: None,
+                        noise: None,
+                        bandwidth: None,
+                        form: None,
                     }
                 }),
             }),
