@@ -325,8 +325,9 @@ pub struct Footprint {
     /// length field).
     pub state_struct: usize,
     /// Stack the core adds during a step or forecast (standardised input and one P-vector;
-    /// a recursive linear path's rollout adds its regressor, one-step output and history
-    /// range, four input-bound vectors, beside the map's standardised input).
+    /// a recursive linear path's rollout adds its regressor, the regressor in its form,
+    /// one-step output and history range, five input-bound vectors, beside the map's
+    /// standardised input).
     pub stack: usize,
 }
 
@@ -345,14 +346,15 @@ impl Footprint {
     pub fn of(blob_len: usize, model: &ModelRef<'_>) -> Footprint {
         let d = model.dims();
         let p_cap = d.max_vector();
-        // [S; MAX_FEATURE_INPUT] ×4 in `LinearRef::add_forecast`'s rollout.
+        // [S; MAX_FEATURE_INPUT] ×5 in `LinearRef::add_forecast`'s rollout (r, its form x,
+        // the step's output and the history's range).
         let rollout = match model
             .parts()
             .linear
             .as_ref()
             .and_then(|l| l.recursive.as_ref())
         {
-            Some(_) => 4,
+            Some(_) => 5,
             None => 0,
         };
         Footprint {
