@@ -1141,22 +1141,49 @@ mod tests {
         0x08, 0x00, 0x00, 0x00, 0x3f, 0x00, 0x00, 0x80, 0xbf, 0x00,
     ];
 
+    /// The little-endian bytes of the golden recursive path: W_1, and its map's frequencies,
+    /// U_r, offsets and inverse scales.
+    struct RecursiveBytes {
+        w1: [u8; 16],
+        freqs: [u8; 12],
+        proj: [u8; 8],
+        offset: [u8; 12],
+        inv: [u8; 12],
+    }
+
+    impl RecursiveBytes {
+        fn new() -> Self {
+            RecursiveBytes {
+                w1: le(W_ONE),
+                freqs: le(R_FREQS),
+                proj: le(R_PROJ),
+                offset: le(R_OFFSET),
+                inv: le(R_INV),
+            }
+        }
+
+        /// The one-frequency map of stream 5 over these bytes.
+        fn map(&self) -> MapWire<'_> {
+            MapWire {
+                num_freqs: 1,
+                stream: 5,
+                sigma: 1.0,
+                offset: &self.offset,
+                inv_scale: &self.inv,
+                freqs: &self.freqs,
+                proj: WeightWire {
+                    data: &self.proj,
+                    scales: &[],
+                },
+            }
+        }
+    }
+
     #[test]
     fn golden_recursive_bytes_are_format_5_and_the_path_rolls_its_step_out() {
-        let (w1, freqs, proj): ([u8; 16], [u8; 12], [u8; 8]) = (le(W_ONE), le(R_FREQS), le(R_PROJ));
-        let (offset, inv): ([u8; 12], [u8; 12]) = (le(R_OFFSET), le(R_INV));
-        let map = MapWire {
-            num_freqs: 1,
-            stream: 5,
-            sigma: 1.0,
-            offset: &offset,
-            inv_scale: &inv,
-            freqs: &freqs,
-            proj: WeightWire {
-                data: &proj,
-                scales: &[],
-            },
-        };
+        let bytes = RecursiveBytes::new();
+        let (w1, proj) = (bytes.w1, bytes.proj);
+        let map = bytes.map();
         let lin = LinearWire {
             lags: 1,
             w: &w1,
@@ -1263,20 +1290,9 @@ mod tests {
     /// refused; at L = 1 there is no difference to take, so the forecast is format 5's.
     #[test]
     fn golden_differences_bytes_are_format_6_with_the_form_after_the_map() {
-        let (w1, freqs, proj): ([u8; 16], [u8; 12], [u8; 8]) = (le(W_ONE), le(R_FREQS), le(R_PROJ));
-        let (offset, inv): ([u8; 12], [u8; 12]) = (le(R_OFFSET), le(R_INV));
-        let map = MapWire {
-            num_freqs: 1,
-            stream: 5,
-            sigma: 1.0,
-            offset: &offset,
-            inv_scale: &inv,
-            freqs: &freqs,
-            proj: WeightWire {
-                data: &proj,
-                scales: &[],
-            },
-        };
+        let bytes = RecursiveBytes::new();
+        let w1 = bytes.w1;
+        let map = bytes.map();
         let levels = LinearWire {
             lags: 1,
             w: &w1,

@@ -600,28 +600,29 @@ mod tests {
         let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
         let (obs, act) = (z_map(0.1, 1.7), z_map(0.0, 3.0));
         let (mean, scale) = ([0.05], [0.6]);
+        let setup = |k, lags, lambda, noise, form| Setup {
+            d_o: 1,
+            d_a: 1,
+            k,
+            lags,
+            features: 12,
+            lambda,
+            noise,
+            bandwidth_scale: None,
+            form,
+            seed: 4,
+            bandwidth_percentile: 50.0,
+            bandwidth_rows: 500,
+            z: Standardise {
+                obs: &obs,
+                act: &act,
+            },
+            obs_mean: &mean,
+            obs_scale: &scale,
+        };
         for form in FORMS {
             for noise in [0.0, 0.01] {
-                let s = Setup {
-                    d_o: 1,
-                    d_a: 1,
-                    k: 1,
-                    lags: 3,
-                    features: 12,
-                    lambda: Some(1e-4),
-                    noise: Some(noise),
-                    bandwidth_scale: None,
-                    form: Some(form),
-                    seed: 4,
-                    bandwidth_percentile: 50.0,
-                    bandwidth_rows: 500,
-                    z: Standardise {
-                        obs: &obs,
-                        act: &act,
-                    },
-                    obs_mean: &mean,
-                    obs_scale: &scale,
-                };
+                let s = setup(1, 3, Some(1e-4), Some(noise), Some(form));
                 let f = fit(&s, &trajs[..3], &[]).unwrap();
                 assert_eq!((f.form, f.noise, f.lambda), (form, noise, 1e-4));
                 // W_1's row of a_{t−L} (index d_o = 1) and the map's inverse scale there.
@@ -654,26 +655,7 @@ mod tests {
             }
         }
         // Chosen on validation: from the grids.
-        let s = Setup {
-            d_o: 1,
-            d_a: 1,
-            k: 5,
-            lags: 2,
-            features: 12,
-            lambda: None,
-            noise: None,
-            bandwidth_scale: None,
-            form: None,
-            seed: 4,
-            bandwidth_percentile: 50.0,
-            bandwidth_rows: 500,
-            z: Standardise {
-                obs: &obs,
-                act: &act,
-            },
-            obs_mean: &mean,
-            obs_scale: &scale,
-        };
+        let s = setup(5, 2, None, None, None);
         let f = fit(&s, &trajs[..3], &trajs[3..]).unwrap();
         assert!(NOISES.contains(&f.noise), "{}", f.noise);
         assert!(
