@@ -1,7 +1,8 @@
 //! The scalar the arithmetic is generic over: `f64` for the host reference, `f32` on a device.
 //!
-//! Every transcendental goes through `libm`, a pure-Rust implementation, so the same inputs
-//! give the same bits on every machine and target.
+//! Every transcendental is pure Rust — `libm`, and for the f32 sine and cosine the
+//! single-precision [`sin_cos_f32`] — so the same inputs give the same bits on every machine
+//! and target.
 
 use core::fmt::Debug;
 use core::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
@@ -108,15 +109,15 @@ impl Real for f32 {
     }
     #[inline]
     fn cos(self) -> Self {
-        libm::cosf(self)
+        sin_cos_f32(self).1
     }
     #[inline]
     fn sin(self) -> Self {
-        libm::sinf(self)
+        sin_cos_f32(self).0
     }
     #[inline]
     fn sin_cos(self) -> (Self, Self) {
-        libm::sincosf(self)
+        sin_cos_f32(self)
     }
     #[inline]
     fn abs(self) -> Self {
@@ -125,6 +126,53 @@ impl Real for f32 {
     #[inline]
     fn is_finite(self) -> bool {
         f32::is_finite(self)
+    }
+}
+
+/// Largest |x| [`sin_cos_f32`] reduces in single precision: `k = round(2x/π)` stays within
+/// 13 bits, so `k·C₁` and `k·C₂` are exact (C₁, C₂ have 8 and 11 significant bits).
+pub const SIN_COS_F32_REDUCED_MAX: f32 = 8192.0;
+
+/// `(sin x, cos x)` in single precision throughout, for the f32 path's features.
+///
+/// libm's `sinf`/`cosf` reduce their argument in f64, which a single-precision FPU (the
+/// Cortex-M4F) runs in software: ~1,160 instructions a call. Here, for |x| ≤ 8192 (a feature's
+/// argument ωᵀs of standardised inputs is far inside), Cody–Waite reduction in f32,
+/// `y = ((x − k·C₁) − k·C₂) − k·C₃` with `k = round(2x/π)` and `C₁ + C₂ + C₃ = π/2`
+/// (|y| ≤ π/4), then Cephes' minimax polynomials on [−π/4, π/4],
+/// `sin y ≈ y + y·z·(s₃ + z·(s₂ + z·s₁))`, `cos y ≈ 1 − z/2 + z²·(c₃ + z·(c₂ + z·c₁))`,
+/// `z = y²`, and the quadrant `k mod 4` swaps and signs the pair. Error against the f64
+/// sine and cosine: 7.4e-8 absolute at most over |x| ≤ 8192 (tested ≤ 8e-8; an f32 ulp at
+/// 1 is 1.19e-7). Larger or non-finite arguments take `libm::sincosf`. Plain f32 operations
+/// only (Rust never fuses a multiply and an add), so every target computes the same bits.
+#[inline]
+pub fn sin_cos_f32(x: f32) -> (f32, f32) {
+    // C₁ + C₂ + C₃ = π/2 (Cephes' DP1…DP3 for π/4, doubled).
+    const C1: f32 = 1.570_312_5;
+    const C2: f32 = 4.837_513e-4;
+    const C3: f32 = 7.549_79e-8;
+    const S1: f32 = -1.951_529_6e-4;
+    const S2: f32 = 8.332_161e-3;
+    const S3: f32 = -1.666_665_5e-1;
+    const CC1: f32 = 2.443_315_7e-5;
+    const CC2: f32 = -1.388_731_6e-3;
+    const CC3: f32 = 4.166_664_6e-2;
+    if !x.is_finite() || libm::fabsf(x) > SIN_COS_F32_REDUCED_MAX {
+        return libm::sincosf(x);
+    }
+    let t = x * core::f32::consts::FRAC_2_PI;
+    // Round half away from zero; |t| < 5216, so the conversion is exact.
+    let k = if t < 0.0 { t - 0.5 } else { t + 0.5 } as i32;
+    let kf = k as f32;
+    let y = ((x - kf * C1) - kf * C2) - kf * C3;
+    let z = y * y;
+    let s = ((S1 * z + S2) * z + S3) * z * y + y;
+    let c = ((CC1 * z + CC2) * z + CC3) * z * z - 0.5 * z + 1.0;
+    match k & 3 {
+        0 => (s, c),
+        1 => (c, -s),
+        2 => (-s, -c),
+        _ => (-c, s),
     }
 }
 
@@ -137,6 +185,52 @@ pub fn first_non_finite<S: Real>(xs: &[S]) -> Option<usize> {
 mod tests {
     use super::*;
     use crate::rng::standard_normal;
+
+    /// The single-precision sine and cosine against the f64 ones: within 8e-8 absolute
+    /// (an f32 ulp at 1 is 1.19e-7) over every magnitude it reduces itself, exact at 0,
+    /// odd and even, and libm's beyond.
+    #[test]
+    fn sin_cos_f32_is_within_a_f32_ulp_of_the_f64_pair() {
+        let mut worst = 0.0f64;
+        for i in 0..400_000u64 {
+            let scale = [0.1, 1.0, 10.0, 100.0, 3000.0][(i % 5) as usize];
+            let x = (standard_normal(11, 2, i) * scale) as f32;
+            let x = x.clamp(-SIN_COS_F32_REDUCED_MAX, SIN_COS_F32_REDUCED_MAX);
+            let (s, c) = sin_cos_f32(x);
+            let (s64, c64) = libm::sincos(x as f64);
+            worst = worst
+                .max((s as f64 - s64).abs())
+                .max((c as f64 - c64).abs());
+            let (sn, cn) = sin_cos_f32(-x);
+            assert_eq!(
+                (sn.to_bits(), cn.to_bits()),
+                ((-s).to_bits(), c.to_bits()),
+                "{x:e}"
+            );
+        }
+        // The ends of the reduced range, and quadrant boundaries.
+        use core::f32::consts::{FRAC_PI_2, PI};
+        for x in [
+            8192.0f32,
+            -8192.0,
+            8191.999,
+            FRAC_PI_2,
+            PI,
+            3.0 * FRAC_PI_2,
+            1e-30,
+        ] {
+            let (s, c) = sin_cos_f32(x);
+            let (s64, c64) = libm::sincos(x as f64);
+            worst = worst
+                .max((s as f64 - s64).abs())
+                .max((c as f64 - c64).abs());
+        }
+        assert!(worst <= 8e-8, "worst absolute error {worst:e}");
+        assert_eq!(sin_cos_f32(0.0), (0.0, 1.0));
+        let big = 1e6f32;
+        assert_eq!(sin_cos_f32(big), libm::sincosf(big));
+        assert!(sin_cos_f32(f32::NAN).0.is_nan() && sin_cos_f32(f32::INFINITY).1.is_nan());
+    }
 
     /// `sin_cos` is a speed-up only: bit for bit the separate `sin` and `cos`, over arguments
     /// of the sizes the features see (|u| up to ~100) and far beyond (argument reduction).
@@ -152,6 +246,18 @@ mod tests {
             let (s, c) = Real::sin_cos(xf);
             assert_eq!(s.to_bits(), Real::sin(xf).to_bits(), "sinf({xf:e})");
             assert_eq!(c.to_bits(), Real::cos(xf).to_bits(), "cosf({xf:e})");
+        }
+        for x in [
+            f32::NAN,
+            f32::INFINITY,
+            -f32::INFINITY,
+            8192.0,
+            8192.001,
+            -1e30,
+        ] {
+            let (s, c) = Real::sin_cos(x);
+            assert_eq!(s.to_bits(), Real::sin(x).to_bits(), "sinf({x:e})");
+            assert_eq!(c.to_bits(), Real::cos(x).to_bits(), "cosf({x:e})");
         }
         for x in [0.0f64, -0.0, 1e-300, core::f64::consts::PI, 1e300] {
             assert_eq!(Real::sin_cos(x).0.to_bits(), Real::sin(x).to_bits());
