@@ -6,6 +6,7 @@
 //! `U_X` (2D×p) keeps the top-p left singular vectors of the training features.
 //! `z` is never stored: each frequency's cos/sin is folded into `φ` as soon as it is computed.
 
+use crate::tensor::{Elements, F32s, F64s, I8s, I16s};
 use crate::{Error, Real, Storage, Tensor};
 
 /// Largest input dimension a feature map takes (the standardised input lives on the stack).
@@ -79,22 +80,22 @@ impl FeatureMapRef<'_> {
         out.iter_mut().for_each(|v| *v = S::ZERO);
         let n_freq = self.num_freqs();
         let r = S::ONE / S::from_f64(n_freq as f64).sqrt();
-        // A `match`, not a `let` chain: the core builds with its declared rust-version (1.85),
-        // and `let` chains are stable only from 1.88.
-        match (self.freqs.storage, self.proj.storage) {
-            (Storage::F64(freqs), Storage::F64(proj))
-                if freqs.len() == self.freqs.len() && proj.len() == self.proj.len() =>
-            {
-                apply_f64(
-                    s,
-                    freqs,
-                    proj,
-                    n_freq,
-                    self.freqs.cols,
-                    self.proj.cols,
-                    r,
-                    out,
-                )
+        // The storage pairs blobs and the trainer make run a loop monomorphic in both (the
+        // features are most of a step's time); any other takes the generic row kernels.
+        let (d, p) = (self.freqs.cols, self.proj.cols);
+        let (f, u) = (self.freqs.storage, self.proj.storage);
+        match (f, u) {
+            (Storage::F64(f), Storage::F64(u)) => {
+                apply_kinds(s, F64s(f), F64s(u), n_freq, d, p, r, out)
+            }
+            (Storage::F32(f), Storage::F32(u)) => {
+                apply_kinds(s, F32s(f), F32s(u), n_freq, d, p, r, out)
+            }
+            (Storage::F32(f), Storage::I16 { data, scales }) => {
+                apply_kinds(s, F32s(f), I16s { data, scales }, n_freq, d, p, r, out)
+            }
+            (Storage::F32(f), Storage::I8 { data, scales }) => {
+                apply_kinds(s, F32s(f), I8s { data, scales }, n_freq, d, p, r, out)
             }
             _ => self.accumulate(s, r, out),
         }
@@ -114,40 +115,41 @@ impl FeatureMapRef<'_> {
     }
 }
 
-/// [`FeatureMapRef::apply`]'s loop over frequencies for weights in host `f64` memory (the
-/// trainer's maps): the very operations of the generic loop, in the same order, so the same
-/// bits (tested), for tensors whose storage holds all their elements (a short one takes the
-/// generic loop), with the rows sliced once per frequency instead of matched per element
-/// kind in every row kernel — the features are most of the host filter's time.
+/// [`FeatureMapRef::apply`]'s loop over frequencies, monomorphic in the storage kinds of the
+/// frequencies `F` (`D×d`) and the projection `U` (`2D×p`): the very operations of the
+/// generic row kernels, in the same order, so the same bits (tested), with each row's
+/// storage matched at compile time instead of in every row kernel call.
 #[allow(clippy::too_many_arguments)]
-fn apply_f64<S: Real>(
+#[inline(always)]
+fn apply_kinds<S: Real, F: Elements, U: Elements>(
     s: &[S],
-    freqs: &[f64],
-    proj: &[f64],
+    freqs: F,
+    proj: U,
     n_freq: usize,
-    freq_cols: usize,
+    d: usize,
     p: usize,
     r: S,
     out: &mut [S],
 ) {
-    fn row(data: &[f64], r: usize, cols: usize, n: usize) -> &[f64] {
-        let start = r.saturating_mul(cols);
-        data.get(start..start.saturating_add(n)).unwrap_or(&[])
-    }
-    let n = s.len().min(freq_cols);
-    for j in 0..n_freq {
-        // u_j = ω_jᵀ s
+    let rows = freqs
+        .rows::<S>(0, d, n_freq)
+        .zip(proj.rows::<S>(0, p, n_freq))
+        .zip(proj.rows::<S>(n_freq, p, n_freq));
+    for (((_, omega), (cos_scale, cos_row)), (sin_scale, sin_row)) in rows {
+        // u_j = ω_jᵀ s (frequencies stored in a float kind: no row scale)
         let mut u = S::ZERO;
-        for (&sc, &w) in s.iter().zip(row(freqs, j, freq_cols, n)) {
-            u += sc * S::from_f64(w);
+        for (&sc, w) in s.iter().zip(omega) {
+            u += sc * w;
         }
         let (sin, cos) = u.sin_cos();
-        // φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :]), element by element.
+        // φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :]), element by element (a row
+        // scale, if any, folded into each coefficient as the row kernel folds it).
         let (a, b) = (cos * r, sin * r);
-        let (uc, us) = (row(proj, j, p, p), row(proj, n_freq + j, p, p));
-        for (o, (&wc, &ws)) in out.iter_mut().zip(uc.iter().zip(us)) {
-            *o += a * S::from_f64(wc);
-            *o += b * S::from_f64(ws);
+        let fa = cos_scale.map_or(a, |scale| a * scale);
+        let fb = sin_scale.map_or(b, |scale| b * scale);
+        for (o, (wc, ws)) in out.iter_mut().zip(cos_row.zip(sin_row)) {
+            *o += fa * wc;
+            *o += fb * ws;
         }
     }
 }
@@ -163,6 +165,77 @@ mod tests {
 
     fn draw<const N: usize>(stream: u64) -> [f64; N] {
         core::array::from_fn(|i| standard_normal(3, stream, i as u64))
+    }
+
+    /// The monomorphic loop of each storage pair a blob holds (f32 frequencies; f32, i16 or
+    /// i8 projection) has the bits of the generic row kernels, in f32.
+    #[test]
+    fn the_blob_kinds_loop_has_the_bits_of_the_row_kernels() {
+        let (offset, inv_scale) = (draw::<D_IN>(1), draw::<D_IN>(2));
+        let freqs = draw::<{ N_FREQ * D_IN }>(3);
+        let proj = draw::<{ 2 * N_FREQ * P }>(4);
+        let mut freq_bytes = [0u8; 4 * N_FREQ * D_IN];
+        for (b, &w) in freq_bytes.chunks_exact_mut(4).zip(&freqs) {
+            b.copy_from_slice(&(w as f32).to_le_bytes());
+        }
+        let mut proj_f32 = [0u8; 4 * 2 * N_FREQ * P];
+        let mut proj_i16 = [0u8; 2 * 2 * N_FREQ * P];
+        let mut proj_i8 = [0u8; 2 * N_FREQ * P];
+        let (mut sc16, mut sc8) = ([0u8; 4 * 2 * N_FREQ], [0u8; 4 * 2 * N_FREQ]);
+        for r in 0..2 * N_FREQ {
+            let max = (0..P).map(|c| proj[r * P + c].abs()).fold(0.0, f64::max);
+            let (s16, s8) = ((max / 32767.0) as f32, (max / 127.0) as f32);
+            sc16[4 * r..4 * r + 4].copy_from_slice(&s16.to_le_bytes());
+            sc8[4 * r..4 * r + 4].copy_from_slice(&s8.to_le_bytes());
+            for c in 0..P {
+                let i = r * P + c;
+                proj_f32[4 * i..4 * i + 4].copy_from_slice(&(proj[i] as f32).to_le_bytes());
+                let q = libm::round(proj[i] / s16 as f64) as i16;
+                proj_i16[2 * i..2 * i + 2].copy_from_slice(&q.to_le_bytes());
+                proj_i8[i] = libm::round(proj[i] / s8 as f64) as i8 as u8;
+            }
+        }
+        let projections = [
+            Storage::F32(&proj_f32),
+            Storage::I16 {
+                data: &proj_i16,
+                scales: &sc16,
+            },
+            Storage::I8 {
+                data: &proj_i8,
+                scales: &sc8,
+            },
+        ];
+        for storage in projections {
+            let map = FeatureMapRef {
+                offset: Tensor::vector(&offset),
+                inv_scale: Tensor::vector(&inv_scale),
+                freqs: Tensor {
+                    storage: Storage::F32(&freq_bytes),
+                    rows: N_FREQ,
+                    cols: D_IN,
+                },
+                proj: Tensor {
+                    storage,
+                    rows: 2 * N_FREQ,
+                    cols: P,
+                },
+            };
+            for k in 0..100u64 {
+                let x: [f32; D_IN] =
+                    core::array::from_fn(|i| (3.0 * standard_normal(5, k, i as u64)) as f32);
+                let s: [f32; D_IN] =
+                    core::array::from_fn(|i| (x[i] - offset[i] as f32) * inv_scale[i] as f32);
+                let (mut fast, mut rows) = ([0.0f32; P], [0.0f32; P]);
+                map.apply(&x, &mut fast);
+                map.accumulate(&s, 1.0 / libm::sqrtf(N_FREQ as f32), &mut rows);
+                assert_eq!(
+                    fast.map(f32::to_bits),
+                    rows.map(f32::to_bits),
+                    "{storage:?}"
+                );
+            }
+        }
     }
 
     /// The f64 loop is a speed-up only: the same bits as the row kernels, in f64 and f32.

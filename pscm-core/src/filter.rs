@@ -1,7 +1,7 @@
 //! The PSCM filter, `q_{t+1} = f(q_t, a_t, o_t)`: kernel Bayes rule on the extended state
 //! (ALGORITHM.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
 
-use crate::linalg::{cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
+use crate::linalg::{add_rows, cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
 use crate::linear::{model_history_len, push};
 use crate::real::first_non_finite;
 use crate::{Error, ModelRef, Real};
@@ -255,19 +255,15 @@ fn update<S: Real>(
     // 1. C_ξ = mat(W_exᵀq) ∈ R^{p_ξo×p_ξa}                                      [R1]
     let c_xi = &mut reg1[..d.p_xo * d.p_xa];
     zero(c_xi);
-    for (s, &qs) in q.iter().enumerate() {
-        m.w_ex.axpy_row(s, qs, c_xi);
-    }
+    m.w_ex.axpy_rows(0, q, c_xi);
 
     // 2. B[e, j] = Σ_i φa_i·U_ξa[(i, j), e] ∈ R^{p_ξa×p_fa}, kept transposed:
     //    Bᵀ[j, :] = Σ_i φa_i·U_ξa[(i, j), :]                                      [R2]
     let b_t = &mut reg2[..d.p_fa * d.p_xa];
+    //    (row j of Bᵀ takes the rows j, j + p_fa, … of U_ξa)
     zero(b_t);
-    for (i, &fa) in phi_a.iter().enumerate() {
-        for j in 0..d.p_fa {
-            m.u_xa
-                .axpy_row(i * d.p_fa + j, fa, &mut b_t[j * d.p_xa..(j + 1) * d.p_xa]);
-        }
+    for (j, bj) in b_t.chunks_exact_mut(d.p_xa.max(1)).enumerate() {
+        m.u_xa.axpy_rows_strided(j, d.p_fa, phi_a, bj);
     }
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
     mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
@@ -275,37 +271,38 @@ fn update<S: Real>(
     // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: c_r = Σ_s q_s·(W_oo[s, (r, :)]·φa)
     zero(c_vec);
     for (s, &qs) in q.iter().enumerate() {
-        for (r, cr) in c_vec.iter_mut().enumerate() {
-            *cr += qs * m.w_oo.dot_row(s, r * d.p_a, phi_a);
-        }
+        m.w_oo.dot_segments(s, phi_a, |r, dot| {
+            if let Some(cr) = c_vec.get_mut(r) {
+                *cr += qs * dot;
+            }
+        });
     }
     //    C_oo = mat(U_oo·c) ∈ R^{p_o×p_o}                                         [R1]
     let n = d.p_o;
     let c_oo = &mut reg1[..n * n];
-    for (jl, x) in c_oo.iter_mut().enumerate() {
-        *x = m.u_oo.dot_row(jl, 0, c_vec);
-    }
+    m.u_oo.dot_rows(0, c_vec, c_oo);
 
     // 4. Kernel Bayes rule: v = (C_ooᵀC_oo + λI)⁻¹·C_ooᵀφo                        [R2]
     let g = &mut reg2[..n * n];
     let lambda = S::from_f64(m.lambda);
+    //    G = C_ooᵀC_oo + λI and C_ooᵀφo, accumulated a row of C_oo at a time (contiguous
+    //    reads): each sum still runs over r = 0..n in order, then λ — the same bits as the
+    //    column-wise sums; G's lower triangle, mirrored.
+    zero(g);
+    zero(v);
+    for (row, &fo) in c_oo.chunks_exact(n.max(1)).zip(phi_o.iter()) {
+        for (i, (&ci, vi)) in row.iter().zip(v.iter_mut()).enumerate() {
+            for (gij, &cj) in g[i * n..i * n + i + 1].iter_mut().zip(row) {
+                *gij += ci * cj;
+            }
+            *vi += ci * fo;
+        }
+    }
     for i in 0..n {
-        for j in 0..=i {
-            let mut acc = S::ZERO;
-            for r in 0..n {
-                acc += c_oo[r * n + i] * c_oo[r * n + j];
-            }
-            if i == j {
-                acc += lambda;
-            }
-            g[i * n + j] = acc;
-            g[j * n + i] = acc;
+        g[i * n + i] += lambda;
+        for j in 0..i {
+            g[j * n + i] = g[i * n + j];
         }
-        let mut acc = S::ZERO;
-        for r in 0..n {
-            acc += c_oo[r * n + i] * phi_o[r];
-        }
-        v[i] = acc;
     }
     cholesky_in_place(g, n)?;
     cholesky_solve_in_place(g, n, v)?;
@@ -315,24 +312,15 @@ fn update<S: Real>(
     zero(a_op);
     for i in 0..d.p_fo {
         let arow = &mut a_op[i * d.p_xo..(i + 1) * d.p_xo];
-        for (j, &vj) in v.iter().enumerate() {
-            m.u_xo.axpy_row(i * d.p_o + j, vj, arow);
-        }
+        m.u_xo.axpy_rows(i * d.p_o, v, arow);
     }
 
     // 6. q_{t+1} = U_stᵀ vec(A·C), one row of A·C at a time.
     zero(q_next);
     for i in 0..d.p_fo {
         zero(ac_row);
-        for mm in 0..d.p_xo {
-            let a = a_op[i * d.p_xo + mm];
-            for (x, &cj) in ac_row.iter_mut().zip(&c[mm * d.p_fa..(mm + 1) * d.p_fa]) {
-                *x += a * cj;
-            }
-        }
-        for (j, &x) in ac_row.iter().enumerate() {
-            m.u_st.axpy_row(i * d.p_fa + j, x, q_next);
-        }
+        add_rows(&a_op[i * d.p_xo..(i + 1) * d.p_xo], c, d.p_fa, ac_row);
+        m.u_st.axpy_rows(i * d.p_fa, ac_row, q_next);
     }
 
     // Optional safety valve: scale q back onto the ball ‖q‖ ≤ clamp.

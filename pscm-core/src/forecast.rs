@@ -47,10 +47,13 @@ pub fn forecast<S: Real, const P: usize, const W: usize, const H: usize>(
 
     // ô = Σ_{s,j} q_s·ψa_j·W_h[(s, j), :]
     out.iter_mut().for_each(|x| *x = S::ZERO);
+    let mut coeffs = [S::ZERO; P];
     for (s, &qs) in q.iter().enumerate() {
-        for (j, &pa) in psi_a.iter().enumerate() {
-            m.w_h.axpy_row(s * d.p_fa + j, qs * pa, out);
+        // the coefficients q_s·ψa_j of the rows (s, ·), then one block of W_h
+        for (c, &pa) in coeffs.iter_mut().zip(psi_a.iter()) {
+            *c = qs * pa;
         }
+        m.w_h.axpy_rows(s * d.p_fa, &coeffs[..d.p_fa], out);
     }
     // ô += W_linᵀ x_t, the linear path's part (crate::linear)
     let history_len = crate::linear::model_history_len(model);

@@ -2,6 +2,7 @@
 //! conditional operator of stage 1. No allocation: callers pass every buffer; a buffer
 //! shorter than its dimensions need is an [`Error::InputLength`], never a panic.
 
+use crate::tensor::{add_scaled4, dot4};
 use crate::{Error, Real};
 
 /// `a·b`, or [`Error::Overflow`] naming `what`.
@@ -104,15 +105,48 @@ pub fn mat_mul_bt<S: Real>(
     at_least("product C", c.len(), product(m, p, "C m×p")?)?;
     for r in 0..m {
         let a_row = &a[r * n..(r + 1) * n];
-        for j in 0..p {
+        let c_row = &mut c[r * p..(r + 1) * p];
+        // Four columns at a time share the loads of A's row; each sum keeps its order.
+        let mut j = 0;
+        while j + 4 <= p {
+            let rows = [0, 1, 2, 3].map(|k| b_t[(j + k) * n..(j + k + 1) * n].iter().copied());
+            c_row[j..j + 4].copy_from_slice(&dot4(a_row, rows));
+            j += 4;
+        }
+        for j in j..p {
             let mut acc = S::ZERO;
             for (&x, &bb) in a_row.iter().zip(&b_t[j * n..(j + 1) * n]) {
                 acc += x * bb;
             }
-            c[r * p + j] = acc;
+            c_row[j] = acc;
         }
     }
     Ok(())
+}
+
+/// `y[c] += Σ_k a[k]·w[k·cols + c]` for `c < min(cols, y.len())`: the rows of a row-major
+/// `w` weighted by `a`, four rows at a time with `y[c]` held between them — the bits of one
+/// row after another. Rows past the end of `w` are not read.
+pub(crate) fn add_rows<S: Real>(a: &[S], w: &[S], cols: usize, y: &mut [S]) {
+    if cols == 0 {
+        return;
+    }
+    let mut rows = w.chunks_exact(cols);
+    let mut coeffs = a.chunks_exact(4);
+    for f in &mut coeffs {
+        let (Some(w0), Some(w1), Some(w2), Some(w3)) =
+            (rows.next(), rows.next(), rows.next(), rows.next())
+        else {
+            return;
+        };
+        let rows4 = [w0, w1, w2, w3].map(|r| r.iter().copied());
+        add_scaled4([f[0], f[1], f[2], f[3]], rows4, y);
+    }
+    for (&f, row) in coeffs.remainder().iter().zip(rows) {
+        for (yc, &x) in y.iter_mut().zip(row) {
+            *yc += f * x;
+        }
+    }
 }
 
 /// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator
@@ -245,6 +279,38 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    /// The four-at-a-time loops have the bits of the plain sums, in f32 (where a reordered
+    /// sum would show).
+    #[test]
+    fn blocked_products_have_the_bits_of_the_plain_loops() {
+        let val = |i: usize| (crate::rng::standard_normal(5, 6, i as u64) * 3.0) as f32;
+        let (m, n, p) = (3, 7, 10);
+        let a: [f32; 21] = core::array::from_fn(val);
+        let b_t: [f32; 70] = core::array::from_fn(|i| val(100 + i));
+        let mut c = [0.0f32; 30];
+        mat_mul_bt(&a, &b_t, &mut c, m, n, p).unwrap();
+        for r in 0..m {
+            for j in 0..p {
+                let mut acc = 0.0f32;
+                for k in 0..n {
+                    acc += a[r * n + k] * b_t[j * n + k];
+                }
+                assert_eq!(c[r * p + j].to_bits(), acc.to_bits(), "C[{r}, {j}]");
+            }
+        }
+        // y += Σ_k a_k·W[k, :] over 7 rows of 10 (a block of four, then three)
+        let (mut y, mut want) = ([0.5f32; 10], [0.5f32; 10]);
+        add_rows(&a[..7], &b_t, 10, &mut y);
+        for k in 0..7 {
+            for col in 0..10 {
+                want[col] += a[k] * b_t[k * 10 + col];
+            }
+        }
+        assert_eq!(y.map(f32::to_bits), want.map(f32::to_bits));
+        add_rows(&a[..7], &b_t, 0, &mut y);
+        add_rows(&a, &b_t[..15], 10, &mut y);
     }
 
     #[test]

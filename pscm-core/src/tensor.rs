@@ -5,7 +5,10 @@
 //! Index arithmetic saturates, so even an unvalidated tensor cannot make a read panic.
 //!
 //! Every kernel works a whole row at a time (`y += a·W[r, :]`, `W[r, c0..]·x`), so a quantised
-//! row costs one scale multiply, and the storage kind is matched once per row, not per element.
+//! row costs one scale multiply; the block kernels (`axpy_rows`, `axpy_block`, `dot_rows`,
+//! `dot_segments`) work a block of rows with the storage kind matched once for the block, so
+//! the loops inside are monomorphic ([`Elements`] per kind) — on a Cortex-M4F a row of ten
+//! elements cost as much in matching and bounds as in arithmetic when it was matched per row.
 //! Reads are bounds-checked slices: a tensor inconsistent with its bytes reads short, never panics;
 //! [`Tensor::validate`] rejects such tensors at load.
 
@@ -212,88 +215,470 @@ impl<'a> Tensor<'a> {
     /// `y[c] += a·W[r, c]` for `c < min(cols, y.len())`.
     #[inline]
     pub fn axpy_row<S: Real>(&self, r: usize, a: S, y: &mut [S]) {
-        let (start, cols) = (r.saturating_mul(self.cols), self.cols);
-        let end = start.saturating_add(cols);
-        match self.storage {
-            Storage::F64(d) => {
-                for (yc, &w) in y.iter_mut().zip(d.get(start..end).unwrap_or(&[])) {
-                    *yc += a * S::from_f64(w);
-                }
-            }
-            Storage::F32(d) => {
-                let row = d
-                    .get(start.saturating_mul(4)..end.saturating_mul(4))
-                    .unwrap_or(&[]);
-                for (yc, b) in y.iter_mut().zip(row.chunks_exact(4)) {
-                    *yc += a * S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
-                }
-            }
-            Storage::I16 { data, scales } => {
-                let f = a * S::from_f32(f32_at(scales, r));
-                let row = data
-                    .get(start.saturating_mul(2)..end.saturating_mul(2))
-                    .unwrap_or(&[]);
-                for (yc, b) in y.iter_mut().zip(row.chunks_exact(2)) {
-                    *yc += f * S::from_f32(i16::from_le_bytes([b[0], b[1]]) as f32);
-                }
-            }
-            Storage::I8 { data, scales } => {
-                let f = a * S::from_f32(f32_at(scales, r));
-                for (yc, &b) in y.iter_mut().zip(data.get(start..end).unwrap_or(&[])) {
-                    *yc += f * S::from_f32(b as i8 as f32);
-                }
-            }
-            Storage::Normal { .. } => {
-                for (c, yc) in y.iter_mut().take(cols).enumerate() {
-                    *yc += a * self.get::<S>(start.saturating_add(c));
-                }
-            }
+        let cols = self.cols;
+        dispatch!(self, e => axpy(e, r, cols, a, y))
+    }
+
+    /// `y[c] += Σ_j a[j]·W[r0 + j, c]` (`j < a.len()`, `c < min(cols, y.len())`): `Wᵀa` over
+    /// a block of rows — the bits of [`Tensor::axpy_row`] called for each `j` in order.
+    #[inline]
+    pub fn axpy_rows<S: Real>(&self, r0: usize, a: &[S], y: &mut [S]) {
+        self.axpy_rows_strided(r0, 1, a, y)
+    }
+
+    /// `y[c] += Σ_j a[j]·W[r0 + j·stride, c]`: [`Tensor::axpy_rows`] over every `stride`-th
+    /// row (as `Bᵀ[j, :] = Σ_i φa_i·U_ξa[(i, j), :]` reads rows `j, j + p_fa, …`).
+    ///
+    /// Four rows at a time: each `y[c]` is read once, takes its four products in row order,
+    /// and is written once — the very sums, in the very order, of one row after another
+    /// (the same bits), with a quarter of the loads and stores of `y`. The storage is matched
+    /// once for the block; a tensor shorter than its shape reads short.
+    #[inline]
+    pub fn axpy_rows_strided<S: Real>(&self, r0: usize, stride: usize, a: &[S], y: &mut [S]) {
+        let (cols, stride) = (self.cols, stride.max(1));
+        if a.is_empty() {
+            return;
         }
+        let spanned = (a.len() - 1).saturating_mul(stride).saturating_add(1);
+        dispatch!(self, e => {
+            let mut rows = e.rows::<S>(r0, cols, spanned).step_by(stride);
+            let mut coeffs = a.chunks_exact(4);
+            for c in &mut coeffs {
+                let (Some(w0), Some(w1), Some(w2), Some(w3)) =
+                    (rows.next(), rows.next(), rows.next(), rows.next())
+                else {
+                    return;
+                };
+                let f = [fold(c[0], w0.0), fold(c[1], w1.0), fold(c[2], w2.0), fold(c[3], w3.0)];
+                add_scaled4(f, [w0.1, w1.1, w2.1, w3.1], y);
+            }
+            for (&aj, (scale, row)) in coeffs.remainder().iter().zip(rows) {
+                add_scaled(fold(aj, scale), row, y);
+            }
+        })
+    }
+
+    /// `y[j·cols + c] += a·W[r0 + j, c]` for the `y.len()/cols` rows from `r0`: a block of
+    /// rows, scaled, added to a matrix of the same row length — the bits of
+    /// [`Tensor::axpy_row`] row by row, with the storage matched once.
+    #[inline]
+    pub fn axpy_block<S: Real>(&self, r0: usize, a: S, y: &mut [S]) {
+        let cols = self.cols;
+        if cols == 0 {
+            return;
+        }
+        let n = y.len() / cols;
+        dispatch!(self, e => {
+            for (yj, (scale, row)) in y.chunks_exact_mut(cols).zip(e.rows::<S>(r0, cols, n)) {
+                add_scaled(fold(a, scale), row, yj);
+            }
+        })
     }
 
     /// `Σ_c W[r, c0 + c]·x[c]` for `c < x.len()` (and within the row).
     #[inline]
     pub fn dot_row<S: Real>(&self, r: usize, c0: usize, x: &[S]) -> S {
-        let start = r.saturating_mul(self.cols).saturating_add(c0);
-        let n = x.len().min(self.cols.saturating_sub(c0));
-        let end = start.saturating_add(n);
-        let mut acc = S::ZERO;
-        match self.storage {
-            Storage::F64(d) => {
-                for (&xc, &w) in x.iter().zip(d.get(start..end).unwrap_or(&[])) {
-                    acc += xc * S::from_f64(w);
+        let cols = self.cols;
+        dispatch!(self, e => dot(e, r, cols, c0, x))
+    }
+
+    /// `out[j] = W[r0 + j, :]·x` for `j < out.len()`: `W x` over a block of rows — the bits
+    /// of [`Tensor::dot_row`] row by row. Four rows at a time, so each `x[c]` is loaded once
+    /// for four products; each sum keeps its own order.
+    #[inline]
+    pub fn dot_rows<S: Real>(&self, r0: usize, x: &[S], out: &mut [S]) {
+        let cols = self.cols;
+        let n = out.len();
+        dispatch!(self, e => {
+            let mut rows = e.rows::<S>(r0, cols, n);
+            let mut outs = out.chunks_exact_mut(4);
+            for o in &mut outs {
+                let (Some(w0), Some(w1), Some(w2), Some(w3)) =
+                    (rows.next(), rows.next(), rows.next(), rows.next())
+                else {
+                    return;
+                };
+                let d = dot4(x, [w0.1, w1.1, w2.1, w3.1]);
+                for (ok, (dk, scale)) in o.iter_mut().zip(d.into_iter().zip([w0.0, w1.0, w2.0, w3.0])) {
+                    *ok = scaled(dk, scale);
                 }
+            }
+            for (o, (scale, row)) in outs.into_remainder().iter_mut().zip(rows) {
+                *o = scaled_dot(x, row, scale);
+            }
+        })
+    }
+
+    /// `f(k, W[r, k·n .. (k+1)·n]·x)` for each whole segment `k` of row `r`, `n = x.len()`:
+    /// a row read as `cols/n` consecutive vectors (as `W_oo`'s row is `p_oo` blocks of `p_a`)
+    /// — the bits of [`Tensor::dot_row`] per segment; four segments at a time share the
+    /// loads of `x`.
+    #[inline]
+    pub fn dot_segments<S: Real>(&self, r: usize, x: &[S], mut f: impl FnMut(usize, S)) {
+        let (cols, n) = (self.cols, x.len());
+        if n == 0 {
+            return;
+        }
+        let segments = cols / n;
+        let start = r.saturating_mul(cols);
+        let at = |k: usize| start.saturating_add(k.saturating_mul(n));
+        dispatch!(self, e => {
+            let scale = e.scale::<S>(r);
+            let mut k = 0;
+            while k + 4 <= segments {
+                let spans = [0, 1, 2, 3].map(|i| e.span::<S>(at(k + i), at(k + i + 1)));
+                for (i, d) in dot4(x, spans).into_iter().enumerate() {
+                    f(k + i, scaled(d, scale));
+                }
+                k += 4;
+            }
+            for k in k..segments {
+                f(k, scaled_dot(x, e.span::<S>(at(k), at(k + 1)), scale));
+            }
+        })
+    }
+}
+
+/// A coefficient with a row's scale folded in (`a·scale`), or as it is (float kinds).
+#[inline(always)]
+fn fold<S: Real>(a: S, scale: Option<S>) -> S {
+    match scale {
+        Some(scale) => a * scale,
+        None => a,
+    }
+}
+
+/// A sum times a row's scale, if it has one.
+#[inline(always)]
+fn scaled<S: Real>(acc: S, scale: Option<S>) -> S {
+    match scale {
+        Some(scale) => acc * scale,
+        None => acc,
+    }
+}
+
+/// `y[c] += f₀·w₀[c]; += f₁·w₁[c]; += f₂·w₂[c]; += f₃·w₃[c]` with `y[c]` held in a register
+/// between the four: the bits of four [`add_scaled`] calls in row order.
+#[inline(always)]
+pub(crate) fn add_scaled4<S: Real, I: Iterator<Item = S>>(f: [S; 4], rows: [I; 4], y: &mut [S]) {
+    let [f0, f1, f2, f3] = f;
+    let [i0, i1, i2, i3] = rows;
+    for ((((yc, w0), w1), w2), w3) in y.iter_mut().zip(i0).zip(i1).zip(i2).zip(i3) {
+        let mut t = *yc;
+        t += f0 * w0;
+        t += f1 * w1;
+        t += f2 * w2;
+        t += f3 * w3;
+        *yc = t;
+    }
+}
+
+/// Four dots with the same `x`, `Σ_c x_c·w_k[c]` each in index order: the bits of four
+/// [`scaled_dot`]s without their scales.
+#[inline(always)]
+pub(crate) fn dot4<S: Real, I: Iterator<Item = S>>(x: &[S], rows: [I; 4]) -> [S; 4] {
+    let [i0, i1, i2, i3] = rows;
+    let mut acc = [S::ZERO; 4];
+    for ((((&xc, w0), w1), w2), w3) in x.iter().zip(i0).zip(i1).zip(i2).zip(i3) {
+        acc[0] += xc * w0;
+        acc[1] += xc * w1;
+        acc[2] += xc * w2;
+        acc[3] += xc * w3;
+    }
+    acc
+}
+
+/// `y[c] += f·w_c` over a row's elements.
+#[inline(always)]
+fn add_scaled<S: Real>(f: S, row: impl Iterator<Item = S>, y: &mut [S]) {
+    for (yc, w) in y.iter_mut().zip(row) {
+        *yc += f * w;
+    }
+}
+
+/// `Σ_c x_c·w_c`, times the row's scale if it has one.
+#[inline(always)]
+fn scaled_dot<S: Real>(x: &[S], row: impl Iterator<Item = S>, scale: Option<S>) -> S {
+    let mut acc = S::ZERO;
+    for (&xc, w) in x.iter().zip(row) {
+        acc += xc * w;
+    }
+    scaled(acc, scale)
+}
+
+/// Runs `$body` with `$e` bound to the tensor's storage as an [`Elements`] value: the one
+/// `match` on the storage kind, outside the body's loops, so each loop is monomorphic.
+macro_rules! dispatch {
+    ($t:expr, $e:ident => $body:expr) => {
+        match $t.storage {
+            Storage::F64(d) => {
+                let $e = F64s(d);
+                $body
             }
             Storage::F32(d) => {
-                let row = d
-                    .get(start.saturating_mul(4)..end.saturating_mul(4))
-                    .unwrap_or(&[]);
-                for (&xc, b) in x.iter().zip(row.chunks_exact(4)) {
-                    acc += xc * S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
-                }
+                let $e = F32s(d);
+                $body
             }
             Storage::I16 { data, scales } => {
-                let row = data
-                    .get(start.saturating_mul(2)..end.saturating_mul(2))
-                    .unwrap_or(&[]);
-                for (&xc, b) in x.iter().zip(row.chunks_exact(2)) {
-                    acc += xc * S::from_f32(i16::from_le_bytes([b[0], b[1]]) as f32);
-                }
-                acc *= S::from_f32(f32_at(scales, r));
+                let $e = I16s { data, scales };
+                $body
             }
             Storage::I8 { data, scales } => {
-                for (&xc, &b) in x.iter().zip(data.get(start..end).unwrap_or(&[])) {
-                    acc += xc * S::from_f32(b as i8 as f32);
-                }
-                acc *= S::from_f32(f32_at(scales, r));
+                let $e = I8s { data, scales };
+                $body
             }
-            Storage::Normal { .. } => {
-                for (c, &xc) in x.iter().take(n).enumerate() {
-                    acc += xc * self.get::<S>(start.saturating_add(c));
-                }
+            Storage::Normal {
+                seed,
+                stream,
+                sigma,
+            } => {
+                let $e = Normals {
+                    seed,
+                    stream,
+                    sigma,
+                };
+                $body
             }
         }
-        acc
+    };
+}
+use dispatch;
+
+/// One storage kind's elements, decoded: what the row kernels are generic over.
+pub(crate) trait Elements: Copy {
+    /// Elements `start..end` of the row-major layout, unscaled (an integer kind's stored
+    /// integers), ending early where the storage does.
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S>;
+    /// Row `r`'s scale (`None` for the float kinds).
+    fn scale<S: Real>(self, r: usize) -> Option<S>;
+    /// Rows `r0..r0 + n` of a `cols`-column layout, each as its scale and its elements
+    /// (unscaled), sliced once for the block: a row costs an iterator step, not a bounds
+    /// computation. Ends early where the storage does.
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)>;
+}
+
+/// The bytes from row `r0` of rows `width` bytes long, cut into those rows.
+#[inline(always)]
+fn byte_rows(
+    bytes: &[u8],
+    r0: usize,
+    width: usize,
+    n: usize,
+) -> core::iter::Take<core::slice::ChunksExact<'_, u8>> {
+    bytes
+        .get(r0.saturating_mul(width)..)
+        .unwrap_or(&[])
+        .chunks_exact(width.max(1))
+        .take(if width == 0 { 0 } else { n })
+}
+
+/// Row scales from row `r0`, as f32 values.
+#[inline(always)]
+fn scale_rows(scales: &[u8], r0: usize) -> impl Iterator<Item = f32> + '_ {
+    scales
+        .get(r0.saturating_mul(4)..)
+        .unwrap_or(&[])
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+#[derive(Clone, Copy)]
+pub(crate) struct F64s<'a>(pub(crate) &'a [f64]);
+#[derive(Clone, Copy)]
+pub(crate) struct F32s<'a>(pub(crate) &'a [u8]);
+#[derive(Clone, Copy)]
+pub(crate) struct I16s<'a> {
+    pub(crate) data: &'a [u8],
+    pub(crate) scales: &'a [u8],
+}
+#[derive(Clone, Copy)]
+pub(crate) struct I8s<'a> {
+    pub(crate) data: &'a [u8],
+    pub(crate) scales: &'a [u8],
+}
+#[derive(Clone, Copy)]
+struct Normals {
+    seed: u64,
+    stream: u64,
+    sigma: f64,
+}
+
+impl Elements for F64s<'_> {
+    #[inline(always)]
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
+        self.0
+            .get(start..end)
+            .unwrap_or(&[])
+            .iter()
+            .map(|&w| S::from_f64(w))
+    }
+    #[inline(always)]
+    fn scale<S: Real>(self, _: usize) -> Option<S> {
+        None
+    }
+    #[inline(always)]
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)> {
+        self.0
+            .get(r0.saturating_mul(cols)..)
+            .unwrap_or(&[])
+            .chunks_exact(cols.max(1))
+            .take(if cols == 0 { 0 } else { n })
+            .map(|row| (None, row.iter().map(|&w| S::from_f64(w))))
+    }
+}
+
+impl Elements for F32s<'_> {
+    #[inline(always)]
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
+        self.0
+            .get(start.saturating_mul(4)..end.saturating_mul(4))
+            .unwrap_or(&[])
+            .chunks_exact(4)
+            .map(|b| S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+    }
+    #[inline(always)]
+    fn scale<S: Real>(self, _: usize) -> Option<S> {
+        None
+    }
+    #[inline(always)]
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)> {
+        byte_rows(self.0, r0, cols.saturating_mul(4), n).map(|row| {
+            let values = row
+                .chunks_exact(4)
+                .map(|b| S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+            (None, values)
+        })
+    }
+}
+
+impl Elements for I16s<'_> {
+    #[inline(always)]
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
+        self.data
+            .get(start.saturating_mul(2)..end.saturating_mul(2))
+            .unwrap_or(&[])
+            .chunks_exact(2)
+            .map(|b| S::from_f32(i16::from_le_bytes([b[0], b[1]]) as f32))
+    }
+    #[inline(always)]
+    fn scale<S: Real>(self, r: usize) -> Option<S> {
+        Some(S::from_f32(f32_at(self.scales, r)))
+    }
+    #[inline(always)]
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)> {
+        byte_rows(self.data, r0, cols.saturating_mul(2), n)
+            .zip(scale_rows(self.scales, r0))
+            .map(|(row, scale)| {
+                let values = row
+                    .chunks_exact(2)
+                    .map(|b| S::from_f32(i16::from_le_bytes([b[0], b[1]]) as f32));
+                (Some(S::from_f32(scale)), values)
+            })
+    }
+}
+
+impl Elements for I8s<'_> {
+    #[inline(always)]
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
+        self.data
+            .get(start..end)
+            .unwrap_or(&[])
+            .iter()
+            .map(|&b| S::from_f32(b as i8 as f32))
+    }
+    #[inline(always)]
+    fn scale<S: Real>(self, r: usize) -> Option<S> {
+        Some(S::from_f32(f32_at(self.scales, r)))
+    }
+    #[inline(always)]
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)> {
+        byte_rows(self.data, r0, cols, n)
+            .zip(scale_rows(self.scales, r0))
+            .map(|(row, scale)| {
+                let values = row.iter().map(|&b| S::from_f32(b as i8 as f32));
+                (Some(S::from_f32(scale)), values)
+            })
+    }
+}
+
+impl Elements for Normals {
+    #[inline(always)]
+    fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
+        (start..end).map(move |i| {
+            S::from_f64(standard_normal(self.seed, self.stream, i as u64) / self.sigma)
+        })
+    }
+    #[inline(always)]
+    fn scale<S: Real>(self, _: usize) -> Option<S> {
+        None
+    }
+    #[inline(always)]
+    fn rows<S: Real>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+    ) -> impl Iterator<Item = (Option<S>, impl Iterator<Item = S>)> {
+        (r0..r0.saturating_add(n)).map(move |r| {
+            let start = r.saturating_mul(cols);
+            (None, self.span(start, start.saturating_add(cols)))
+        })
+    }
+}
+
+/// `y[c] += a·W[r, c]`: with a row scale, `f = a·scale_r` once, then `y[c] += f·q[r, c]`.
+#[inline(always)]
+pub(crate) fn axpy<S: Real, E: Elements>(e: E, r: usize, cols: usize, a: S, y: &mut [S]) {
+    let start = r.saturating_mul(cols);
+    let f = match e.scale::<S>(r) {
+        Some(scale) => a * scale,
+        None => a,
+    };
+    for (yc, w) in y
+        .iter_mut()
+        .zip(e.span::<S>(start, start.saturating_add(cols)))
+    {
+        *yc += f * w;
+    }
+}
+
+/// `Σ_c W[r, c0 + c]·x[c]`: with a row scale, the sum of `x[c]·q[r, c0 + c]` times `scale_r`.
+#[inline(always)]
+pub(crate) fn dot<S: Real, E: Elements>(e: E, r: usize, cols: usize, c0: usize, x: &[S]) -> S {
+    let start = r.saturating_mul(cols).saturating_add(c0);
+    let n = x.len().min(cols.saturating_sub(c0));
+    let mut acc = S::ZERO;
+    for (&xc, w) in x.iter().zip(e.span::<S>(start, start.saturating_add(n))) {
+        acc += xc * w;
+    }
+    match e.scale::<S>(r) {
+        Some(scale) => acc * scale,
+        None => acc,
     }
 }
 
@@ -375,6 +760,161 @@ mod tests {
         }
     }
 
+    /// The element-wise arithmetic of each storage kind, written out: `y += a·w` for the
+    /// float kinds and `y += (a·scale)·q` for the integer ones; a dot is `Σ x·w` (times the
+    /// scale). The block kernels must give exactly these bits.
+    fn reference_axpy(t: &Tensor<'_>, r: usize, a: f32, y: &mut [f32]) {
+        for (c, yc) in y.iter_mut().enumerate().take(t.cols) {
+            let i = r * t.cols + c;
+            *yc += match t.storage {
+                Storage::I16 { data, scales } => {
+                    let q = i16::from_le_bytes([data[2 * i], data[2 * i + 1]]) as f32;
+                    (a * f32_at(scales, r)) * q
+                }
+                Storage::I8 { data, scales } => (a * f32_at(scales, r)) * (data[i] as i8 as f32),
+                _ => a * t.get::<f32>(i),
+            };
+        }
+    }
+
+    fn reference_dot(t: &Tensor<'_>, r: usize, c0: usize, x: &[f32]) -> f32 {
+        let mut acc = 0.0f32;
+        for (c, &xc) in x.iter().enumerate().take(t.cols - c0) {
+            let i = r * t.cols + c0 + c;
+            acc += xc
+                * match t.storage {
+                    Storage::I16 { data, .. } => {
+                        i16::from_le_bytes([data[2 * i], data[2 * i + 1]]) as f32
+                    }
+                    Storage::I8 { data, .. } => data[i] as i8 as f32,
+                    _ => t.get::<f32>(i),
+                };
+        }
+        match t.storage {
+            Storage::I16 { scales, .. } | Storage::I8 { scales, .. } => acc * f32_at(scales, r),
+            _ => acc,
+        }
+    }
+
+    /// Every block kernel, in every storage kind, has the bits of the element-wise reference
+    /// (a 12×8 matrix read as blocks, strided rows, rows and segments, each through the
+    /// four-at-a-time loops and their remainders).
+    #[test]
+    fn the_block_kernels_have_the_bits_of_the_element_wise_arithmetic() {
+        const R: usize = 12;
+        const C: usize = 8;
+        let w: [f64; R * C] = core::array::from_fn(|i| standard_normal(9, 1, i as u64));
+        let mut f32b = [0u8; 4 * R * C];
+        let (mut i16b, mut i8b) = ([0u8; 2 * R * C], [0u8; R * C]);
+        let (mut sc16, mut sc8) = ([0u8; 4 * R], [0u8; 4 * R]);
+        for r in 0..R {
+            let max = (0..C).map(|c| w[r * C + c].abs()).fold(0.0, f64::max);
+            let (s16, s8) = ((max / 32767.0) as f32, (max / 127.0) as f32);
+            sc16[4 * r..4 * r + 4].copy_from_slice(&s16.to_le_bytes());
+            sc8[4 * r..4 * r + 4].copy_from_slice(&s8.to_le_bytes());
+            for c in 0..C {
+                let i = r * C + c;
+                f32b[4 * i..4 * i + 4].copy_from_slice(&(w[i] as f32).to_le_bytes());
+                let q = libm::round(w[i] / s16 as f64) as i16;
+                i16b[2 * i..2 * i + 2].copy_from_slice(&q.to_le_bytes());
+                i8b[i] = libm::round(w[i] / s8 as f64) as i8 as u8;
+            }
+        }
+        let storages = [
+            Storage::F64(&w),
+            Storage::F32(&f32b),
+            Storage::I16 {
+                data: &i16b,
+                scales: &sc16,
+            },
+            Storage::I8 {
+                data: &i8b,
+                scales: &sc8,
+            },
+            Storage::Normal {
+                seed: 4,
+                stream: 2,
+                sigma: 0.7,
+            },
+        ];
+        let a: [f32; 6] = [0.3, -1.7, 2.25, 0.8, -0.05, 1.4];
+        let x: [f32; 2] = [1.1, -0.45];
+        let x8: [f32; C] = [0.2, -0.3, 0.7, 1.9, -1.1, 0.6, 0.05, -2.0];
+        for storage in storages {
+            let t = Tensor {
+                storage,
+                rows: R,
+                cols: C,
+            };
+            // axpy_rows: y += Σ_j a_j·W[2 + j, :] (a block of four, then two)
+            let (mut y, mut want) = ([0.5f32; C], [0.5f32; C]);
+            t.axpy_rows(2, &a, &mut y);
+            for (j, &aj) in a.iter().enumerate() {
+                reference_axpy(&t, 2 + j, aj, &mut want);
+            }
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "axpy_rows {storage:?}"
+            );
+            // every second row from 1: rows 1, 3, …, 11
+            let (mut y, mut want) = ([-0.25f32; C], [-0.25f32; C]);
+            t.axpy_rows_strided(1, 2, &a, &mut y);
+            for (j, &aj) in a.iter().enumerate() {
+                reference_axpy(&t, 1 + 2 * j, aj, &mut want);
+            }
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "strided {storage:?}"
+            );
+            // axpy_block: rows 1..4 into a 3×C matrix
+            let (mut y, mut want) = ([0.25f32; 3 * C], [0.25f32; 3 * C]);
+            t.axpy_block(1, -0.6, &mut y);
+            for j in 0..3 {
+                reference_axpy(&t, 1 + j, -0.6, &mut want[j * C..(j + 1) * C]);
+            }
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "axpy_block {storage:?}"
+            );
+            // dot_rows over rows 3..9 (four, then two)
+            let mut out = [0.0f32; 6];
+            t.dot_rows(3, &x8, &mut out);
+            for (j, &o) in out.iter().enumerate() {
+                let want = reference_dot(&t, 3 + j, 0, &x8);
+                assert_eq!(o.to_bits(), want.to_bits(), "dot_rows {storage:?}");
+            }
+            // dot_segments of row 4: four segments of 2; eight of 1 (two blocks of four)
+            for xs in [&x[..], &x[..1]] {
+                let mut seen = 0;
+                t.dot_segments(4, xs, |k, v| {
+                    assert_eq!(k, seen, "segments in order");
+                    let want = reference_dot(&t, 4, xs.len() * k, xs);
+                    assert_eq!(v.to_bits(), want.to_bits(), "dot_segments {storage:?}");
+                    seen += 1;
+                });
+                assert_eq!(seen, C / xs.len(), "dot_segments {storage:?}");
+            }
+            // The single-row kernels, too.
+            let (mut y, mut want) = ([0.0f32; C], [0.0f32; C]);
+            t.axpy_row(5, 1.3, &mut y);
+            reference_axpy(&t, 5, 1.3, &mut want);
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "axpy_row {storage:?}"
+            );
+            let d = t.dot_row(0, 1, &x);
+            assert_eq!(
+                d.to_bits(),
+                reference_dot(&t, 0, 1, &x).to_bits(),
+                "dot_row {storage:?}"
+            );
+        }
+    }
+
     #[test]
     fn validation_names_the_tensor_and_reads_never_panic() {
         let short = [0u8; 5];
@@ -393,6 +933,18 @@ mod tests {
         );
         let mut y = [0.0f32; 3];
         t.axpy_row(5, 1.0, &mut y);
+        t.axpy_rows(1, &[1.0; 4], &mut y);
+        t.axpy_block(3, 1.0, &mut [0.0f32; 9]);
+        t.dot_rows(1, &[1.0; 3], &mut [0.0f32; 4]);
+        t.dot_segments(1, &[] as &[f32], |_, _| {
+            panic!("no segment of an empty vector")
+        });
+        let empty = Tensor {
+            storage: Storage::F32(&short),
+            rows: 2,
+            cols: 0,
+        };
+        empty.axpy_block(0, 1.0, &mut [0.0f32; 3]);
         assert_eq!(t.dot_row(9, 2, &[1.0f32; 4]), 0.0);
         assert_eq!(t.get::<f32>(100), 0.0);
     }
