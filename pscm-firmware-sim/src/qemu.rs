@@ -225,6 +225,9 @@ pub struct FirmwareReport {
     pub act_ticks: u64,
     /// Ticks of the forecast.
     pub forecast_ticks: u64,
+    /// Ticks of the feature maps alone: the action and observation maps of one step (the
+    /// last one's inputs), and the planned actions' map of the forecast.
+    pub feature_ticks: (u64, u64),
     /// Stack high-water mark, bytes.
     pub stack_bytes: u64,
 }
@@ -239,7 +242,7 @@ impl FirmwareReport {
 /// Parses the firmware's semihosting output; an `err` line or a missing `done` is an error.
 pub fn parse(text: &str) -> Result<FirmwareReport> {
     let mut r = FirmwareReport::default();
-    let mut done = false;
+    let (mut done, mut features) = (false, false);
     let num = |s: Option<&str>, what: &str| -> Result<u64> {
         s.and_then(|v| v.parse().ok())
             .with_context(|| format!("the firmware's `{what}` line is malformed"))
@@ -267,6 +270,13 @@ pub fn parse(text: &str) -> Result<FirmwareReport> {
                 }
                 Some("act") => r.act_ticks = num(w.next(), "ticks act")?,
                 Some("forecast") => r.forecast_ticks = num(w.next(), "ticks forecast")?,
+                Some("features") => {
+                    features = true;
+                    r.feature_ticks = (
+                        num(w.next(), "ticks features")?,
+                        num(w.next(), "ticks features")?,
+                    )
+                }
                 _ => bail!("the firmware printed an unknown line `{line}`"),
             },
             Some("stack") => r.stack_bytes = num(w.next(), "stack")?,
@@ -276,6 +286,9 @@ pub fn parse(text: &str) -> Result<FirmwareReport> {
     }
     if !done {
         bail!("the firmware stopped before its report was complete");
+    }
+    if !features {
+        bail!("the firmware's report has no `ticks features` line (is it an older firmware?)");
     }
     Ok(r)
 }
@@ -566,6 +579,11 @@ pub struct QemuReport {
     pub instructions_max_step: f64,
     /// Instructions of the forecast.
     pub instructions_per_forecast: f64,
+    /// Instructions of one step's feature maps, `φ_a(a_t)` and `φ_o(o_t)` (the rest of a step
+    /// is the filter update: the stage-2 products and the p_o×p_o solve).
+    pub instructions_features_per_step: f64,
+    /// Instructions of the forecast's feature map `φ_fa(ā_t)` (the rest is the readout).
+    pub instructions_features_per_forecast: f64,
     /// Mean instructions of one `act` (agents' blobs).
     pub instructions_per_act: Option<f64>,
     /// Instructions per SysTick tick, from the calibration loop.
@@ -621,6 +639,8 @@ pub fn compare(
         instructions_per_step: fw.step_ticks.0 as f64 * ipt / steps,
         instructions_max_step: fw.step_ticks.1 as f64 * ipt,
         instructions_per_forecast: fw.forecast_ticks as f64 * ipt,
+        instructions_features_per_step: fw.feature_ticks.0 as f64 * ipt,
+        instructions_features_per_forecast: fw.feature_ticks.1 as f64 * ipt,
         instructions_per_act: has_policy.then(|| fw.act_ticks as f64 * ipt / steps),
         instructions_per_tick: ipt,
         steps: fw.step_ticks.2 as usize,
@@ -646,7 +666,7 @@ mod tests {
 
     #[test]
     fn the_report_parses_and_a_broken_one_is_an_error() {
-        let text = "board nrf51\ncal 2000000 32000\nq 0 3f800000 00000000\na 0 bf800000\nf 0 40000000\nticks step 6400 6400 1\nticks act 64\nticks forecast 320\nstack 7000\ndone\n";
+        let text = "board nrf51\ncal 2000000 32000\nq 0 3f800000 00000000\na 0 bf800000\nf 0 40000000\nticks step 6400 6400 1\nticks act 64\nticks forecast 320\nticks features 3200 160\nstack 7000\ndone\n";
         let r = parse(text).unwrap();
         assert_eq!(r.outputs, vec![0x3f80_0000, 0, 0xbf80_0000, 0x4000_0000]);
         assert_eq!(r.instructions_per_tick(), 62.5);
@@ -667,6 +687,19 @@ mod tests {
         assert!(rep.max_abs_diff > 0.0 && rep.max_abs_diff < 1e-6);
         assert_eq!(rep.instructions_per_step, 400_000.0);
         assert_eq!(rep.instructions_per_act, Some(4000.0));
+        assert_eq!(
+            (
+                rep.instructions_features_per_step,
+                rep.instructions_features_per_forecast
+            ),
+            (200_000.0, 10_000.0)
+        );
+        assert!(
+            parse(&text.replace("ticks features 3200 160\n", ""))
+                .unwrap_err()
+                .to_string()
+                .contains("ticks features")
+        );
         assert!(
             parse("cal 1 1\nerr step: matrix is not positive definite\n")
                 .unwrap_err()

@@ -5,7 +5,8 @@
 //! reports over semihosting, one line each: every state and action and the forecast as f32
 //! bit patterns, the SysTick ticks each operation took (with `-icount shift=0` the emulated
 //! clock counts instructions; a calibration loop of known length gives instructions per
-//! tick), and the stack's high-water mark (the stack is painted before the run). Exits
+//! tick), the features' share of a step and of the forecast (the feature maps timed on their
+//! own), and the stack's high-water mark (the stack is painted before the run). Exits
 //! non-zero over semihosting on any error. `pscm-firmware-sim qemu` builds, runs and checks it.
 //!
 //! Input layout (little-endian): u32 steps n, u32 plan length m (= k·d_a), then n rows of
@@ -233,6 +234,19 @@ fn main() -> ! {
     for (i, x) in plan.iter_mut().take(plan_len).enumerate() {
         *x = f32_at(INPUT, 2 + steps * width + i);
     }
+    // Where the time goes: the features of the last step's (a, o) — the very calls `step`
+    // makes first — and of the plan, the forecast's first call, timed on their own.
+    let parts = model.parts();
+    let mut phi = [0.0f32; P_CAP];
+    let ((), step_features) = timed(syst, || {
+        parts.act_map.apply(&a[..d_a], &mut phi[..d.p_a]);
+        parts.obs_map.apply(&o[..d_o], &mut phi[..d.p_o]);
+    });
+    core::hint::black_box(&phi);
+    let ((), forecast_features) = timed(syst, || {
+        parts.fut_act_map.apply(&plan[..plan_len], &mut phi[..d.p_fa]);
+    });
+    core::hint::black_box(&phi);
     let mut fc = [0.0f32; IO_CAP];
     let n_out = d.k * d_o;
     let (r, f_ticks) = timed(syst, || {
@@ -245,6 +259,9 @@ fn main() -> ! {
     out.line(format_args!("ticks step {step_total} {step_max} {steps}"));
     out.line(format_args!("ticks act {act_total}"));
     out.line(format_args!("ticks forecast {f_ticks}"));
+    out.line(format_args!(
+        "ticks features {step_features} {forecast_features}"
+    ));
     out.line(format_args!("stack {}", stack_high_water()));
     out.line(format_args!("done"));
     debug::exit(debug::EXIT_SUCCESS);

@@ -167,6 +167,13 @@ pub fn run(a: QemuArgs) -> Result<()> {
                 .map_or(String::new(), |a| format!(", {a:.0} per act"))
         )?;
         outln!(
+            "where they go: features {:.0} and filter update {:.0} of a step; features {:.0} and readout {:.0} of the forecast",
+            report.instructions_features_per_step,
+            report.instructions_per_step - report.instructions_features_per_step,
+            report.instructions_features_per_forecast,
+            report.instructions_per_forecast - report.instructions_features_per_forecast
+        )?;
+        outln!(
             "profile {} estimates {:.0} cycles per step ({:.2}× the instructions), {:.0} per forecast ({:.2}×)",
             report.profile,
             report.estimated_cycles_per_step,
