@@ -238,7 +238,7 @@ mod tests {
         }
     }
 
-    /// The f64 loop is a speed-up only: the same bits as the row kernels, in f64 and f32.
+    /// The f64 maps' loop is a speed-up only: the same bits as the row kernels, in f64 and f32.
     #[test]
     fn the_f64_loop_has_the_bits_of_the_row_kernels() {
         let (offset, inv_scale) = (draw::<D_IN>(1), draw::<D_IN>(2));

@@ -7,7 +7,7 @@
 //! Every kernel works a whole row at a time (`y += a·W[r, :]`, `W[r, c0..]·x`), so a quantised
 //! row costs one scale multiply; the block kernels (`axpy_rows`, `axpy_block`, `dot_rows`,
 //! `dot_segments`) work a block of rows with the storage kind matched once for the block, so
-//! the loops inside are monomorphic ([`Elements`] per kind) — on a Cortex-M4F a row of ten
+//! the loops inside are monomorphic (one decoder per kind) — on a Cortex-M4F a row of ten
 //! elements cost as much in matching and bounds as in arithmetic when it was matched per row.
 //! Reads are bounds-checked slices: a tensor inconsistent with its bytes reads short, never panics;
 //! [`Tensor::validate`] rejects such tensors at load.

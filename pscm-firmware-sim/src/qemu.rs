@@ -86,13 +86,14 @@ pub fn board(name: &str) -> Result<Board> {
 }
 
 /// Stack the firmware uses besides the state (semihosting output, the I/O buffers, the
-/// frames of step and forecast): the measured high-water mark less the state is 5.8–6.2 KB
-/// on every board for p = 5 and 10.
-pub const STACK_BASE: usize = 5800;
+/// frames of step and forecast): the measured high-water mark less the state and scratch is
+/// 6.4–7.9 KB on every board for p = 5 and 10 (`docs/DEVICE.md`); the least of them.
+pub const STACK_BASE: usize = 6400;
 
-/// Flash the firmware's code takes besides the blob: measured 48.1–48.7 KB (cortex-m7),
-/// 56.9–57.4 KB (stm32f405), 58.0–58.5 KB (nrf51), with margin.
-pub const CODE_RESERVE: usize = 60 * 1024;
+/// Flash the firmware's code takes besides the blob: measured 87.2–88.5 KB (cortex-m7),
+/// 96.4–98.1 KB (stm32f405), 97.2–97.7 KB (nrf51) since the block kernels (monomorphic per
+/// storage kind; 48–58 KB before), with margin.
+pub const CODE_RESERVE: usize = 100 * 1024;
 
 /// RAM the firmware needs for `model` at least: the state and its scratch in f32 on the
 /// stack, plus [`STACK_BASE`]. (More is caught at run time: a stack that leaves RAM faults,

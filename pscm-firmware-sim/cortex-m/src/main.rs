@@ -244,7 +244,9 @@ fn main() -> ! {
     });
     core::hint::black_box(&phi);
     let ((), forecast_features) = timed(syst, || {
-        parts.fut_act_map.apply(&plan[..plan_len], &mut phi[..d.p_fa]);
+        parts
+            .fut_act_map
+            .apply(&plan[..plan_len], &mut phi[..d.p_fa]);
     });
     core::hint::black_box(&phi);
     let mut fc = [0.0f32; IO_CAP];
