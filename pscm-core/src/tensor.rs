@@ -449,8 +449,12 @@ pub(crate) trait Elements: Copy {
     /// Elements `start..end` of the row-major layout, unscaled (an integer kind's stored
     /// integers), ending early where the storage does.
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S>;
-    /// Row `r`'s scale (`None` for the float kinds).
-    fn scale<S: Real>(self, r: usize) -> Option<S>;
+    /// Row `r`'s scale (`None`, the default, for the float kinds).
+    #[inline(always)]
+    fn scale<S: Real>(self, r: usize) -> Option<S> {
+        let _ = r;
+        None
+    }
     /// Rows `r0..r0 + n` of a `cols`-column layout, each as its scale and its elements
     /// (unscaled), sliced once for the block: a row costs an iterator step, not a bounds
     /// computation. Ends early where the storage does.
@@ -518,10 +522,6 @@ impl Elements for F64s<'_> {
             .map(|&w| S::from_f64(w))
     }
     #[inline(always)]
-    fn scale<S: Real>(self, _: usize) -> Option<S> {
-        None
-    }
-    #[inline(always)]
     fn rows<S: Real>(
         self,
         r0: usize,
@@ -545,10 +545,6 @@ impl Elements for F32s<'_> {
             .unwrap_or(&[])
             .chunks_exact(4)
             .map(|b| S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-    }
-    #[inline(always)]
-    fn scale<S: Real>(self, _: usize) -> Option<S> {
-        None
     }
     #[inline(always)]
     fn rows<S: Real>(
@@ -632,10 +628,6 @@ impl Elements for Normals {
         (start..end).map(move |i| {
             S::from_f64(standard_normal(self.seed, self.stream, i as u64) / self.sigma)
         })
-    }
-    #[inline(always)]
-    fn scale<S: Real>(self, _: usize) -> Option<S> {
-        None
     }
     #[inline(always)]
     fn rows<S: Real>(
