@@ -260,10 +260,17 @@ fn update<S: Real>(
     // 2. B[e, j] = Σ_i φa_i·U_ξa[(i, j), e] ∈ R^{p_ξa×p_fa}, kept transposed:
     //    Bᵀ[j, :] = Σ_i φa_i·U_ξa[(i, j), :]                                      [R2]
     let b_t = &mut reg2[..d.p_fa * d.p_xa];
-    //    (row j of Bᵀ takes the rows j, j + p_fa, … of U_ξa)
     zero(b_t);
-    for (j, bj) in b_t.chunks_exact_mut(d.p_xa.max(1)).enumerate() {
-        m.u_xa.axpy_rows_strided(j, d.p_fa, phi_a, bj);
+    match m.u_xa.reshaped(d.p_a, d.p_fa * d.p_xa) {
+        //  U_ξa read as p_a rows of p_fa·p_xa (the rows (i, j) of each i side by side):
+        //  Bᵀ = Σ_i φa_i·U_ξa[i, :] in one block, each sum over i in the same order.
+        Some(flat) => flat.axpy_rows(0, phi_a, b_t),
+        //  With row scales: row j of Bᵀ takes the rows j, j + p_fa, … of U_ξa.
+        None => {
+            for (j, bj) in b_t.chunks_exact_mut(d.p_xa.max(1)).enumerate() {
+                m.u_xa.axpy_rows_strided(j, d.p_fa, phi_a, bj);
+            }
+        }
     }
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
     mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;

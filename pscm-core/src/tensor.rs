@@ -212,6 +212,19 @@ impl<'a> Tensor<'a> {
         }
     }
 
+    /// The same elements read as a `rows×cols` matrix of the same size, for a storage without
+    /// row scales (the float kinds and the regenerated one), so a block kernel can take rows
+    /// side by side as one long row; `None` for the integer kinds (their scales belong to the
+    /// stored rows) or another size.
+    pub fn reshaped(&self, rows: usize, cols: usize) -> Option<Tensor<'a>> {
+        let scaled = matches!(self.storage, Storage::I16 { .. } | Storage::I8 { .. });
+        (!scaled && rows.checked_mul(cols) == Some(self.len())).then_some(Tensor {
+            storage: self.storage,
+            rows,
+            cols,
+        })
+    }
+
     /// `y[c] += a·W[r, c]` for `c < min(cols, y.len())`.
     #[inline]
     pub fn axpy_row<S: Real>(&self, r: usize, a: S, y: &mut [S]) {
@@ -229,31 +242,43 @@ impl<'a> Tensor<'a> {
     /// `y[c] += Σ_j a[j]·W[r0 + j·stride, c]`: [`Tensor::axpy_rows`] over every `stride`-th
     /// row (as `Bᵀ[j, :] = Σ_i φa_i·U_ξa[(i, j), :]` reads rows `j, j + p_fa, …`).
     ///
-    /// Four rows at a time: each `y[c]` is read once, takes its four products in row order,
-    /// and is written once — the very sums, in the very order, of one row after another
-    /// (the same bits), with a quarter of the loads and stores of `y`. The storage is matched
-    /// once for the block; a tensor shorter than its shape reads short.
+    /// A block of columns at a time (8, then 4, 2, 1): the block's `y[c]` are held in
+    /// registers while every row adds its products, so each `y[c]` is read and written once
+    /// for the whole sum and a row costs one step of the row iterator, however short the rows
+    /// are (a state of p = 10 makes rows of ten). Each `y[c]` takes its products in row order:
+    /// the very sums, in the very order, of one row after another (the same bits). The storage
+    /// is matched once; a tensor shorter than its shape reads short.
     #[inline]
     pub fn axpy_rows_strided<S: Real>(&self, r0: usize, stride: usize, a: &[S], y: &mut [S]) {
         let (cols, stride) = (self.cols, stride.max(1));
-        if a.is_empty() {
-            return;
-        }
-        let spanned = (a.len() - 1).saturating_mul(stride).saturating_add(1);
+        let width = cols.min(y.len());
+        let y = &mut y[..width];
         dispatch!(self, e => {
-            let mut rows = e.rows::<S>(r0, cols, spanned).step_by(stride);
-            let mut coeffs = a.chunks_exact(4);
-            for c in &mut coeffs {
-                let (Some(w0), Some(w1), Some(w2), Some(w3)) =
-                    (rows.next(), rows.next(), rows.next(), rows.next())
-                else {
-                    return;
-                };
-                let f = [fold(c[0], w0.0), fold(c[1], w1.0), fold(c[2], w2.0), fold(c[3], w3.0)];
-                add_scaled4(f, [w0.1, w1.1, w2.1, w3.1], y);
-            }
-            for (&aj, (scale, row)) in coeffs.remainder().iter().zip(rows) {
-                add_scaled(fold(aj, scale), row, y);
+            // The coefficients f_j = a_j·scale_j of up to 32 rows, folded once for every
+            // block of columns.
+            let mut f = [S::ZERO; 32];
+            for (k, a) in a.chunks(32).enumerate() {
+                let rk = r0.saturating_add(k.saturating_mul(32).saturating_mul(stride));
+                let f = &mut f[..a.len()];
+                for (j, (fj, &aj)) in f.iter_mut().zip(a).enumerate() {
+                    *fj = fold(aj, e.scale::<S>(rk.saturating_add(j.saturating_mul(stride))));
+                }
+                let mut c0 = 0;
+                while c0 + 8 <= width {
+                    axpy_columns::<S, _, 8>(e, rk, cols, stride, c0, f, y);
+                    c0 += 8;
+                }
+                if c0 + 4 <= width {
+                    axpy_columns::<S, _, 4>(e, rk, cols, stride, c0, f, y);
+                    c0 += 4;
+                }
+                if c0 + 2 <= width {
+                    axpy_columns::<S, _, 2>(e, rk, cols, stride, c0, f, y);
+                    c0 += 2;
+                }
+                if c0 < width {
+                    axpy_columns::<S, _, 1>(e, rk, cols, stride, c0, f, y);
+                }
             }
         })
     }
@@ -346,6 +371,35 @@ fn fold<S: Real>(a: S, scale: Option<S>) -> S {
         Some(scale) => a * scale,
         None => a,
     }
+}
+
+/// `y[c0 + i] += Σ_j f[j]·w[j, c0 + i]` for `i < N`, `w[j, :]` the stored elements of row
+/// `r0 + j·stride` (unscaled: `f_j` has the row's scale folded in, as [`axpy`] folds it): the
+/// `N` sums held in registers across the rows, each in row order. `y` is at least `c0 + N`
+/// long.
+#[inline(always)]
+fn axpy_columns<S: Real, E: Elements, const N: usize>(
+    e: E,
+    r0: usize,
+    cols: usize,
+    stride: usize,
+    c0: usize,
+    f: &[S],
+    y: &mut [S],
+) {
+    let Some(block) = y.get_mut(c0..c0 + N) else {
+        return;
+    };
+    let mut acc: [S; N] = core::array::from_fn(|i| block[i]);
+    for (&fj, w) in f
+        .iter()
+        .zip(e.columns::<S, N>(r0, cols, stride, f.len(), c0))
+    {
+        for (t, &wi) in acc.iter_mut().zip(w.iter()) {
+            *t += fj * wi;
+        }
+    }
+    block.copy_from_slice(&acc);
 }
 
 /// A sum times a row's scale, if it has one.
@@ -455,6 +509,29 @@ pub(crate) trait Elements: Copy {
         let _ = r;
         None
     }
+    /// Columns `c0..c0 + N` of the `n` rows `r0, r0 + stride, …` of a `cols`-column layout,
+    /// each row's `N` elements (unscaled); ends early where the storage does. Callers keep
+    /// `c0 + N ≤ cols`.
+    #[inline(always)]
+    fn columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        stride: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        (0..n).map_while(move |j| {
+            let r = r0.saturating_add(j.saturating_mul(stride));
+            let start = r.saturating_mul(cols).saturating_add(c0);
+            let mut w = [S::ZERO; N];
+            let mut span = self.span::<S>(start, start.saturating_add(N));
+            for wi in w.iter_mut() {
+                *wi = span.next()?;
+            }
+            Some(w)
+        })
+    }
     /// Rows `r0..r0 + n` of a `cols`-column layout, each as its scale and its elements
     /// (unscaled), sliced once for the block: a row costs an iterator step, not a bounds
     /// computation. Ends early where the storage does.
@@ -514,6 +591,23 @@ struct Normals {
 
 impl Elements for F64s<'_> {
     #[inline(always)]
+    fn columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        stride: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        let start = r0.saturating_mul(cols).saturating_add(c0);
+        let step = stride.saturating_mul(cols).max(1);
+        let rows = self.0.get(start..).unwrap_or(&[]).chunks(step).take(n);
+        rows.map_while(|row| {
+            let w = row.get(..N)?;
+            Some(core::array::from_fn(|i| S::from_f64(w[i])))
+        })
+    }
+    #[inline(always)]
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
         self.0
             .get(start..end)
@@ -539,6 +633,31 @@ impl Elements for F64s<'_> {
 
 impl Elements for F32s<'_> {
     #[inline(always)]
+    fn columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        stride: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        let start = r0.saturating_mul(cols).saturating_add(c0).saturating_mul(4);
+        let step = stride.saturating_mul(cols).saturating_mul(4).max(1);
+        let rows = self.0.get(start..).unwrap_or(&[]).chunks(step).take(n);
+        rows.map_while(|row| {
+            let b = row.get(..4 * N)?;
+            let w = core::array::from_fn(|i| {
+                S::from_f32(f32::from_le_bytes([
+                    b[4 * i],
+                    b[4 * i + 1],
+                    b[4 * i + 2],
+                    b[4 * i + 3],
+                ]))
+            });
+            Some(w)
+        })
+    }
+    #[inline(always)]
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
         self.0
             .get(start.saturating_mul(4)..end.saturating_mul(4))
@@ -563,6 +682,25 @@ impl Elements for F32s<'_> {
 }
 
 impl Elements for I16s<'_> {
+    #[inline(always)]
+    fn columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        stride: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        let start = r0.saturating_mul(cols).saturating_add(c0).saturating_mul(2);
+        let step = stride.saturating_mul(cols).saturating_mul(2).max(1);
+        let rows = self.data.get(start..).unwrap_or(&[]).chunks(step).take(n);
+        rows.map_while(|row| {
+            let b = row.get(..2 * N)?;
+            Some(core::array::from_fn(|i| {
+                S::from_f32(i16::from_le_bytes([b[2 * i], b[2 * i + 1]]) as f32)
+            }))
+        })
+    }
     #[inline(always)]
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
         self.data
@@ -594,6 +732,23 @@ impl Elements for I16s<'_> {
 }
 
 impl Elements for I8s<'_> {
+    #[inline(always)]
+    fn columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        stride: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        let start = r0.saturating_mul(cols).saturating_add(c0);
+        let step = stride.saturating_mul(cols).max(1);
+        let rows = self.data.get(start..).unwrap_or(&[]).chunks(step).take(n);
+        rows.map_while(|row| {
+            let b = row.get(..N)?;
+            Some(core::array::from_fn(|i| S::from_f32(b[i] as i8 as f32)))
+        })
+    }
     #[inline(always)]
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
         self.data
@@ -789,12 +944,12 @@ mod tests {
     }
 
     /// Every block kernel, in every storage kind, has the bits of the element-wise reference
-    /// (a 12×8 matrix read as blocks, strided rows, rows and segments, each through the
-    /// four-at-a-time loops and their remainders).
+    /// (a 12×15 matrix read as blocks, strided rows, rows and segments, each through the
+    /// blocked loops and their remainders: 15 columns are blocks of 8, 4, 2 and 1).
     #[test]
     fn the_block_kernels_have_the_bits_of_the_element_wise_arithmetic() {
         const R: usize = 12;
-        const C: usize = 8;
+        const C: usize = 15;
         let w: [f64; R * C] = core::array::from_fn(|i| standard_normal(9, 1, i as u64));
         let mut f32b = [0u8; 4 * R * C];
         let (mut i16b, mut i8b) = ([0u8; 2 * R * C], [0u8; R * C]);
@@ -831,7 +986,7 @@ mod tests {
         ];
         let a: [f32; 6] = [0.3, -1.7, 2.25, 0.8, -0.05, 1.4];
         let x: [f32; 2] = [1.1, -0.45];
-        let x8: [f32; C] = [0.2, -0.3, 0.7, 1.9, -1.1, 0.6, 0.05, -2.0];
+        let x8: [f32; C] = core::array::from_fn(|i| 0.2 - 0.37 * i as f32 + 0.05 * (i * i) as f32);
         for storage in storages {
             let t = Tensor {
                 storage,
@@ -859,6 +1014,17 @@ mod tests {
                 y.map(f32::to_bits),
                 want.map(f32::to_bits),
                 "strided {storage:?}"
+            );
+            // a y shorter than the rows: its 7 columns only (blocks of 4, 2, 1)
+            let (mut y, mut want) = ([0.75f32; 7], [0.75f32; 7]);
+            t.axpy_rows(0, &a[..5], &mut y);
+            for (j, &aj) in a[..5].iter().enumerate() {
+                reference_axpy(&t, j, aj, &mut want);
+            }
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "short y {storage:?}"
             );
             // axpy_block: rows 1..4 into a 3×C matrix
             let (mut y, mut want) = ([0.25f32; 3 * C], [0.25f32; 3 * C]);
