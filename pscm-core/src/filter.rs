@@ -275,14 +275,29 @@ fn update<S: Real>(
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
     mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
 
-    // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: c_r = Σ_s q_s·(W_oo[s, (r, :)]·φa)
+    // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: w = W_ooᵀq ∈ R^{p_oo·p_a} in one block of long rows
+    //    (R1 is free until C_oo), then c_r = w[(r, :)]·φa.
     zero(c_vec);
-    for (s, &qs) in q.iter().enumerate() {
-        m.w_oo.dot_segments(s, phi_a, |r, dot| {
-            if let Some(cr) = c_vec.get_mut(r) {
-                *cr += qs * dot;
+    match reg1.get_mut(..d.p_oo * d.p_a) {
+        Some(w) if d.p_a > 0 => {
+            zero(w);
+            m.w_oo.axpy_rows(0, q, w);
+            for (cr, wr) in c_vec.iter_mut().zip(w.chunks_exact(d.p_a)) {
+                for (&x, &f) in wr.iter().zip(phi_a) {
+                    *cr += x * f;
+                }
             }
-        });
+        }
+        //    (R1 shorter than p_oo·p_a: c_r = Σ_s q_s·(W_oo[s, (r, :)]·φa), segment by segment)
+        _ => {
+            for (s, &qs) in q.iter().enumerate() {
+                m.w_oo.dot_segments(s, phi_a, |r, dot| {
+                    if let Some(cr) = c_vec.get_mut(r) {
+                        *cr += qs * dot;
+                    }
+                });
+            }
+        }
     }
     //    C_oo = mat(U_oo·c) ∈ R^{p_o×p_o}                                         [R1]
     let n = d.p_o;

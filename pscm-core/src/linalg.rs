@@ -2,7 +2,7 @@
 //! conditional operator of stage 1. No allocation: callers pass every buffer; a buffer
 //! shorter than its dimensions need is an [`Error::InputLength`], never a panic.
 
-use crate::tensor::{add_scaled4, dot4};
+use crate::tensor::dot4;
 use crate::{Error, Real};
 
 /// `a·b`, or [`Error::Overflow`] naming `what`.
@@ -125,28 +125,48 @@ pub fn mat_mul_bt<S: Real>(
 }
 
 /// `y[c] += Σ_k a[k]·w[k·cols + c]` for `c < min(cols, y.len())`: the rows of a row-major
-/// `w` weighted by `a`, four rows at a time with `y[c]` held between them — the bits of one
-/// row after another. Rows past the end of `w` are not read.
+/// `w` weighted by `a`, a block of columns at a time (8, 4, 2, 1) with the block's `y[c]` in
+/// registers across the rows — the bits of one row after another. Rows past the end of `w`
+/// are not read.
 pub(crate) fn add_rows<S: Real>(a: &[S], w: &[S], cols: usize, y: &mut [S]) {
     if cols == 0 {
         return;
     }
-    let mut rows = w.chunks_exact(cols);
-    let mut coeffs = a.chunks_exact(4);
-    for f in &mut coeffs {
-        let (Some(w0), Some(w1), Some(w2), Some(w3)) =
-            (rows.next(), rows.next(), rows.next(), rows.next())
-        else {
-            return;
-        };
-        let rows4 = [w0, w1, w2, w3].map(|r| r.iter().copied());
-        add_scaled4([f[0], f[1], f[2], f[3]], rows4, y);
+    let width = cols.min(y.len());
+    let mut c0 = 0;
+    while c0 + 8 <= width {
+        add_columns::<S, 8>(a, w, cols, c0, y);
+        c0 += 8;
     }
-    for (&f, row) in coeffs.remainder().iter().zip(rows) {
-        for (yc, &x) in y.iter_mut().zip(row) {
-            *yc += f * x;
+    if c0 + 4 <= width {
+        add_columns::<S, 4>(a, w, cols, c0, y);
+        c0 += 4;
+    }
+    if c0 + 2 <= width {
+        add_columns::<S, 2>(a, w, cols, c0, y);
+        c0 += 2;
+    }
+    if c0 < width {
+        add_columns::<S, 1>(a, w, cols, c0, y);
+    }
+}
+
+/// `y[c0 + i] += Σ_k a[k]·w[k·cols + c0 + i]` for `i < N`, each sum in row order.
+#[inline(always)]
+fn add_columns<S: Real, const N: usize>(a: &[S], w: &[S], cols: usize, c0: usize, y: &mut [S]) {
+    let Some(block) = y.get_mut(c0..c0 + N) else {
+        return;
+    };
+    let mut acc: [S; N] = core::array::from_fn(|i| block[i]);
+    for (&f, row) in a.iter().zip(w.chunks_exact(cols)) {
+        let Some(r) = row.get(c0..c0 + N) else {
+            break;
+        };
+        for (t, &x) in acc.iter_mut().zip(r) {
+            *t += f * x;
         }
     }
+    block.copy_from_slice(&acc);
 }
 
 /// Number of scratch elements [`conditional_operator`] needs for a `da×db` operator

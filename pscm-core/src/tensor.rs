@@ -411,22 +411,6 @@ fn scaled<S: Real>(acc: S, scale: Option<S>) -> S {
     }
 }
 
-/// `y[c] += f₀·w₀[c]; += f₁·w₁[c]; += f₂·w₂[c]; += f₃·w₃[c]` with `y[c]` held in a register
-/// between the four: the bits of four [`add_scaled`] calls in row order.
-#[inline(always)]
-pub(crate) fn add_scaled4<S: Real, I: Iterator<Item = S>>(f: [S; 4], rows: [I; 4], y: &mut [S]) {
-    let [f0, f1, f2, f3] = f;
-    let [i0, i1, i2, i3] = rows;
-    for ((((yc, w0), w1), w2), w3) in y.iter_mut().zip(i0).zip(i1).zip(i2).zip(i3) {
-        let mut t = *yc;
-        t += f0 * w0;
-        t += f1 * w1;
-        t += f2 * w2;
-        t += f3 * w3;
-        *yc = t;
-    }
-}
-
 /// Four dots with the same `x`, `Σ_c x_c·w_k[c]` each in index order: the bits of four
 /// [`scaled_dot`]s without their scales.
 #[inline(always)]
@@ -1070,6 +1054,46 @@ mod tests {
                 reference_dot(&t, 0, 1, &x).to_bits(),
                 "dot_row {storage:?}"
             );
+        }
+    }
+
+    /// More rows than one block of coefficients (32): the blocks follow one another in row
+    /// order, so the sums keep the bits of one row after another (f32 and i8, 70 rows of 11).
+    #[test]
+    fn axpy_rows_past_a_block_of_coefficients_keeps_the_row_order() {
+        const R: usize = 70;
+        const C: usize = 11;
+        let w: [f64; R * C] = core::array::from_fn(|i| standard_normal(5, 3, i as u64));
+        let mut f32b = [0u8; 4 * R * C];
+        let (mut i8b, mut sc8) = ([0u8; R * C], [0u8; 4 * R]);
+        for r in 0..R {
+            let s8 = (0..C).map(|c| w[r * C + c].abs()).fold(0.0, f64::max) / 127.0;
+            sc8[4 * r..4 * r + 4].copy_from_slice(&(s8 as f32).to_le_bytes());
+            for c in 0..C {
+                let i = r * C + c;
+                f32b[4 * i..4 * i + 4].copy_from_slice(&(w[i] as f32).to_le_bytes());
+                i8b[i] = libm::round(w[i] / (s8 as f32) as f64) as i8 as u8;
+            }
+        }
+        let a: [f32; 68] = core::array::from_fn(|j| 0.9 - 0.031 * j as f32);
+        for storage in [
+            Storage::F32(&f32b),
+            Storage::I8 {
+                data: &i8b,
+                scales: &sc8,
+            },
+        ] {
+            let t = Tensor {
+                storage,
+                rows: R,
+                cols: C,
+            };
+            let (mut y, mut want) = ([0.125f32; C], [0.125f32; C]);
+            t.axpy_rows(1, &a, &mut y);
+            for (j, &aj) in a.iter().enumerate() {
+                reference_axpy(&t, 1 + j, aj, &mut want);
+            }
+            assert_eq!(y.map(f32::to_bits), want.map(f32::to_bits), "{storage:?}");
         }
     }
 
