@@ -31,10 +31,10 @@ pub struct TrainArgs {
     allow_overlap: bool,
     #[command(flatten)]
     hyper: HyperArgs,
-    /// The values of the settings left out: `pscm` (a linear path of 5 lags and 300 epochs
-    /// of refinement of the whole filter but its frequencies: the most accurate defaults
-    /// found, docs/ACCURACY.md) or `paper` (the paper's PSCM: no linear path, no
-    /// refinement).
+    /// The values of the settings left out: `pscm` (a recursive linear path of 2 lags and
+    /// 2000 random features, and 300 epochs of refinement of the whole filter but its
+    /// frequencies: the most accurate defaults found, docs/ACCURACY.md) or `paper` (the
+    /// paper's PSCM: no linear path, no refinement).
     #[arg(long, value_enum, default_value_t = Preset::Pscm)]
     preset: Preset,
     #[command(flatten)]
