@@ -131,91 +131,27 @@ fn apply_kinds<S: Real, F: Elements, U: Elements>(
     r: S,
     out: &mut [S],
 ) {
-    // Up to 32 frequencies at a time: their coefficients first (a dot, a sine and cosine
-    // each), then the projection's rows of those frequencies a block of output columns at a
-    // time, the block's sums held in registers (each element's sum still in frequency order,
-    // cosine row before sine row).
-    let mut fa = [S::ZERO; 32];
-    let mut fb = [S::ZERO; 32];
-    let mut omegas = freqs.rows::<S>(0, d, n_freq);
-    let mut j0 = 0;
-    while j0 < n_freq {
-        let mut m = 0;
-        for (k, (fak, fbk)) in fa.iter_mut().zip(fb.iter_mut()).enumerate() {
-            if j0 + k >= n_freq {
-                break;
-            }
-            let Some((_, omega)) = omegas.next() else {
-                break;
-            };
-            // u_j = ω_jᵀ s (frequencies stored in a float kind: no row scale)
-            let mut u = S::ZERO;
-            for (&sc, w) in s.iter().zip(omega) {
-                u += sc * w;
-            }
-            let (sin, cos) = u.sin_cos();
-            // φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :]), a row scale, if any,
-            // folded into each coefficient as the row kernel folds it.
-            let (a, b) = (cos * r, sin * r);
-            *fak = proj.scale::<S>(j0 + k).map_or(a, |scale| a * scale);
-            *fbk = proj
-                .scale::<S>(n_freq + j0 + k)
-                .map_or(b, |scale| b * scale);
-            m = k + 1;
+    let rows = freqs
+        .rows::<S>(0, d, n_freq)
+        .zip(proj.rows::<S>(0, p, n_freq))
+        .zip(proj.rows::<S>(n_freq, p, n_freq));
+    for (((_, omega), (cos_scale, cos_row)), (sin_scale, sin_row)) in rows {
+        // u_j = ω_jᵀ s (frequencies stored in a float kind: no row scale)
+        let mut u = S::ZERO;
+        for (&sc, w) in s.iter().zip(omega) {
+            u += sc * w;
         }
-        if m == 0 {
-            return;
-        }
-        let (fa, fb) = (&fa[..m], &fb[..m]);
-        let width = p.min(out.len());
-        let mut c0 = 0;
-        while c0 + 8 <= width {
-            project_columns::<S, U, 8>(proj, j0, n_freq, p, c0, fa, fb, out);
-            c0 += 8;
-        }
-        if c0 + 4 <= width {
-            project_columns::<S, U, 4>(proj, j0, n_freq, p, c0, fa, fb, out);
-            c0 += 4;
-        }
-        if c0 + 2 <= width {
-            project_columns::<S, U, 2>(proj, j0, n_freq, p, c0, fa, fb, out);
-            c0 += 2;
-        }
-        if c0 < width {
-            project_columns::<S, U, 1>(proj, j0, n_freq, p, c0, fa, fb, out);
-        }
-        j0 += m;
-    }
-}
-
-/// `out[c0 + i] += fa_k·U[j0 + k, c0 + i]` then `+= fb_k·U[D + j0 + k, c0 + i]` for each
-/// `k < fa.len()` in order and `i < N`: the `N` sums held in registers (the stored elements;
-/// the coefficients carry the rows' scales).
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn project_columns<S: Real, U: Elements, const N: usize>(
-    proj: U,
-    j0: usize,
-    n_freq: usize,
-    p: usize,
-    c0: usize,
-    fa: &[S],
-    fb: &[S],
-    out: &mut [S],
-) {
-    let Some(block) = out.get_mut(c0..c0 + N) else {
-        return;
-    };
-    let mut acc: [S; N] = core::array::from_fn(|i| block[i]);
-    let cos_rows = proj.columns::<S, N>(j0, p, 1, fa.len(), c0);
-    let sin_rows = proj.columns::<S, N>(n_freq + j0, p, 1, fb.len(), c0);
-    for ((&a, &b), (wc, ws)) in fa.iter().zip(fb).zip(cos_rows.zip(sin_rows)) {
-        for ((t, &c), &s) in acc.iter_mut().zip(wc.iter()).zip(ws.iter()) {
-            *t += a * c;
-            *t += b * s;
+        let (sin, cos) = u.sin_cos();
+        // φ += D^{−1/2}·(cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :]), element by element (a row
+        // scale, if any, folded into each coefficient as the row kernel folds it).
+        let (a, b) = (cos * r, sin * r);
+        let fa = cos_scale.map_or(a, |scale| a * scale);
+        let fb = sin_scale.map_or(b, |scale| b * scale);
+        for (o, (wc, ws)) in out.iter_mut().zip(cos_row.zip(sin_row)) {
+            *o += fa * wc;
+            *o += fb * ws;
         }
     }
-    block.copy_from_slice(&acc);
 }
 
 #[cfg(test)]

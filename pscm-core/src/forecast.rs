@@ -45,16 +45,14 @@ pub fn forecast<S: Real, const P: usize, const W: usize, const H: usize>(
     let psi_a = &mut psi[..d.p_fa];
     m.fut_act_map.apply(future_actions, psi_a);
 
-    // ô = Σ_{s,j} q_s·ψa_j·W_h[(s, j), :]
+    // ô = Σ_{s,j} q_s·ψa_j·W_h[(s, j), :]: every row of W_h in order, its coefficient
+    // q_s·ψa_j made as the block kernel reaches it
     out.iter_mut().for_each(|x| *x = S::ZERO);
-    let mut coeffs = [S::ZERO; P];
-    for (s, &qs) in q.iter().enumerate() {
-        // the coefficients q_s·ψa_j of the rows (s, ·), then one block of W_h
-        for (c, &pa) in coeffs.iter_mut().zip(psi_a.iter()) {
-            *c = qs * pa;
-        }
-        m.w_h.axpy_rows(s * d.p_fa, &coeffs[..d.p_fa], out);
-    }
+    let psi_a = &*psi_a;
+    let coeffs = q
+        .iter()
+        .flat_map(|&qs| psi_a.iter().map(move |&pa| qs * pa));
+    m.w_h.axpy_rows_from(0, 1, coeffs, out);
     // ô += W_linᵀ x_t, the linear path's part (crate::linear)
     let history_len = crate::linear::model_history_len(model);
     if history_len > H {

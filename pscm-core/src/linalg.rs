@@ -2,7 +2,7 @@
 //! conditional operator of stage 1. No allocation: callers pass every buffer; a buffer
 //! shorter than its dimensions need is an [`Error::InputLength`], never a panic.
 
-use crate::tensor::dot4;
+use crate::tensor::{WIDE, column_blocks};
 use crate::{Error, Real};
 
 /// `a·b`, or [`Error::Overflow`] naming `what`.
@@ -106,22 +106,32 @@ pub fn mat_mul_bt<S: Real>(
     for r in 0..m {
         let a_row = &a[r * n..(r + 1) * n];
         let c_row = &mut c[r * p..(r + 1) * p];
-        // Four columns at a time share the loads of A's row; each sum keeps its order.
-        let mut j = 0;
-        while j + 4 <= p {
-            let rows = [0, 1, 2, 3].map(|k| b_t[(j + k) * n..(j + k + 1) * n].iter().copied());
-            c_row[j..j + 4].copy_from_slice(&dot4(a_row, rows));
-            j += 4;
-        }
-        for j in j..p {
-            let mut acc = S::ZERO;
-            for (&x, &bb) in a_row.iter().zip(&b_t[j * n..(j + 1) * n]) {
-                acc += x * bb;
-            }
-            c_row[j] = acc;
-        }
+        // A block of A's row at a time in registers while every row of Bᵀ adds its products
+        // (each sum from zero, in order: the bits of the plain dot).
+        c_row.iter_mut().for_each(|x| *x = S::ZERO);
+        column_blocks!(n, WIDE, k0, N => dot_block::<S, N>(a_row, b_t, n, k0, c_row));
     }
     Ok(())
+}
+
+/// `c[j] += Σ_{i<N} a[k0 + i]·b_t[j·n + k0 + i]` for every row `j` of `b_t` (`n` long) that
+/// `c` has, the `N` elements of `a` in registers.
+#[inline(always)]
+fn dot_block<S: Real, const N: usize>(a: &[S], b_t: &[S], n: usize, k0: usize, c: &mut [S]) {
+    let Some(ab) = a.get(k0..k0 + N) else {
+        return;
+    };
+    let ab: [S; N] = core::array::from_fn(|i| ab[i]);
+    for (cj, row) in c.iter_mut().zip(b_t.chunks_exact(n.max(1))) {
+        let Some(w) = row.get(k0..k0 + N) else {
+            break;
+        };
+        let mut t = *cj;
+        for (&x, &b) in ab.iter().zip(w) {
+            t += x * b;
+        }
+        *cj = t;
+    }
 }
 
 /// `y[c] += Σ_k a[k]·w[k·cols + c]` for `c < min(cols, y.len())`: the rows of a row-major
@@ -133,22 +143,7 @@ pub(crate) fn add_rows<S: Real>(a: &[S], w: &[S], cols: usize, y: &mut [S]) {
         return;
     }
     let width = cols.min(y.len());
-    let mut c0 = 0;
-    while c0 + 8 <= width {
-        add_columns::<S, 8>(a, w, cols, c0, y);
-        c0 += 8;
-    }
-    if c0 + 4 <= width {
-        add_columns::<S, 4>(a, w, cols, c0, y);
-        c0 += 4;
-    }
-    if c0 + 2 <= width {
-        add_columns::<S, 2>(a, w, cols, c0, y);
-        c0 += 2;
-    }
-    if c0 < width {
-        add_columns::<S, 1>(a, w, cols, c0, y);
-    }
+    column_blocks!(width, WIDE, c0, N => add_columns::<S, N>(a, w, cols, c0, y));
 }
 
 /// `y[c0 + i] += Σ_k a[k]·w[k·cols + c0 + i]` for `i < N`, each sum in row order.
@@ -306,9 +301,10 @@ mod tests {
     #[test]
     fn blocked_products_have_the_bits_of_the_plain_loops() {
         let val = |i: usize| (crate::rng::standard_normal(5, 6, i as u64) * 3.0) as f32;
-        let (m, n, p) = (3, 7, 10);
-        let a: [f32; 21] = core::array::from_fn(val);
-        let b_t: [f32; 70] = core::array::from_fn(|i| val(100 + i));
+        // n = 15: blocks of 8, 4, 2 and 1 of A's rows
+        let (m, n, p) = (3, 15, 10);
+        let a: [f32; 45] = core::array::from_fn(val);
+        let b_t: [f32; 150] = core::array::from_fn(|i| val(200 + i));
         let mut c = [0.0f32; 30];
         mat_mul_bt(&a, &b_t, &mut c, m, n, p).unwrap();
         for r in 0..m {
@@ -320,7 +316,7 @@ mod tests {
                 assert_eq!(c[r * p + j].to_bits(), acc.to_bits(), "C[{r}, {j}]");
             }
         }
-        // y += Σ_k a_k·W[k, :] over 7 rows of 10 (a block of four, then three)
+        // y += Σ_k a_k·W[k, :] over 7 rows of 10 (column blocks of 8 and 2)
         let (mut y, mut want) = ([0.5f32; 10], [0.5f32; 10]);
         add_rows(&a[..7], &b_t, 10, &mut y);
         for k in 0..7 {

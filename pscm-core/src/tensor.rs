@@ -250,35 +250,44 @@ impl<'a> Tensor<'a> {
     /// is matched once; a tensor shorter than its shape reads short.
     #[inline]
     pub fn axpy_rows_strided<S: Real>(&self, r0: usize, stride: usize, a: &[S], y: &mut [S]) {
+        self.axpy_rows_from(r0, stride, a.iter().copied(), y)
+    }
+
+    /// [`Tensor::axpy_rows_strided`] with the coefficients `a_j` drawn from an iterator, one
+    /// row each, as many rows as it yields (or the storage holds): a sum over many rows whose
+    /// coefficients are computed on the fly (the forecast's `q_s·ψa_j` over every row of
+    /// `W_h`) in one block, without a buffer for them all. The same bits as the rows one
+    /// after another.
+    #[inline]
+    pub fn axpy_rows_from<S: Real>(
+        &self,
+        r0: usize,
+        stride: usize,
+        a: impl Iterator<Item = S>,
+        y: &mut [S],
+    ) {
         let (cols, stride) = (self.cols, stride.max(1));
         let width = cols.min(y.len());
         let y = &mut y[..width];
         dispatch!(self, e => {
-            // The coefficients f_j = a_j·scale_j of up to 32 rows, folded once for every
-            // block of columns.
-            let mut f = [S::ZERO; 32];
-            for (k, a) in a.chunks(32).enumerate() {
-                let rk = r0.saturating_add(k.saturating_mul(32).saturating_mul(stride));
-                let f = &mut f[..a.len()];
-                for (j, (fj, &aj)) in f.iter_mut().zip(a).enumerate() {
-                    *fj = fold(aj, e.scale::<S>(rk.saturating_add(j.saturating_mul(stride))));
+            // The coefficients f_j = a_j·scale_j of up to ROWS rows at a time, folded once for
+            // every block of columns.
+            let mut a = a;
+            let mut scales = e.scales_from::<S>(r0, stride);
+            let mut f = [S::ZERO; ROWS];
+            let mut rk = r0;
+            loop {
+                let mut m = 0;
+                for (fj, (aj, scale)) in f.iter_mut().zip((&mut a).zip(&mut scales)) {
+                    *fj = fold(aj, scale);
+                    m += 1;
                 }
-                let mut c0 = 0;
-                while c0 + 8 <= width {
-                    axpy_columns::<S, _, 8>(e, rk, cols, stride, c0, f, y);
-                    c0 += 8;
+                let f = &f[..m];
+                column_blocks!(width, wide(&e), c0, N => axpy_columns::<S, _, N>(e, rk, cols, stride, c0, f, y));
+                if m < ROWS {
+                    break;
                 }
-                if c0 + 4 <= width {
-                    axpy_columns::<S, _, 4>(e, rk, cols, stride, c0, f, y);
-                    c0 += 4;
-                }
-                if c0 + 2 <= width {
-                    axpy_columns::<S, _, 2>(e, rk, cols, stride, c0, f, y);
-                    c0 += 2;
-                }
-                if c0 < width {
-                    axpy_columns::<S, _, 1>(e, rk, cols, stride, c0, f, y);
-                }
+                rk = rk.saturating_add(m.saturating_mul(stride));
             }
         })
     }
@@ -308,28 +317,19 @@ impl<'a> Tensor<'a> {
     }
 
     /// `out[j] = W[r0 + j, :]·x` for `j < out.len()`: `W x` over a block of rows — the bits
-    /// of [`Tensor::dot_row`] row by row. Four rows at a time, so each `x[c]` is loaded once
-    /// for four products; each sum keeps its own order.
+    /// of [`Tensor::dot_row`] row by row. A block of `x` at a time (8, 4, 2, 1 elements) held
+    /// in registers while every row adds its products to its sum, so a row of ten costs no
+    /// more than its arithmetic; each sum keeps its order, and a row's scale multiplies it at
+    /// the end.
     #[inline]
     pub fn dot_rows<S: Real>(&self, r0: usize, x: &[S], out: &mut [S]) {
         let cols = self.cols;
-        let n = out.len();
+        let width = cols.min(x.len());
+        out.iter_mut().for_each(|o| *o = S::ZERO);
         dispatch!(self, e => {
-            let mut rows = e.rows::<S>(r0, cols, n);
-            let mut outs = out.chunks_exact_mut(4);
-            for o in &mut outs {
-                let (Some(w0), Some(w1), Some(w2), Some(w3)) =
-                    (rows.next(), rows.next(), rows.next(), rows.next())
-                else {
-                    return;
-                };
-                let d = dot4(x, [w0.1, w1.1, w2.1, w3.1]);
-                for (ok, (dk, scale)) in o.iter_mut().zip(d.into_iter().zip([w0.0, w1.0, w2.0, w3.0])) {
-                    *ok = scaled(dk, scale);
-                }
-            }
-            for (o, (scale, row)) in outs.into_remainder().iter_mut().zip(rows) {
-                *o = scaled_dot(x, row, scale);
+            column_blocks!(width, wide(&e), c0, N => dot_columns::<S, _, N>(e, r0, cols, c0, x, out));
+            for (j, o) in out.iter_mut().enumerate() {
+                *o = scaled(*o, e.scale::<S>(r0.saturating_add(j)));
             }
         })
     }
@@ -402,6 +402,31 @@ fn axpy_columns<S: Real, E: Elements, const N: usize>(
     block.copy_from_slice(&acc);
 }
 
+/// `out[j] += Σ_{i<N} x[c0 + i]·w[j, c0 + i]` (the stored elements of row `r0 + j`, in
+/// order), the `N` elements of `x` held in registers across the rows.
+#[inline(always)]
+fn dot_columns<S: Real, E: Elements, const N: usize>(
+    e: E,
+    r0: usize,
+    cols: usize,
+    c0: usize,
+    x: &[S],
+    out: &mut [S],
+) {
+    let Some(xb) = x.get(c0..c0 + N) else {
+        return;
+    };
+    let xb: [S; N] = core::array::from_fn(|i| xb[i]);
+    let rows = e.columns::<S, N>(r0, cols, 1, out.len(), c0);
+    for (o, w) in out.iter_mut().zip(rows) {
+        let mut t = *o;
+        for (&xi, &wi) in xb.iter().zip(w.iter()) {
+            t += xi * wi;
+        }
+        *o = t;
+    }
+}
+
 /// A sum times a row's scale, if it has one.
 #[inline(always)]
 fn scaled<S: Real>(acc: S, scale: Option<S>) -> S {
@@ -444,6 +469,54 @@ fn scaled_dot<S: Real>(x: &[S], row: impl Iterator<Item = S>, scale: Option<S>) 
     scaled(acc, scale)
 }
 
+/// Rows whose coefficients the axpy kernels fold at a time (a stack buffer of this many).
+const ROWS: usize = 32;
+
+/// Whether the kernels take columns in blocks of 8, 4 and 2 (then single ones): where a float
+/// unit keeps a block's sums in registers. On an Arm core without one (the `eabi` targets, soft
+/// float) every product is a library call, so blocks gain nothing and cost flash: there the
+/// columns go one at a time. Either way each sum is the same, in the same order (the same bits).
+pub(crate) const WIDE: bool = !cfg!(all(target_arch = "arm", target_abi = "eabi"));
+
+/// [`WIDE`] for a storage kind (a regenerated tensor's elements cost far more than a block
+/// saves: one column at a time).
+#[inline(always)]
+fn wide<E: Elements>(_: &E) -> bool {
+    WIDE && E::BLOCKS
+}
+
+/// `$body` for each block of columns `$c0..$c0 + $n` of `0..$width`, `$n` a `const` of the
+/// block (8, 8, …, 4, 2, then 1; only 1 unless `$wide`).
+macro_rules! column_blocks {
+    ($width:expr, $wide:expr, $c0:ident, $n:ident => $body:expr) => {{
+        let width = $width;
+        let mut $c0 = 0;
+        if $wide {
+            while $c0 + 8 <= width {
+                const $n: usize = 8;
+                $body;
+                $c0 += 8;
+            }
+            if $c0 + 4 <= width {
+                const $n: usize = 4;
+                $body;
+                $c0 += 4;
+            }
+            if $c0 + 2 <= width {
+                const $n: usize = 2;
+                $body;
+                $c0 += 2;
+            }
+        }
+        while $c0 < width {
+            const $n: usize = 1;
+            $body;
+            $c0 += 1;
+        }
+    }};
+}
+pub(crate) use column_blocks;
+
 /// Runs `$body` with `$e` bound to the tensor's storage as an [`Elements`] value: the one
 /// `match` on the storage kind, outside the body's loops, so each loop is monomorphic.
 macro_rules! dispatch {
@@ -484,6 +557,8 @@ use dispatch;
 
 /// One storage kind's elements, decoded: what the row kernels are generic over.
 pub(crate) trait Elements: Copy {
+    /// Whether column blocks pay for this kind ([`WIDE`]).
+    const BLOCKS: bool = true;
     /// Elements `start..end` of the row-major layout, unscaled (an integer kind's stored
     /// integers), ending early where the storage does.
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S>;
@@ -492,6 +567,13 @@ pub(crate) trait Elements: Copy {
     fn scale<S: Real>(self, r: usize) -> Option<S> {
         let _ = r;
         None
+    }
+    /// The scales of rows `r0, r0 + stride, …` (`None` for the float kinds, endless), ending
+    /// where the storage does.
+    #[inline(always)]
+    fn scales_from<S: Real>(self, r0: usize, stride: usize) -> impl Iterator<Item = Option<S>> {
+        let _ = (r0, stride);
+        core::iter::repeat(None)
     }
     /// Columns `c0..c0 + N` of the `n` rows `r0, r0 + stride, …` of a `cols`-column layout,
     /// each row's `N` elements (unscaled); ends early where the storage does. Callers keep
@@ -667,6 +749,14 @@ impl Elements for F32s<'_> {
 
 impl Elements for I16s<'_> {
     #[inline(always)]
+    fn scales_from<S: Real>(self, r0: usize, stride: usize) -> impl Iterator<Item = Option<S>> {
+        let scales = self.scales.get(r0.saturating_mul(4)..).unwrap_or(&[]);
+        scales
+            .chunks(stride.saturating_mul(4).max(1))
+            .map_while(|b| b.get(..4))
+            .map(|b| Some(S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))))
+    }
+    #[inline(always)]
     fn columns<S: Real, const N: usize>(
         self,
         r0: usize,
@@ -717,6 +807,14 @@ impl Elements for I16s<'_> {
 
 impl Elements for I8s<'_> {
     #[inline(always)]
+    fn scales_from<S: Real>(self, r0: usize, stride: usize) -> impl Iterator<Item = Option<S>> {
+        let scales = self.scales.get(r0.saturating_mul(4)..).unwrap_or(&[]);
+        scales
+            .chunks(stride.saturating_mul(4).max(1))
+            .map_while(|b| b.get(..4))
+            .map(|b| Some(S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))))
+    }
+    #[inline(always)]
     fn columns<S: Real, const N: usize>(
         self,
         r0: usize,
@@ -762,6 +860,7 @@ impl Elements for I8s<'_> {
 }
 
 impl Elements for Normals {
+    const BLOCKS: bool = false;
     #[inline(always)]
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S> {
         (start..end).map(move |i| {
@@ -1057,7 +1156,7 @@ mod tests {
         }
     }
 
-    /// More rows than one block of coefficients (32): the blocks follow one another in row
+    /// More rows than one block of coefficients (`ROWS`): the blocks follow one another in row
     /// order, so the sums keep the bits of one row after another (f32 and i8, 70 rows of 11).
     #[test]
     fn axpy_rows_past_a_block_of_coefficients_keeps_the_row_order() {

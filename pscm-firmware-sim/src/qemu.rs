@@ -90,10 +90,10 @@ pub fn board(name: &str) -> Result<Board> {
 /// 6.4–7.9 KB on every board for p = 5 and 10 (`docs/DEVICE.md`); the least of them.
 pub const STACK_BASE: usize = 6400;
 
-/// Flash the firmware's code takes besides the blob: measured 87.2–88.5 KB (cortex-m7),
-/// 96.4–98.1 KB (stm32f405), 97.2–97.7 KB (nrf51) since the block kernels (monomorphic per
-/// storage kind; 48–58 KB before), with margin.
-pub const CODE_RESERVE: usize = 100 * 1024;
+/// Flash the firmware's code takes besides the blob: measured up to ~92 KB (cortex-m7), ~106 KB
+/// (stm32f405) and ~93 KB (nrf51) since the column-block kernels (`docs/DEVICE.md`: the sweep
+/// gives the exact range), with margin.
+pub const CODE_RESERVE: usize = 108 * 1024;
 
 /// RAM the firmware needs for `model` at least: the state and its scratch in f32 on the
 /// stack, plus [`STACK_BASE`]. (More is caught at run time: a stack that leaves RAM faults,
