@@ -278,7 +278,7 @@ fn update<S: Real>(
     // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: w = W_ooᵀq ∈ R^{p_oo·p_a} in one block of long rows
     //    (R1 is free until C_oo), then c_r = w[(r, :)]·φa.
     zero(c_vec);
-    match reg1.get_mut(..d.p_oo * d.p_a) {
+    match reg1.get_mut(..d.p_oo.saturating_mul(d.p_a)) {
         Some(w) if d.p_a > 0 => {
             zero(w);
             m.w_oo.axpy_rows(0, q, w);

@@ -9,13 +9,16 @@
 //! to the counted operations of each step and forecast: per multiply-add, per sine or cosine,
 //! per division or square root (which also carries the solve's per-pivot work), and per
 //! regenerated frequency (an f64 Box–Muller) from blobs with `--regenerate-features`. Boards
-//! (fitted 2026-12-20, after the f32 sine and cosine and the block kernels; `docs/DEVICE.md`):
-//! STM32F405 (`cortex-m4f`: a multiply-add 8.1 instructions, a sine or cosine 58), MPS2 AN500
-//! Cortex-M7 with a double-precision FPU (`cortex-m7`: 7.1 and 57), nRF51 Cortex-M0
-//! (`cortex-m0plus`, the same ARMv6-M instruction set: 255 and 1,435, all in soft float, its
-//! division and square root held at the former fit's 450, which the new fit left
-//! undetermined). The fit is within −17…+16 % (M4F), −20…+19 % (M7) and −11…+13 % (M0) of
-//! every measured step and forecast. The regenerated frequency's cost (6,260, 411 and 18,870)
+//! (fitted 2026-12-21, after the column-block kernels; `docs/DEVICE.md`): STM32F405
+//! (`cortex-m4f`: a multiply-add 7.3 instructions, a sine or cosine 76, a division or square
+//! root 150), MPS2 AN500 Cortex-M7 with a double-precision FPU (`cortex-m7`: 6.4, 76 and
+//! 100), both fitted for the least largest relative error; nRF51 Cortex-M0 (`cortex-m0plus`,
+//! the same ARMv6-M instruction set: 265 and 1,341, all in soft float, by least squares, its
+//! division and square root held at an earlier fit's 450, which the fits leave
+//! undetermined). The fit is within −19…+19 % (M4F), −22…+22 % (M7: the quantised types'
+//! conversions, which one cost per multiply-add cannot follow, put it 2 points outside
+//! ±20 %) and −12…+12 % (M0) of every measured step and forecast. The regenerated
+//! frequency's cost (6,260, 411 and 18,870)
 //! is the former fit's: that path did not change. They count
 //! instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
@@ -88,7 +91,7 @@ pub fn builtin() -> Vec<Profile> {
             168.0,
             1024,
             192,
-            [1.0, 7.1, 338.0, 338.0, 57.9, 2.0, 6260.0],
+            [1.0, 6.3, 150.0, 150.0, 76.0, 2.0, 6260.0],
         ),
         profile(
             "cortex-m7",
@@ -96,7 +99,7 @@ pub fn builtin() -> Vec<Profile> {
             480.0,
             2048,
             1024,
-            [1.0, 6.1, 342.0, 342.0, 57.3, 1.0, 411.0],
+            [1.0, 5.4, 100.0, 100.0, 76.0, 1.0, 411.0],
         ),
         profile(
             "cortex-m0plus",
@@ -104,7 +107,7 @@ pub fn builtin() -> Vec<Profile> {
             64.0,
             512,
             144,
-            [127.3, 127.3, 450.0, 450.0, 1435.0, 30.0, 18870.0],
+            [132.3, 132.3, 450.0, 450.0, 1341.0, 30.0, 18870.0],
         ),
         profile(
             "esp32-s3",
@@ -155,9 +158,9 @@ mod tests {
             trig: 2,
             cmp: 0,
         };
-        // 100·1 + 100·7.1 + 338 + 338 + 2·57.9 = 1601.8 cycles at 168 MHz
-        assert!((p.cycles(&ops, 0) - 1601.8).abs() < 1e-9);
-        assert!((p.micros(&ops, 0) - 1601.8 / 168.0).abs() < 1e-9);
+        // 100·1 + 100·6.3 + 150 + 150 + 2·76 = 1182 cycles at 168 MHz
+        assert!((p.cycles(&ops, 0) - 1182.0).abs() < 1e-9);
+        assert!((p.micros(&ops, 0) - 1182.0 / 168.0).abs() < 1e-9);
         assert!((p.cycles(&OpCounts::default(), 2) - 12520.0).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
