@@ -3,15 +3,20 @@
 //! 64× the paper's training set (10 trajectories × 100 steps each), joint two-stage
 //! regression at the paper's defaults (L=20, k=10, D=1000, p=20). Throughput is N, so
 //! criterion's `elem/s` is training steps per second and linear scaling shows as a constant.
-//! Also the paper's setting at D = 5000, for the comparison with the authors' code.
+//! Also the paper's setting at D = 5000, for the comparison with the authors' code, on every
+//! core and on one (`joint_jobs1`), and one refinement epoch on 1 and 2 threads (the model is
+//! the same bits on both).
 //!
 //! `cargo bench -p pscm-train --bench train`
 
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use pscm_train::data::Trajectory;
 use pscm_train::data::synth::{self, SynthConfig};
 use pscm_train::fit::config::Config;
+use pscm_train::parallel::with_jobs;
+use pscm_train::refine::RefineRun;
 use std::hint::black_box;
+use std::ops::ControlFlow;
 
 fn training_time_vs_n(c: &mut Criterion) {
     let mut g = c.benchmark_group("train_vs_n");
@@ -65,6 +70,48 @@ fn paper_setting(c: &mut Criterion) {
                     .expect("training")
             })
         });
+        g.bench_with_input(
+            BenchmarkId::new("joint_jobs1", num_freqs),
+            &cfg,
+            |b, cfg| {
+                b.iter(|| {
+                    with_jobs(1, || {
+                        black_box(pscm_train::fit::two_stage::fit(&train, 1, 1, cfg, &|_| {}))
+                            .expect("training")
+                    })
+                })
+            },
+        );
+    }
+    g.finish();
+}
+
+/// One epoch of refinement (a gradient step on all 10 training trajectories of the synthetic
+/// system, then the training loss) of the paper's model, on 1 and on 2 threads.
+fn refinement_epoch(c: &mut Criterion) {
+    let ds = synth::generate(&SynthConfig {
+        trajectories: 10,
+        steps: 100,
+        seed: 1,
+        ..Default::default()
+    });
+    let train: Vec<&Trajectory> = ds.trajectories.iter().collect();
+    let model = pscm_train::fit::two_stage::fit(&train, 1, 1, &Config::default(), &|_| {})
+        .expect("training");
+    let cfg = pscm_train::fit::config::RefineConfig::default();
+    let mut g = c.benchmark_group("refine");
+    g.sample_size(10);
+    for jobs in [1usize, 2] {
+        g.bench_function(BenchmarkId::new("epoch_jobs", jobs), |b| {
+            b.iter_batched(
+                || RefineRun::new(&model, &train, &[], &cfg).expect("a refinement"),
+                |mut run| {
+                    with_jobs(jobs, || run.run_to(1, &|_, _, _| ControlFlow::Continue(())));
+                    run
+                },
+                BatchSize::LargeInput,
+            )
+        });
     }
     g.finish();
 }
@@ -104,5 +151,11 @@ fn peak(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, peak, paper_setting, training_time_vs_n);
+criterion_group!(
+    benches,
+    peak,
+    paper_setting,
+    refinement_epoch,
+    training_time_vs_n
+);
 criterion_main!(benches);

@@ -18,7 +18,8 @@
 //! - [`bench`](mod@bench): every model on one split, scored side by side;
 //! - [`control`]: environments, exploration, RPSP and its baselines, trained agents;
 //! - [`device`]: the device blob and what a model costs on an MCU;
-//! - [`output`]: writing artefacts atomically, and exiting with an error in words.
+//! - [`output`]: writing artefacts atomically, and exiting with an error in words;
+//! - [`parallel`]: the threads of a pass (`--jobs`), and results that do not depend on them.
 
 pub mod bench;
 pub mod control;
@@ -30,5 +31,6 @@ pub mod gru;
 pub mod linalg;
 pub mod optim;
 pub mod output;
+pub mod parallel;
 pub mod refine;
 pub mod tune;

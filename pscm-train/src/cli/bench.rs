@@ -71,6 +71,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let defaults = a.hyper.config_with(a.seed.seed, Preset::Pscm)?;
     let gru = a.gru.config()?;
     let tune = a.tune.limits()?;
+    // Every fit of the bench (and pscm-tuned's trials) on --jobs threads.
+    pscm_train::parallel::set_jobs(tune.jobs);
     let models = bench::parse_models(a.models.as_deref(), cfg.refine.is_some())?;
     if let Some(dir) = &a.plot {
         check_out_files(dir, &BENCH_PLOT_FILES)?;

@@ -42,6 +42,10 @@ pub struct TrainArgs {
     /// Output folder for the model.
     #[arg(long)]
     out: PathBuf,
+    /// Threads of the fit and the refinement (default: every core; at most 256). The model
+    /// is the same, bit for bit, on any number.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
+    jobs: Option<u64>,
     #[command(flatten)]
     progress: ProgressArgs,
 }
@@ -49,6 +53,7 @@ pub struct TrainArgs {
 /// Runs `train`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let cfg = a.hyper.config_with(a.seed.seed, a.preset)?;
+    pscm_train::parallel::set_jobs(a.jobs.map_or(0, |n| n as usize));
     let restarts = a.seed.restarts;
     let mut names = MODEL_FILES.to_vec();
     if restarts > 1 {
@@ -131,10 +136,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
             a.out.join("learning_curve.svg").display()
         )?;
     }
+    let steps: usize = train_set.iter().map(|t| t.len(ds.d_o)).sum();
     outln!(
-        "trained {} on {} trajectories in {seconds:.2} s; wrote {}",
+        "trained {} on {} trajectories ({steps} steps) in {seconds:.2} s ({:.0} steps/s, up to {} \
+         threads); wrote {}",
         cfg.method.model_name(),
         train_set.len(),
+        steps as f64 / seconds.max(1e-9),
+        pscm_train::parallel::jobs(),
         a.out.display()
     )?;
     if let (Some(val_set), Some(spec)) = (val_set, &a.val) {

@@ -33,7 +33,8 @@ pub struct TuneArgs {
     /// Refinement epochs of the last rung (rungs: /27, /9, /3 and this; 0 = no refinement).
     #[arg(long, default_value_t = Limits::default().max_epochs)]
     pub max_epochs: usize,
-    /// Worker threads (default: the machine's cores).
+    /// Threads (default: every core): trials run side by side, and a fit or refinement
+    /// alone uses them all. Results are the same on any number.
     #[arg(long)]
     pub jobs: Option<usize>,
 }
@@ -152,6 +153,7 @@ fn target(a: &TuneCmdArgs) -> Result<Option<DeviceTarget>> {
 /// Runs `tune`.
 pub fn run(a: TuneCmdArgs) -> Result<()> {
     let limits = a.limits.limits()?;
+    pscm_train::parallel::set_jobs(limits.jobs);
     let target = target(&a)?;
     let names = [&MODEL_FILES[..], &["tune.csv"], &LEARNING_CURVE_FILES[..]].concat();
     check_out_files(&a.out, &names)?;

@@ -3,7 +3,7 @@
 //! by randomised SVD. Applying a fitted map in batch is the same formula as
 //! [`pscm_core::FeatureMapRef::apply`], computed with faer's matrix product.
 
-use crate::linalg::rows::Rows;
+use crate::linalg::rows::{CACHE_BYTES, Rows};
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors};
 use faer::{Mat, MatRef};
 use pscm_core::rng::standard_normal;
@@ -31,10 +31,6 @@ pub struct FeatureConfig {
     /// frequencies.
     pub orthogonal: bool,
 }
-
-/// Largest `z` matrix (bytes) kept in memory across the passes of the randomised SVD;
-/// larger ones are recomputed chunk by chunk on each pass, so memory stays bounded.
-pub const RFF_CACHE_BYTES: usize = 64 << 20;
 
 /// A fitted map `x ↦ φ(x) = Uᵀz((x − offset)·inv_scale)`.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -147,17 +143,29 @@ pub fn bandwidth(x: MatRef<'_, f64>, percentile: f64, max_rows: usize, seed: u64
     } else {
         (0..n).collect()
     };
+    // The pairs (a, b > a) by blocks of 64 rows a, on the pass's threads, in order.
+    const BLOCK: usize = 64;
     let mut d2 = Vec::with_capacity(idx.len() * idx.len().saturating_sub(1) / 2);
-    for (a, &i) in idx.iter().enumerate() {
-        for &j in &idx[a + 1..] {
-            let mut s = 0.0;
-            for c in 0..x.ncols() {
-                let diff = x[(i, c)] - x[(j, c)];
-                s += diff * diff;
+    crate::parallel::ordered(
+        idx.len().div_ceil(BLOCK),
+        |_| (),
+        |_: &mut (), block, ()| {
+            let mut part = Vec::new();
+            for a in block * BLOCK..((block + 1) * BLOCK).min(idx.len()) {
+                let i = idx[a];
+                for &j in &idx[a + 1..] {
+                    let mut s = 0.0;
+                    for c in 0..x.ncols() {
+                        let diff = x[(i, c)] - x[(j, c)];
+                        s += diff * diff;
+                    }
+                    part.push(s);
+                }
             }
-            d2.push(s);
-        }
-    }
+            part
+        },
+        |_, part| d2.extend(part),
+    );
     if d2.is_empty() {
         return 1.0;
     }
@@ -230,16 +238,8 @@ impl FeatureMap {
             orthogonal: cfg.orthogonal,
         };
         // z(x) is recomputed on every pass of the randomised SVD unless it fits the cache.
-        let n = x.nrows();
         let (u, phi) = {
-            let streamed = map.rff_rows(x);
-            let cached;
-            let z = if n * map.z_dim() * 8 <= RFF_CACHE_BYTES {
-                cached = streamed.collect_row_major();
-                Rows::of_row_major(&cached, map.z_dim())
-            } else {
-                streamed
-            };
+            let z = map.rff_rows(x).cached(CACHE_BYTES);
             let seed = cfg.seed ^ (stream << 32) ^ 0x5D;
             let u = left_singular_vectors(&z, cfg.out_dim, cfg.rsvd, seed, what)?;
             let phi = z.times(u.as_ref());

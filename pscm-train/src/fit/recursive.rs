@@ -30,7 +30,7 @@ use crate::data::{Trajectory, observation_range};
 use crate::fit::features::{FeatureMap, bandwidth, frequencies};
 use crate::fit::linear::{Shape, Standardise, regressors};
 use crate::linalg::rows::Rows;
-use crate::linalg::{LinalgError, solve_ridge};
+use crate::linalg::{LinalgError, normal_equations, solve_ridge};
 use faer::Mat;
 use pscm_core::linear::{LinearRef, PathUnits, StepForm};
 use pscm_core::rng::standard_normal;
@@ -283,13 +283,7 @@ impl<'s> Design<'s> {
             let mut r = vec![0.0; n];
             row_of(j, &mut r, out);
         });
-        let mut g = Mat::<f64>::zeros(width, width);
-        let mut b = Mat::<f64>::zeros(width, d_o);
-        x.zip_chunks(&t, |_, cx, cy| {
-            g += cx.transpose() * cx;
-            b += cx.transpose() * cy;
-        });
-        (g, b)
+        normal_equations(&x, &t)
     }
 
     /// The path of the solution `theta` (weights scaled back to `Δz`'s units; the oldest

@@ -9,7 +9,7 @@ use crate::fit::model::{DimsRecord, LinearPath, MODEL_FORMAT, Model};
 use crate::fit::recursive;
 use crate::fit::stage1::Stage1Op;
 use crate::fit::windows::{Standardizer, Windows};
-use crate::linalg::rows::{Rows, kron_into, row_of};
+use crate::linalg::rows::{CACHE_BYTES, Rows, kron_into, row_of};
 use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors, ridge};
 use faer::Mat;
 use pscm_core::linear::StepForm;
@@ -65,16 +65,18 @@ fn with_ones(m: &Mat<f64>) -> Mat<f64> {
     })
 }
 
-/// Projected tensor feature `ξ_t = Uᵀ(x_t)` for rows `x_t` built by `row`: fits `U` by
+/// Projected tensor feature `ξ_t = Uᵀ(x_t)` for rows `x_t`: fits `U` by
 /// randomised SVD and returns (`U`, the projected rows).
 fn project_rows(
-    rows: &Rows<'_>,
+    rows: Rows<'_>,
     p: usize,
     rsvd: RsvdConfig,
     seed: u64,
     what: &str,
 ) -> Result<(Mat<f64>, Mat<f64>), LinalgError> {
-    let u = left_singular_vectors(rows, p, rsvd, seed, what)?;
+    // Kept in memory when small: the randomised SVD and the projection are 6 passes.
+    let rows = rows.cached(CACHE_BYTES);
+    let u = left_singular_vectors(&rows, p, rsvd, seed, what)?;
     let projected = rows.times(u.as_ref());
     Ok((u, projected))
 }
@@ -211,18 +213,18 @@ pub fn fit_validated(
     let xo_rows = Rows::from_fn(p_fo * p_o, n, |t, out| {
         kron_into(&row_of(&psi_o_next, t), &row_of(&phi_o, t), out)
     });
-    let (u_xo, xi_o) = project_rows(&xo_rows, cfg.p, rsvd, seed ^ 0x10, "U_ξo")?;
+    let (u_xo, xi_o) = project_rows(xo_rows, cfg.p, rsvd, seed ^ 0x10, "U_ξo")?;
     // ξa_t = U_ξaᵀ(φ_a(a_t) ⊗ ψa_{t+1})
     let xa_rows = Rows::from_fn(p_a * p_fa, n, |t, out| {
         kron_into(&row_of(&phi_a, t), &row_of(&psi_a_next, t), out)
     });
-    let (u_xa, xi_a) = project_rows(&xa_rows, cfg.p, rsvd, seed ^ 0x11, "U_ξa")?;
+    let (u_xa, xi_a) = project_rows(xa_rows, cfg.p, rsvd, seed ^ 0x11, "U_ξa")?;
     // φoo_t = U_ooᵀ vec(φ_o φ_oᵀ)
     let oo_rows = Rows::from_fn(p_o * p_o, n, |t, out| {
         let f = row_of(&phi_o, t);
         kron_into(&f, &f, out)
     });
-    let (u_oo, phi_oo) = project_rows(&oo_rows, cfg.p, rsvd, seed ^ 0x12, "U_oo")?;
+    let (u_oo, phi_oo) = project_rows(oo_rows, cfg.p, rsvd, seed ^ 0x12, "U_oo")?;
 
     // §3 stage 1: S_t from (ψo, ψa), P_t from (ξo, ξa), R_t from (φoo, φa).
     progress("stage 1");
@@ -246,7 +248,8 @@ pub fn fit_validated(
 
     // State projection: q_t = U_stᵀ vec(S_t).
     progress("state projection");
-    let s_rows = s_op.rows(&h);
+    // The stage-1 operators of every window, once (5 passes follow) when they fit in memory.
+    let s_rows = s_op.rows(&h).cached(CACHE_BYTES);
     let u_st = left_singular_vectors(&s_rows, cfg.p, rsvd, seed ^ 0x13, "U_st")?;
     let q = s_rows.times(u_st.as_ref());
     check_finite("stage-1 states q_t", &row_major(&q))?;
@@ -489,6 +492,41 @@ mod recursive_tests {
     /// features, rolled out) forecasts the horizon better than the direct form of the same
     /// lags; its λ comes from the grid; `model.json` keeps it to the bit, and the f32 device
     /// path of its blob (format 5) stays within 0.1 % of the f64 reference.
+    /// `--jobs` changes the time, not the model: 560 windows are 3 chunks of the streamed
+    /// passes, computed on 1 thread or on 3, with and without a recursive linear path.
+    #[test]
+    fn a_fit_has_the_same_bits_on_one_thread_and_on_three() {
+        let ds = generate(&SynthConfig {
+            trajectories: 8,
+            steps: 100,
+            ..SynthConfig::default()
+        });
+        let train: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let small = Config {
+            num_freqs: 40,
+            p: 5,
+            ..Config::default()
+        };
+        let recursive = Config {
+            linear: Some(LinearConfig {
+                lags: 2,
+                lambda: 1e-3,
+                recursive: Some(RecursiveConfig::new(30)),
+            }),
+            ..small.clone()
+        };
+        for cfg in [small, recursive] {
+            let on = |jobs| {
+                crate::parallel::with_jobs(jobs, || fit(&train, 1, 1, &cfg, &|_| {}).unwrap())
+            };
+            let (one, three) = (on(1), on(3));
+            assert_eq!(
+                serde_json::to_string(&one).unwrap(),
+                serde_json::to_string(&three).unwrap()
+            );
+        }
+    }
+
     #[test]
     fn the_recursive_form_beats_the_direct_one_on_a_nonlinear_system_and_exports() {
         let ds = generate(&SynthConfig {

@@ -60,11 +60,27 @@ pub(crate) fn top_eigenvectors(
     Ok(Mat::from_fn(g.nrows(), rank, |i, j| u[(i, order[j])]))
 }
 
-/// Gram matrix `XᵀX` of the rows.
+/// Gram matrix `XᵀX = Σ_chunks XᵀX` of the rows (chunk sums added in chunk order).
 pub fn gram(x: &Rows<'_>) -> Mat<f64> {
     let mut g = Mat::<f64>::zeros(x.dim, x.dim);
-    x.for_each_chunk(|_, c| g += c.transpose() * c);
+    x.map_chunks(|_, c| c.transpose() * c, |_, part| g += part);
     g
+}
+
+/// The sums of the normal equations of `Y ≈ X·W`: `(XᵀX, XᵀY)`, chunk sums added in chunk
+/// order.
+pub fn normal_equations(x: &Rows<'_>, y: &Rows<'_>) -> (Mat<f64>, Mat<f64>) {
+    let mut g = Mat::<f64>::zeros(x.dim, x.dim);
+    let mut r = Mat::<f64>::zeros(x.dim, y.dim);
+    x.zip_map_chunks(
+        y,
+        |_, cx, cy| (cx.transpose() * cx, cx.transpose() * cy),
+        |_, (dg, dr)| {
+            g += dg;
+            r += dr;
+        },
+    );
+    (g, r)
 }
 
 /// The top-`rank` left singular vectors of the `dim×N` matrix whose columns are the rows of
@@ -87,27 +103,35 @@ pub fn left_singular_vectors(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // Y = A·Ω = Σ_n x_n ω_nᵀ
+    // (Ω is drawn chunk by chunk in chunk order, whatever thread multiplies it.)
     let mut y = Mat::<f64>::zeros(x.dim, l);
-    x.for_each_chunk(|_, c| {
-        let omega = Mat::<f64>::from_fn(c.nrows(), l, |_, _| StandardNormal.sample(&mut rng));
-        y += c.transpose() * &omega;
-    });
+    x.map_chunks_with(
+        |_, count| Mat::<f64>::from_fn(count, l, |_, _| StandardNormal.sample(&mut rng)),
+        |_, c, omega| c.transpose() * &omega,
+        |_, part| y += part,
+    );
     let mut q = orthonormal(&y);
     for _ in 0..cfg.power_iters {
         // Y = A·Aᵀ·Q = Σ_chunks Xᵀ(X·Q)
         let mut y = Mat::<f64>::zeros(x.dim, l);
-        x.for_each_chunk(|_, c| {
-            let t = c * &q;
-            y += c.transpose() * &t;
-        });
+        x.map_chunks(
+            |_, c| {
+                let t = c * &q;
+                c.transpose() * &t
+            },
+            |_, part| y += part,
+        );
         q = orthonormal(&y);
     }
     // B·Bᵀ = Σ_chunks (X·Q)ᵀ(X·Q)
     let mut bbt = Mat::<f64>::zeros(l, l);
-    x.for_each_chunk(|_, c| {
-        let t = c * &q;
-        bbt += t.transpose() * &t;
-    });
+    x.map_chunks(
+        |_, c| {
+            let t = c * &q;
+            t.transpose() * &t
+        },
+        |_, part| bbt += part,
+    );
     let e = top_eigenvectors(&bbt, rank, what)?;
     Ok(&q * &e)
 }
@@ -116,12 +140,7 @@ pub fn left_singular_vectors(
 /// `dim(x)×dim(y)` matrix so that `ŷ = Wᵀx`.
 pub fn ridge(x: &Rows<'_>, y: &Rows<'_>, lambda: f64, what: &str) -> Result<Mat<f64>, LinalgError> {
     assert_eq!(x.len, y.len, "ridge `{what}`: row counts differ");
-    let mut g = Mat::<f64>::zeros(x.dim, x.dim);
-    let mut r = Mat::<f64>::zeros(x.dim, y.dim);
-    x.zip_chunks(y, |_, cx, cy| {
-        g += cx.transpose() * cx;
-        r += cx.transpose() * cy;
-    });
+    let (g, r) = normal_equations(x, y);
     solve_ridge(g, r, lambda, what)
 }
 

@@ -4,18 +4,30 @@
 //! training set these would be gigabytes. Every consumer (randomised SVD, ridge regression)
 //! needs only running sums over rows, so a feature matrix is a recipe that fills a chunk of
 //! rows on demand: memory stays `O(chunk·dim)`, time `O(N)`.
+//!
+//! The chunks are fixed by N alone ([`CHUNK`] rows each) and computed on up to
+//! [`crate::parallel::jobs`] threads; their results combine in chunk order on the calling
+//! thread ([`Rows::map_chunks`]), so every sum has the same terms in the same order on any
+//! number of threads.
 
+use crate::parallel;
 use faer::{Mat, MatRef};
+
+/// Largest recipe (bytes) that [`Rows::cached`] keeps in memory for the passes of an
+/// algorithm; larger ones are recomputed chunk by chunk on each pass.
+pub const CACHE_BYTES: usize = 64 << 20;
 
 /// Rows per chunk.
 pub const CHUNK: usize = 256;
 
-type Fill<'a> = Box<dyn Fn(usize, usize, &mut [f64]) + 'a>;
+type Fill<'a> = Box<dyn Fn(usize, usize, &mut [f64]) + Sync + 'a>;
 
-/// Where the rows come from: a recipe, or a matrix already in memory (viewed, never copied).
+/// Where the rows come from: a recipe, a matrix already in memory (viewed, never copied), or
+/// a recipe's rows computed once and kept ([`Rows::cached`], row-major).
 enum Source<'a> {
     Fill(Fill<'a>),
     Stored(MatRef<'a, f64>),
+    Owned(Vec<f64>),
 }
 
 /// An `N×dim` matrix available chunk by chunk.
@@ -36,6 +48,11 @@ fn chunk<'b>(
 ) -> MatRef<'b, f64> {
     match &rows.source {
         Source::Stored(m) => m.subrows(start, count),
+        Source::Owned(v) => MatRef::from_row_major_slice(
+            &v[start * rows.dim..(start + count) * rows.dim],
+            count,
+            rows.dim,
+        ),
         Source::Fill(fill) => {
             buf.resize(CHUNK * rows.dim, 0.0);
             let slice = &mut buf[..count * rows.dim];
@@ -50,7 +67,7 @@ impl<'a> Rows<'a> {
     pub fn from_chunks(
         dim: usize,
         len: usize,
-        fill: impl Fn(usize, usize, &mut [f64]) + 'a,
+        fill: impl Fn(usize, usize, &mut [f64]) + Sync + 'a,
     ) -> Self {
         Rows {
             dim,
@@ -60,7 +77,7 @@ impl<'a> Rows<'a> {
     }
 
     /// Rows from a closure filling one row `t` into the slice.
-    pub fn from_fn(dim: usize, len: usize, row: impl Fn(usize, &mut [f64]) + 'a) -> Self {
+    pub fn from_fn(dim: usize, len: usize, row: impl Fn(usize, &mut [f64]) + Sync + 'a) -> Self {
         Self::from_chunks(dim, len, move |start, count, out| {
             for (i, chunk) in out.chunks_exact_mut(dim).take(count).enumerate() {
                 row(start + i, chunk);
@@ -87,69 +104,137 @@ impl<'a> Rows<'a> {
         }
     }
 
-    /// Materialises the rows as one row-major `N×dim` vector.
-    pub fn collect_row_major(&self) -> Vec<f64> {
-        let mut v = vec![0.0; self.len * self.dim];
-        let mut buf = Vec::new();
-        let mut start = 0;
-        while start < self.len {
-            let count = CHUNK.min(self.len - start);
-            let c = chunk(self, start, count, &mut buf);
-            for i in 0..count {
-                for j in 0..self.dim {
-                    v[(start + i) * self.dim + j] = c[(i, j)];
-                }
-            }
-            start += count;
-        }
-        v
+    /// Number of chunks.
+    fn chunks(&self) -> usize {
+        self.len.div_ceil(CHUNK)
     }
 
-    /// Calls `visit(start, chunk)` for consecutive chunks of at most [`CHUNK`] rows.
-    pub fn for_each_chunk(&self, mut visit: impl FnMut(usize, MatRef<'_, f64>)) {
-        let mut buf = Vec::new();
-        let mut start = 0;
-        while start < self.len {
-            let count = CHUNK.min(self.len - start);
-            visit(start, chunk(self, start, count, &mut buf));
-            start += count;
-        }
+    /// First row and row count of chunk `i`.
+    fn span(&self, i: usize) -> (usize, usize) {
+        let start = i * CHUNK;
+        (start, CHUNK.min(self.len - start))
     }
 
-    /// Calls `visit(start, chunk_of_self, chunk_of_other)` over both sources in lockstep.
-    pub fn zip_chunks(
+    /// `work(start, chunk, input)` for every chunk of at most [`CHUNK`] rows on up to
+    /// [`parallel::jobs`] threads, with `input = prepare(start, count)` drawn on the calling
+    /// thread in chunk order, and `combine(start, result)` called there in chunk order.
+    pub fn map_chunks_with<I: Send, R: Send>(
+        &self,
+        mut prepare: impl FnMut(usize, usize) -> I,
+        work: impl Fn(usize, MatRef<'_, f64>, I) -> R + Sync,
+        mut combine: impl FnMut(usize, R),
+    ) {
+        parallel::ordered(
+            self.chunks(),
+            |i| {
+                let (start, count) = self.span(i);
+                prepare(start, count)
+            },
+            |buf: &mut Vec<f64>, i, input| {
+                let (start, count) = self.span(i);
+                work(start, chunk(self, start, count, buf), input)
+            },
+            |i, r| combine(i * CHUNK, r),
+        );
+    }
+
+    /// [`Rows::map_chunks_with`] without inputs.
+    pub fn map_chunks<R: Send>(
+        &self,
+        work: impl Fn(usize, MatRef<'_, f64>) -> R + Sync,
+        combine: impl FnMut(usize, R),
+    ) {
+        self.map_chunks_with(|_, _| (), |start, c, ()| work(start, c), combine);
+    }
+
+    /// [`Rows::map_chunks`] over `self` and `other` in lockstep (the same rows of each).
+    pub fn zip_map_chunks<R: Send>(
         &self,
         other: &Rows<'_>,
-        mut visit: impl FnMut(usize, MatRef<'_, f64>, MatRef<'_, f64>),
+        work: impl Fn(usize, MatRef<'_, f64>, MatRef<'_, f64>) -> R + Sync,
+        mut combine: impl FnMut(usize, R),
     ) {
-        assert_eq!(self.len, other.len, "zip_chunks: row counts differ");
-        let (mut a, mut b) = (Vec::new(), Vec::new());
-        let mut start = 0;
-        while start < self.len {
-            let count = CHUNK.min(self.len - start);
-            visit(
-                start,
-                chunk(self, start, count, &mut a),
-                chunk(other, start, count, &mut b),
-            );
-            start += count;
+        assert_eq!(self.len, other.len, "zip_map_chunks: row counts differ");
+        parallel::ordered(
+            self.chunks(),
+            |_| (),
+            |bufs: &mut (Vec<f64>, Vec<f64>), i, ()| {
+                let (start, count) = self.span(i);
+                let a = chunk(self, start, count, &mut bufs.0);
+                work(start, a, chunk(other, start, count, &mut bufs.1))
+            },
+            |i, r| combine(i * CHUNK, r),
+        );
+    }
+
+    /// The rows computed once and kept in memory when they take at most `max_bytes`, so that
+    /// an algorithm of several passes (the randomised SVD makes 5) does not recompute them
+    /// on each; larger ones stay a recipe (memory bounded, time repeated).
+    pub fn cached(self, max_bytes: usize) -> Rows<'a> {
+        let small = self.len.saturating_mul(self.dim).saturating_mul(8) <= max_bytes;
+        if !small || !matches!(self.source, Source::Fill(_)) {
+            return self;
         }
+        Rows {
+            source: Source::Owned(self.collect_row_major()),
+            dim: self.dim,
+            len: self.len,
+        }
+    }
+
+    /// Materialises the rows as one row-major `N×dim` vector (a recipe fills each chunk of
+    /// it in place).
+    pub fn collect_row_major(&self) -> Vec<f64> {
+        let mut v = vec![0.0; self.len * self.dim];
+        // No slices at all when dim = 0: nothing to write.
+        let mut slices = v.chunks_mut((CHUNK * self.dim).max(1));
+        parallel::ordered(
+            self.chunks(),
+            |_| slices.next(),
+            |_: &mut (), i, out| {
+                let (Some(out), (start, count)) = (out, self.span(i)) else {
+                    return;
+                };
+                match &self.source {
+                    Source::Fill(fill) => fill(start, count, out),
+                    Source::Owned(v) => {
+                        out.copy_from_slice(&v[start * self.dim..(start + count) * self.dim])
+                    }
+                    Source::Stored(m) => {
+                        for (r, row) in out.chunks_exact_mut(self.dim).enumerate() {
+                            for (j, x) in row.iter_mut().enumerate() {
+                                *x = m[(start + r, j)];
+                            }
+                        }
+                    }
+                }
+            },
+            |_, ()| {},
+        );
+        v
     }
 
     /// Materialises the whole matrix (for small ones and tests).
     pub fn collect(&self) -> Mat<f64> {
         let mut m = Mat::zeros(self.len, self.dim);
-        self.for_each_chunk(|start, c| m.as_mut().subrows_mut(start, c.nrows()).copy_from(c));
+        self.map_chunks(
+            |_, c| c.to_owned(),
+            |start, c| m.as_mut().subrows_mut(start, c.nrows()).copy_from(&c),
+        );
         m
     }
 
     /// `self · W` for a `dim×m` matrix `W`, stored (`N×m`, for small `m`).
     pub fn times(&self, w: MatRef<'_, f64>) -> Mat<f64> {
         let mut out = Mat::zeros(self.len, w.ncols());
-        self.for_each_chunk(|start, c| {
-            let prod = c * w;
-            out.as_mut().subrows_mut(start, c.nrows()).copy_from(&prod);
-        });
+        self.map_chunks(
+            |_, c| c * w,
+            |start, prod| {
+                out.as_mut()
+                    .subrows_mut(start, prod.nrows())
+                    .copy_from(&prod)
+            },
+        );
         out
     }
 }

@@ -6,6 +6,7 @@
 use super::tape::{Fixed, MapView, Params, Sequence, Tape, forward_step_into, zeroed};
 use crate::fit::config::RefineConfig;
 use crate::fit::model::Model;
+use crate::parallel;
 use pscm_core::linalg::cholesky_solve_in_place;
 
 /// The buffers of one reverse step, kept across the steps of a sweep.
@@ -251,36 +252,126 @@ pub fn loss_and_grad_with_state_adjoint(
     state_adjoint: Option<&[&[f64]]>,
 ) -> Result<f64, pscm_core::Error> {
     let f = Fixed::with(m, cfg, Some(p));
-    let d = f.d;
-    // A refinement of the maps recomputes the features from the standardised inputs.
-    let maps = MapView::of(m, p);
-    let full = p.refines_filter();
-    let (mut feat_a, mut feat_o, mut feat_psi) = (Vec::new(), Vec::new(), Vec::new());
-    let mut g_psi = vec![0.0; d.p_fa];
-    let (k, p_fa, n_out) = (d.k, d.p_fa, d.k * d.d_o);
-    // Regressors of the linear path per step (0 without one).
-    let n_lin = p.w_lin.len() / n_out.max(1);
+    let (k, n_out) = (f.d.k, f.d.k * f.d.d_o);
     let windows: usize = seqs
         .iter()
         .map(|s| (cfg.burn_in..=s.len.saturating_sub(k)).count())
         .sum();
-    let scale = 1.0 / windows.max(1) as f64;
+    let batch = Batch {
+        // A refinement of the maps recomputes the features from the standardised inputs.
+        maps: MapView::of(m, p),
+        full: p.refines_filter(),
+        // Regressors of the linear path per step (0 without one).
+        n_lin: p.w_lin.len() / n_out.max(1),
+        scale: 1.0 / windows.max(1) as f64,
+        f,
+        p,
+        cfg,
+    };
+    // One sequence per piece, its loss and gradient added in sequence order: the same bits
+    // on any number of threads.
+    let shape = grad.as_deref().map(Params::zeros_like);
     let mut total = 0.0;
-    // Buffers of the sweeps, kept across steps and sequences: a batch allocates per
-    // sequence at most (the tapes grow to the longest sequence).
-    let mut tapes: Vec<Tape> = Vec::new();
-    let (mut c_vec, mut next) = (Vec::new(), Vec::new());
-    let mut reverse = Reverse::default();
-    let (mut g_q, mut g_prev) = (Vec::new(), Vec::new());
-    let (mut y, mut cum) = (vec![0.0; n_out], vec![0.0; n_out]);
-    // ∂L/∂ŷ_t, row t, where step t has a loss window.
-    let (mut g_yhat, mut has_window): (Vec<f64>, Vec<bool>) = (Vec::new(), Vec::new());
-    for (index, s) in seqs.iter().enumerate() {
-        let adjoint = state_adjoint.and_then(|a| a.get(index).copied());
+    let mut failed = None;
+    parallel::ordered(
+        seqs.len(),
+        |_| (),
+        |sweep: &mut Sweep, i, ()| {
+            let mut g_i = shape.as_ref().map(Params::zeros_like);
+            let adjoint = state_adjoint.and_then(|a| a.get(i).copied());
+            let loss = batch.sequence(seqs[i], adjoint, sweep, g_i.as_mut());
+            loss.map(|l| (l, g_i))
+        },
+        |_, result| match result {
+            _ if failed.is_some() => {}
+            Ok((loss, g_i)) => {
+                total += loss;
+                if let (Some(g), Some(g_i)) = (grad.as_deref_mut(), g_i) {
+                    g.add(&g_i);
+                }
+            }
+            Err(e) => failed = Some(e),
+        },
+    );
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(total),
+    }
+}
+
+/// What the sweeps of one sequence reuse, kept across sequences by a worker: it allocates
+/// per sequence at most (the tapes grow to the longest sequence).
+#[derive(Default)]
+struct Sweep {
+    feat_a: Vec<f64>,
+    feat_o: Vec<f64>,
+    feat_psi: Vec<f64>,
+    g_psi: Vec<f64>,
+    tapes: Vec<Tape>,
+    c_vec: Vec<f64>,
+    next: Vec<f64>,
+    reverse: Reverse,
+    g_q: Vec<f64>,
+    g_prev: Vec<f64>,
+    y: Vec<f64>,
+    cum: Vec<f64>,
+    /// ∂L/∂ŷ_t, row t, where step t has a loss window.
+    g_yhat: Vec<f64>,
+    has_window: Vec<bool>,
+}
+
+/// What every sequence of a batch shares.
+struct Batch<'a> {
+    f: Fixed<'a>,
+    p: &'a Params,
+    cfg: &'a RefineConfig,
+    maps: [MapView<'a>; 3],
+    /// The projections and maps are refined: the features are recomputed.
+    full: bool,
+    /// Regressors of the linear path per step.
+    n_lin: usize,
+    /// 1 / (the batch's loss windows): the loss is their mean.
+    scale: f64,
+}
+
+impl Batch<'_> {
+    /// Sequence `s`'s share of the batch's loss, and its gradient added into `grad`;
+    /// `adjoint` is the caller's ∂L_x/∂q_t along it.
+    fn sequence(
+        &self,
+        s: &Sequence,
+        adjoint: Option<&[f64]>,
+        sweep: &mut Sweep,
+        grad: Option<&mut Params>,
+    ) -> Result<f64, pscm_core::Error> {
+        let (f, p, cfg, maps, full) = (&self.f, self.p, self.cfg, self.maps, self.full);
+        let (n_lin, scale) = (self.n_lin, self.scale);
+        let d = f.d;
+        let (k, p_fa, n_out) = (d.k, d.p_fa, d.k * d.d_o);
+        let Sweep {
+            feat_a,
+            feat_o,
+            feat_psi,
+            g_psi,
+            tapes,
+            c_vec,
+            next,
+            reverse,
+            g_q,
+            g_prev,
+            y,
+            cum,
+            g_yhat,
+            has_window,
+        } = sweep;
+        zeroed(g_psi, p_fa);
+        zeroed(y, n_out);
+        zeroed(cum, n_out);
+        let mut total = 0.0;
         if full {
-            zeroed(&mut feat_a, s.len * d.p_a);
-            zeroed(&mut feat_o, s.len * d.p_o);
-            zeroed(&mut feat_psi, s.len * p_fa);
+            zeroed(feat_a, s.len * d.p_a);
+            zeroed(feat_o, s.len * d.p_o);
+            zeroed(feat_psi, s.len * p_fa);
             let n_fa = d.k * d.d_a;
             for t in 0..s.len {
                 let [mo, ma, mf] = maps;
@@ -301,12 +392,12 @@ pub fn loss_and_grad_with_state_adjoint(
             }
         }
         let (phi_a_all, phi_o_all, psi_all): (&[f64], &[f64], &[f64]) = if full {
-            (&feat_a, &feat_o, &feat_psi)
+            (feat_a, feat_o, feat_psi)
         } else {
             (&s.phi_a, &s.phi_o, &s.psi_a)
         };
         let mut q = p.q0.clone();
-        zeroed(&mut g_yhat, s.len * n_out);
+        zeroed(g_yhat, s.len * n_out);
         has_window.clear();
         has_window.resize(s.len, false);
         let keep = grad.is_some();
@@ -364,40 +455,30 @@ pub fn loss_and_grad_with_state_adjoint(
             }
             let tape = &mut tapes[if keep { t } else { 0 }];
             forward_step_into(
-                &f,
+                f,
                 p,
                 &q,
                 &phi_a_all[t * d.p_a..(t + 1) * d.p_a],
                 &phi_o_all[t * d.p_o..(t + 1) * d.p_o],
                 tape,
-                &mut c_vec,
-                &mut next,
+                c_vec,
+                next,
             )?;
-            std::mem::swap(&mut q, &mut next);
+            std::mem::swap(&mut q, next);
             if q.iter().any(|x| !x.is_finite()) {
                 return Err(pscm_core::Error::Diverged);
             }
         }
-        let Some(g) = grad.as_deref_mut() else {
-            continue;
+        let Some(g) = grad else {
+            return Ok(total);
         };
         // Reverse sweep: gq holds ∂L/∂q_t, t from T−1 down to 0.
-        zeroed(&mut g_q, d.p);
+        zeroed(g_q, d.p);
         for t in (0..s.len).rev() {
             // q_{t+1} = f(q_t): the incoming g_q is ∂L/∂q_{t+1}.
             let phi_a = &phi_a_all[t * d.p_a..(t + 1) * d.p_a];
             let phi_o = &phi_o_all[t * d.p_o..(t + 1) * d.p_o];
-            backward_step(
-                &f,
-                p,
-                &tapes[t],
-                phi_a,
-                phi_o,
-                &g_q,
-                g,
-                &mut reverse,
-                &mut g_prev,
-            )?;
+            backward_step(f, p, &tapes[t], phi_a, phi_o, g_q, g, reverse, g_prev)?;
             // Loss term at t (uses q_t).
             if has_window[t] {
                 let gy = &g_yhat[t * n_out..(t + 1) * n_out];
@@ -422,7 +503,7 @@ pub fn loss_and_grad_with_state_adjoint(
                     let [_, _, mf] = maps;
                     mf.backward(
                         &s.s_fa[t * n_fa..(t + 1) * n_fa],
-                        &g_psi,
+                        g_psi,
                         &mut g.fa_freqs,
                         &mut g.fa_proj,
                     );
@@ -460,13 +541,13 @@ pub fn loss_and_grad_with_state_adjoint(
             if cfg.bptt > 0 && t % cfg.bptt == 0 && t > 0 {
                 g_prev.iter_mut().for_each(|x| *x = 0.0);
             }
-            std::mem::swap(&mut g_q, &mut g_prev);
+            std::mem::swap(g_q, g_prev);
         }
-        for (gq0, &x) in g.q0.iter_mut().zip(&g_q) {
+        for (gq0, &x) in g.q0.iter_mut().zip(g_q.iter()) {
             *gq0 += x;
         }
+        Ok(total)
     }
-    Ok(total)
 }
 
 #[cfg(test)]

@@ -93,15 +93,19 @@ impl RefineRun {
         let start = std::time::Instant::now();
         // A model of increments is refined on increments (its targets are Δō).
         let d_o = model.dims.d_o;
-        let view =
-            |t: &&Trajectory| Sequence::new(model, &t.filter_input(d_o, model.config.increments));
+        // Each trajectory's features on a worker, in trajectory order.
+        let view = |ts: &[&Trajectory]| {
+            crate::parallel::map(crate::parallel::jobs(), ts, |_, t| {
+                Sequence::new(model, &t.filter_input(d_o, model.config.increments))
+            })
+        };
         let params = Params::of_scope(model, cfg.scope);
         let n_params: usize = params.blocks().iter().map(|b| b.len()).sum();
         let mut run = RefineRun {
             model: model.clone(),
             cfg: cfg.clone(),
-            train: train.iter().map(view).collect(),
-            val: val.iter().map(view).collect(),
+            train: view(train),
+            val: view(val),
             best: params.clone(),
             params,
             best_score: f64::INFINITY,
@@ -361,6 +365,36 @@ mod tests {
         assert_eq!(model.config.refine.as_ref().unwrap().iterations, 12);
         model.config.refine = whole.config.refine.clone();
         assert_eq!(model, whole);
+    }
+
+    /// A refinement of the whole filter, every trajectory in one batch, has the same bits on
+    /// 1 thread as on 3 (its learning curve and its weights).
+    #[test]
+    fn a_refinement_has_the_same_bits_on_one_thread_and_on_three() {
+        use crate::fit::config::RefineScope;
+        let (m, trajs) = small(8);
+        let train: Vec<&Trajectory> = trajs.iter().collect();
+        let cfg = RefineConfig {
+            iterations: 4,
+            learning_rate: 3e-3,
+            batch: 0,
+            burn_in: 2,
+            scope: RefineScope::All,
+            ..RefineConfig::default()
+        };
+        let on = |jobs| {
+            crate::parallel::with_jobs(jobs, || {
+                let mut r = m.clone();
+                let rep = refine(&mut r, &train, &[], &cfg, &|_, _, _| {
+                    ControlFlow::Continue(())
+                })
+                .unwrap();
+                (rep.curve, serde_json::to_string(&r).unwrap())
+            })
+        };
+        let (one, three) = (on(1), on(3));
+        assert_eq!(one.0.len(), 5, "the start and 4 epochs");
+        assert_eq!(one, three);
     }
 
     /// The scopes `filter` and `all` lower the validation loss and move the projections and

@@ -149,6 +149,13 @@ impl Params {
         }
     }
 
+    /// `self += other`, block by block (two gradients of the same shape).
+    pub fn add(&mut self, other: &Params) {
+        for (a, b) in self.blocks_mut().into_iter().zip(other.blocks()) {
+            a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        }
+    }
+
     /// The blocks in a fixed order (for optimisers and norms; names in [`BLOCK_NAMES`]).
     pub fn blocks_mut(&mut self) -> [&mut Vec<f64>; BLOCKS] {
         [

@@ -20,7 +20,7 @@
 //! within one fit.
 
 use super::device::DeviceTarget;
-use super::runner::{Book, Ctx, parallel};
+use super::runner::{Book, Ctx};
 use super::space::{REFINEMENT_AXES, Refinement, Space, Structure};
 use super::trial::{Limits, Outcome, Phase, Progress, Status, Trial, TuneError};
 use crate::data::Trajectory;
@@ -178,7 +178,7 @@ pub fn search(
                 break; // the space is exhausted
             }
             let first_id = book.next_id.fetch_add(batch.len(), Ordering::Relaxed);
-            let results = parallel(limits.jobs, &batch, |i, &s| {
+            let results = crate::parallel::map(limits.jobs, &batch, |i, &s| {
                 // Past the deadline (or the screen's share of it) no new fit starts, so the
                 // limit holds to within the fits under way — unless no model has been found
                 // yet: a time limit still leaves the search with one.
@@ -249,7 +249,7 @@ pub fn search(
             };
             let to_run: Vec<usize> = alive.iter().copied().filter(|&a| !stopped(a)).collect();
             let first_id = book.next_id.fetch_add(to_run.len(), Ordering::Relaxed);
-            let results = parallel(limits.jobs, &to_run, |i, &a| {
+            let results = crate::parallel::map(limits.jobs, &to_run, |i, &a| {
                 if book.past_deadline() {
                     return None;
                 }

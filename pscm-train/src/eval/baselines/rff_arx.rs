@@ -13,7 +13,7 @@ use crate::eval::protocol::{EvalError, Forecaster};
 use crate::fit::features::{bandwidth, frequencies};
 use crate::fit::windows::Standardizer;
 use crate::linalg::rows::Rows;
-use crate::linalg::{LinalgError, solve_ridge};
+use crate::linalg::{LinalgError, normal_equations, solve_ridge};
 use faer::Mat;
 
 /// Ridge strengths RFF-ARX chooses among on validation.
@@ -93,13 +93,7 @@ impl RffArx {
                 let (j, i) = idx[r];
                 out.copy_from_slice(&data[j].0[i * d_o..(i + k) * d_o]);
             });
-            let mut gram = Mat::<f64>::zeros(psi.dim, psi.dim);
-            let mut cross = Mat::<f64>::zeros(psi.dim, y.dim);
-            psi.zip_chunks(&y, |_, cx, cy| {
-                gram += cx.transpose() * cx;
-                cross += cx.transpose() * cy;
-            });
-            (gram, cross)
+            normal_equations(&psi, &y)
         };
         Normal {
             std,

@@ -275,9 +275,9 @@ pub(super) fn sequence_loss_grad(
     loss
 }
 
-/// Loss (and gradient when `grad` is given) over several sequences, each in its own thread
-/// slot; per-sequence results are summed in sequence order, so the bits do not depend on
-/// the number of threads.
+/// Loss (and gradient when `grad` is given) over several sequences, on up to
+/// [`crate::parallel::jobs`] threads; per-sequence results are summed in sequence order, so
+/// the bits do not depend on the number of threads.
 pub(super) fn batch_loss_grad(
     params: &[f64],
     s: Shape,
@@ -287,46 +287,29 @@ pub(super) fn batch_loss_grad(
     weight: &[f64],
     want_grad: bool,
 ) -> (f64, Vec<f64>) {
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .clamp(1, seqs.len().max(1));
-    let per = seqs.len().div_ceil(threads).max(1);
-    let results: Vec<(f64, Vec<f64>)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = seqs
-            .chunks(per)
-            .map(|chunk| {
-                scope.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|seq| {
-                            let mut g = vec![0.0; if want_grad { s.len() } else { 0 }];
-                            let l = sequence_loss_grad(
-                                params,
-                                s,
-                                seq,
-                                k,
-                                burn_in,
-                                weight,
-                                want_grad.then_some(&mut g[..]),
-                            );
-                            (l, g)
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_default())
-            .collect()
-    });
     let mut grad = vec![0.0; if want_grad { s.len() } else { 0 }];
     let mut loss = 0.0;
-    for (l, g) in results {
-        loss += l;
-        axpy(&mut grad, 1.0, &g);
-    }
+    crate::parallel::ordered(
+        seqs.len(),
+        |_| (),
+        |_: &mut (), i, ()| {
+            let mut g = vec![0.0; if want_grad { s.len() } else { 0 }];
+            let l = sequence_loss_grad(
+                params,
+                s,
+                seqs[i],
+                k,
+                burn_in,
+                weight,
+                want_grad.then_some(&mut g[..]),
+            );
+            (l, g)
+        },
+        |_, (l, g)| {
+            loss += l;
+            axpy(&mut grad, 1.0, &g);
+        },
+    );
     (loss, grad)
 }
 
