@@ -77,21 +77,25 @@ pub fn map<T: Sync, R: Send>(
     let inner = (self::jobs() / workers).max(1);
     let next = AtomicUsize::new(0);
     let out: Mutex<Vec<Option<R>>> = Mutex::new((0..items.len()).map(|_| None).collect());
+    let take_items = || {
+        with_jobs(inner, || {
+            loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= items.len() {
+                    break;
+                }
+                let r = f(i, &items[i]);
+                out.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
+            }
+        })
+    };
     std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| {
-                with_jobs(inner, || {
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        if i >= items.len() {
-                            break;
-                        }
-                        let r = f(i, &items[i]);
-                        out.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
-                    }
-                })
-            });
+        // The calling thread is a worker too: a thread the system refuses is one fewer, and
+        // with none spawned the caller takes every item.
+        for _ in 1..workers {
+            let _ = std::thread::Builder::new().spawn_scoped(s, take_items);
         }
+        take_items();
     });
     out.into_inner()
         .unwrap_or_else(|e| e.into_inner())
