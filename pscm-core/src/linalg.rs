@@ -169,7 +169,8 @@ fn add_columns<S: Real, const N: usize>(a: &[S], w: &[S], cols: usize, c0: usize
 /// (feature `host`).
 #[cfg(any(test, feature = "host"))]
 pub const fn conditional_operator_scratch(da: usize, db: usize) -> usize {
-    db.saturating_mul(db).saturating_add(da.saturating_mul(db))
+    db.saturating_mul(db)
+        .saturating_add(da.saturating_mul(db).saturating_mul(2))
 }
 
 /// The regularised conditional operator of stage 1 (ALGORITHM.md §3), trainer only (feature
@@ -179,6 +180,11 @@ pub const fn conditional_operator_scratch(da: usize, db: usize) -> usize {
 ///
 /// The squared form stays valid when `Ĉ_BB` is not positive definite. Each row `r` of `Q`
 /// solves `(Ĉ_BBᵀĈ_BB + λI)·rᵀ = (Ĉ_AB·Ĉ_BB)[row]ᵀ`, so one Cholesky factor serves all rows.
+///
+/// The trainer computes one per window (N of them per regression), so every loop runs over a
+/// contiguous row innermost (it vectorises) while each element's sum keeps the order of the
+/// textbook loop (`Σ_k` ascending, as [`cholesky_solve_in_place`] does for one right-hand
+/// side): the same bits, several times faster than sums one element at a time.
 #[cfg(any(test, feature = "host"))]
 pub fn conditional_operator<S: Real>(
     c_ab: &[S],
@@ -199,35 +205,72 @@ pub fn conditional_operator<S: Real>(
         scratch.len(),
         conditional_operator_scratch(da, db),
     )?;
-    let (g, m) = scratch.split_at_mut(bb);
-    // G = Ĉ_BBᵀĈ_BB + λI
+    let (g, rest) = scratch.split_at_mut(bb);
+    let (m, mt) = rest.split_at_mut(ab);
+    let (c_ab, c_bb) = (&c_ab[..ab], &c_bb[..bb]);
+    // G = Ĉ_BBᵀĈ_BB + λI: G[i,j] = Σ_k Ĉ_BB[k,i]·Ĉ_BB[k,j] (lower triangle, then mirrored).
+    g.iter_mut().for_each(|x| *x = S::ZERO);
+    for row in c_bb.chunks_exact(db) {
+        for (i, &a) in row.iter().enumerate() {
+            for (x, &b) in g[i * db..i * db + i + 1].iter_mut().zip(row) {
+                *x += a * b;
+            }
+        }
+    }
     for i in 0..db {
-        for j in 0..=i {
-            let mut s = S::ZERO;
-            for k in 0..db {
-                s += c_bb[k * db + i] * c_bb[k * db + j];
-            }
-            if i == j {
-                s += lambda;
-            }
-            g[i * db + j] = s;
-            g[j * db + i] = s;
+        g[i * db + i] += lambda;
+        for j in 0..i {
+            g[j * db + i] = g[i * db + j];
         }
     }
     cholesky_in_place(g, db)?;
-    // M = Ĉ_AB·Ĉ_BB, then each row of Q = G⁻¹·(row of M) (G symmetric).
-    for r in 0..da {
-        let mrow = &mut m[r * db..(r + 1) * db];
-        for j in 0..db {
-            let mut s = S::ZERO;
-            for k in 0..db {
-                s += c_ab[r * db + k] * c_bb[k * db + j];
+    // M = Ĉ_AB·Ĉ_BB: M[r,j] = Σ_k Ĉ_AB[r,k]·Ĉ_BB[k,j].
+    m.iter_mut().for_each(|x| *x = S::ZERO);
+    for (mrow, arow) in m.chunks_exact_mut(db).zip(c_ab.chunks_exact(db)) {
+        for (&a, brow) in arow.iter().zip(c_bb.chunks_exact(db)) {
+            for (x, &b) in mrow.iter_mut().zip(brow) {
+                *x += a * b;
             }
-            mrow[j] = s;
         }
-        cholesky_solve_in_place(g, db, mrow)?;
     }
-    out[..da * db].copy_from_slice(&m[..da * db]);
+    // Qᵀ = G⁻¹·Mᵀ, all da right-hand sides at once on Mᵀ (db×da, row i = column i of M).
+    for (i, trow) in mt.chunks_exact_mut(da).enumerate() {
+        for (r, x) in trow.iter_mut().enumerate() {
+            *x = m[r * db + i];
+        }
+    }
+    // Forward L·Y = Mᵀ: Y[i] = (Mᵀ[i] − Σ_{k<i} L[i,k]·Y[k]) / L[i,i].
+    for i in 0..db {
+        let (done, now) = mt.split_at_mut(i * da);
+        let now = &mut now[..da];
+        for k in 0..i {
+            let l = g[i * db + k];
+            for (x, &y) in now.iter_mut().zip(&done[k * da..(k + 1) * da]) {
+                *x -= l * y;
+            }
+        }
+        let d = g[i * db + i];
+        now.iter_mut().for_each(|x| *x = *x / d);
+    }
+    // Backward Lᵀ·X = Y: X[i] = (Y[i] − Σ_{k>i} L[k,i]·X[k]) / L[i,i].
+    for i in (0..db).rev() {
+        let (now, done) = mt.split_at_mut((i + 1) * da);
+        let now = &mut now[i * da..];
+        for k in i + 1..db {
+            let l = g[k * db + i];
+            let xk = &done[(k - i - 1) * da..(k - i) * da];
+            for (x, &y) in now.iter_mut().zip(xk) {
+                *x -= l * y;
+            }
+        }
+        let d = g[i * db + i];
+        now.iter_mut().for_each(|x| *x = *x / d);
+    }
+    for (r, orow) in out[..ab].chunks_exact_mut(db).enumerate() {
+        for (j, x) in orow.iter_mut().enumerate() {
+            *x = mt[j * da + r];
+        }
+    }
     Ok(())
 }
 
@@ -354,6 +397,65 @@ mod tests {
         conditional_operator(&c_ab, &c_bb, 3, 2, 0.0, &mut out, &mut scratch).unwrap();
         for i in 0..6 {
             assert!((out[i] - c_ab[i] / 2.0).abs() < 1e-12);
+        }
+    }
+
+    /// The vectorising loops give the bits of the textbook ones: each element's sum in the
+    /// same order (`Σ_k` ascending), one right-hand side at a time through
+    /// [`cholesky_solve_in_place`].
+    #[test]
+    fn conditional_operator_has_the_bits_of_the_textbook_loops() {
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for (da, db) in [(1, 1), (3, 2), (7, 5), (20, 20), (4, 9)] {
+            let (mut c_ab, mut c_bb) = ([0.0f64; 400], [0.0f64; 400]);
+            c_ab[..da * db].iter_mut().for_each(|x| *x = next());
+            c_bb[..db * db].iter_mut().for_each(|x| *x = next());
+            let (c_ab, c_bb) = (&c_ab[..da * db], &c_bb[..db * db]);
+            let lambda = 1e-3;
+            // Textbook: G[i,j] = Σ_k C[k,i]·C[k,j] (+λ), Cholesky, each row of M solved alone.
+            let mut g = [0.0f64; 400];
+            let g = &mut g[..db * db];
+            for i in 0..db {
+                for j in 0..=i {
+                    let mut s = 0.0;
+                    for k in 0..db {
+                        s += c_bb[k * db + i] * c_bb[k * db + j];
+                    }
+                    if i == j {
+                        s += lambda;
+                    }
+                    g[i * db + j] = s;
+                    g[j * db + i] = s;
+                }
+            }
+            cholesky_in_place(g, db).unwrap();
+            let mut expected = [0.0f64; 400];
+            let expected = &mut expected[..da * db];
+            for r in 0..da {
+                let row = &mut expected[r * db..(r + 1) * db];
+                for j in 0..db {
+                    let mut s = 0.0;
+                    for k in 0..db {
+                        s += c_ab[r * db + k] * c_bb[k * db + j];
+                    }
+                    row[j] = s;
+                }
+                cholesky_solve_in_place(g, db, row).unwrap();
+            }
+            let mut out = [0.0f64; 400];
+            let mut scratch = [0.0f64; 1200];
+            let out = &mut out[..da * db];
+            let scratch = &mut scratch[..conditional_operator_scratch(da, db)];
+            conditional_operator(c_ab, c_bb, da, db, lambda, out, scratch).unwrap();
+            for (x, y) in out.iter().zip(expected.iter()) {
+                assert_eq!(x.to_bits(), y.to_bits(), "{da}×{db}: {x} vs {y}");
+            }
         }
     }
 }

@@ -7,15 +7,17 @@
 //!   `Q_t[i, j] = Σ_h H_t[h]·W[(h, j), i]` is linear in the history. No inverse.
 
 use crate::fit::config::Stage1Method;
-use crate::linalg::rows::{Rows, kron_into, row_of};
+use crate::linalg::rows::{Rows, kron_into, row_major, row_of};
 use crate::linalg::{LinalgError, ridge};
 use faer::Mat;
-use pscm_core::linalg::{conditional_operator, conditional_operator_scratch};
+use pscm_core::linalg::{conditional_operator, conditional_operator_scratch, mat_t_vec};
 
 /// A fitted stage-1 regression producing `vec(Q_t)` (`da×db`, row-major) from `H_t`.
 pub struct Stage1Op {
     method: Stage1Method,
     w: Mat<f64>,
+    /// `w` row-major (joint method): `Wᵀh_t` then runs over contiguous rows.
+    w_rows: Vec<f64>,
     da: usize,
     db: usize,
     lambda: f64,
@@ -49,9 +51,14 @@ impl Stage1Op {
                 ridge(&inputs, &Rows::of(a), lambda, what)?
             }
         };
+        let w_rows = match method {
+            Stage1Method::Joint => row_major(&w),
+            Stage1Method::Conditional => Vec::new(),
+        };
         Ok(Stage1Op {
             method,
             w,
+            w_rows,
             da,
             db,
             lambda,
@@ -69,12 +76,16 @@ impl Stage1Op {
         let (da, db) = (self.da, self.db);
         match self.method {
             Stage1Method::Joint => {
-                // [vec Ĉ_AB ; vec Ĉ_BB] = Wᵀh_t
-                let mut c = vec![0.0; da * db + db * db];
-                crate::linalg::apply_t(self.w.as_ref(), h_t, &mut c);
-                scratch.resize(conditional_operator_scratch(da, db), 0.0);
+                // [vec Ĉ_AB ; vec Ĉ_BB] = Wᵀh_t (each sum over h in order, as `apply_t`'s)
+                let width = da * db + db * db;
+                scratch.resize(width + conditional_operator_scratch(da, db), 0.0);
+                let (c, scratch) = scratch.split_at_mut(width);
+                let applied = mat_t_vec(&self.w_rows, h_t, c);
                 let (c_ab, c_bb) = c.split_at(da * db);
-                if conditional_operator(c_ab, c_bb, da, db, self.lambda, out, scratch).is_err() {
+                let solved = applied.and_then(|()| {
+                    conditional_operator(c_ab, c_bb, da, db, self.lambda, out, scratch)
+                });
+                if solved.is_err() {
                     out.iter_mut().for_each(|x| *x = f64::NAN);
                 }
             }

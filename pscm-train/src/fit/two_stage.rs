@@ -10,7 +10,7 @@ use crate::fit::recursive;
 use crate::fit::stage1::Stage1Op;
 use crate::fit::windows::{Standardizer, Windows};
 use crate::linalg::rows::{CACHE_BYTES, Rows, kron_into, row_of};
-use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors, ridge};
+use crate::linalg::{LinalgError, RsvdConfig, project_on_left_singular_vectors, ridge};
 use faer::Mat;
 use pscm_core::linear::StepForm;
 
@@ -51,12 +51,7 @@ pub enum LearnError {
     },
 }
 
-/// Row-major copy of a faer matrix.
-pub fn row_major(m: &Mat<f64>) -> Vec<f64> {
-    (0..m.nrows())
-        .flat_map(|i| (0..m.ncols()).map(move |j| m[(i, j)]))
-        .collect()
-}
+pub use crate::linalg::rows::row_major;
 
 /// Appends a column of ones (the constant history feature, K_h = p+1).
 fn with_ones(m: &Mat<f64>) -> Mat<f64> {
@@ -74,11 +69,9 @@ fn project_rows(
     seed: u64,
     what: &str,
 ) -> Result<(Mat<f64>, Mat<f64>), LinalgError> {
-    // Kept in memory when small: the randomised SVD and the projection are 6 passes.
+    // Kept in memory when small: the randomised SVD makes 4 passes (the last one projects).
     let rows = rows.cached(CACHE_BYTES);
-    let u = left_singular_vectors(&rows, p, rsvd, seed, what)?;
-    let projected = rows.times(u.as_ref());
-    Ok((u, projected))
+    project_on_left_singular_vectors(&rows, p, rsvd, seed, what)
 }
 
 fn check_finite(what: &'static str, xs: &[f64]) -> Result<(), LearnError> {
@@ -201,8 +194,9 @@ pub fn fit_validated(
     )?;
 
     let h = with_ones(&phi_h);
-    let psi_o_next = fut_obs_map.apply_std(w.fut_obs_next.as_ref());
-    let psi_a_next = fut_act_map.apply_std(w.fut_act_next.as_ref());
+    // ψ(ō_{t+1}) is the next window's ψ(ō_t) but at each trajectory's last window.
+    let psi_o_next = w.shifted(&psi_o, &fut_obs_map.apply_std(w.last_fut_obs_next.as_ref()));
+    let psi_a_next = w.shifted(&psi_a, &fut_act_map.apply_std(w.last_fut_act_next.as_ref()));
     let n = w.len();
     let (p_o, p_a, p_fo, p_fa) = (phi_o.ncols(), phi_a.ncols(), psi_o.ncols(), psi_a.ncols());
 
@@ -250,8 +244,7 @@ pub fn fit_validated(
     progress("state projection");
     // The stage-1 operators of every window, once (5 passes follow) when they fit in memory.
     let s_rows = s_op.rows(&h).cached(CACHE_BYTES);
-    let u_st = left_singular_vectors(&s_rows, cfg.p, rsvd, seed ^ 0x13, "U_st")?;
-    let q = s_rows.times(u_st.as_ref());
+    let (u_st, q) = project_on_left_singular_vectors(&s_rows, cfg.p, rsvd, seed ^ 0x13, "U_st")?;
     check_finite("stage-1 states q_t", &row_major(&q))?;
     let p = q.ncols();
 

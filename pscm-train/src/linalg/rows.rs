@@ -239,6 +239,13 @@ impl<'a> Rows<'a> {
     }
 }
 
+/// Row-major copy of a faer matrix.
+pub fn row_major(m: &Mat<f64>) -> Vec<f64> {
+    (0..m.nrows())
+        .flat_map(|i| (0..m.ncols()).map(move |j| m[(i, j)]))
+        .collect()
+}
+
 /// Row `t` of a stored matrix as a `Vec` (columns are not contiguous in faer's layout).
 pub fn row_of(m: &Mat<f64>, t: usize) -> Vec<f64> {
     (0..m.ncols()).map(|j| m[(t, j)]).collect()
