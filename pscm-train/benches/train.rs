@@ -151,9 +151,39 @@ fn peak(c: &mut Criterion) {
     g.finish();
 }
 
+/// The random features' sine and cosine: libm's `sincos` one call a pair (what the fit used)
+/// against the batch form of `fit::trig`, over 4,096 arguments of a feature's range.
+fn sin_cos(c: &mut Criterion) {
+    use pscm_train::fit::trig::scaled_sin_cos;
+    let x: Vec<f64> = (0..4096)
+        .map(|i| ((i * 7919) % 4096) as f64 * 0.01 - 20.0)
+        .collect();
+    let (mut s, mut co) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+    let mut g = c.benchmark_group("sin_cos");
+    g.throughput(Throughput::Elements(x.len() as u64));
+    g.bench_function("libm", |b| {
+        b.iter(|| {
+            for ((&x, s), co) in black_box(&x).iter().zip(s.iter_mut()).zip(co.iter_mut()) {
+                let (sx, cx) = pscm_core::Real::sin_cos(x);
+                *s = 0.5 * sx;
+                *co = 0.5 * cx;
+            }
+            black_box((&s, &co));
+        })
+    });
+    g.bench_function("batch", |b| {
+        b.iter(|| {
+            scaled_sin_cos(black_box(&x), 0.5, &mut s, &mut co);
+            black_box((&s, &co));
+        })
+    });
+    g.finish();
+}
+
 criterion_group!(
     benches,
     peak,
+    sin_cos,
     paper_setting,
     refinement_epoch,
     training_time_vs_n

@@ -3,8 +3,9 @@
 //! by randomised SVD. Applying a fitted map in batch is the same formula as
 //! [`pscm_core::FeatureMapRef::apply`], computed with faer's matrix product.
 
+use crate::fit::trig;
 use crate::linalg::rows::{CACHE_BYTES, Rows};
-use crate::linalg::{LinalgError, RsvdConfig, left_singular_vectors};
+use crate::linalg::{LinalgError, RsvdConfig, project_on_left_singular_vectors};
 use faer::{Mat, MatRef};
 use pscm_core::rng::standard_normal;
 use rand::SeedableRng;
@@ -237,13 +238,12 @@ impl FeatureMap {
             linear,
             orthogonal: cfg.orthogonal,
         };
-        // z(x) is recomputed on every pass of the randomised SVD unless it fits the cache.
+        // z(x) is recomputed on every pass of the randomised SVD unless it fits the cache; φ
+        // comes from its last pass.
         let (u, phi) = {
             let z = map.rff_rows(x).cached(CACHE_BYTES);
             let seed = cfg.seed ^ (stream << 32) ^ 0x5D;
-            let u = left_singular_vectors(&z, cfg.out_dim, cfg.rsvd, seed, what)?;
-            let phi = z.times(u.as_ref());
-            (u, phi)
+            project_on_left_singular_vectors(&z, cfg.out_dim, cfg.rsvd, seed, what)?
         };
         map.out_dim = u.ncols();
         map.proj = (0..u.nrows())
@@ -298,11 +298,11 @@ impl FeatureMap {
                 let row = &mut out[i * width..(i + 1) * width];
                 let (trig, lin) = row.split_at_mut(2 * nf);
                 let (cos_part, sin_part) = trig.split_at_mut(nf);
-                for j in 0..nf {
-                    let (sin, cos) = pscm_core::Real::sin_cos(u[(j, i)]);
-                    cos_part[j] = r * cos;
-                    sin_part[j] = r * sin;
-                }
+                let args = u
+                    .col(i)
+                    .try_as_col_major()
+                    .expect("a new matrix's columns are contiguous");
+                trig::scaled_sin_cos(args.as_slice(), r, sin_part, cos_part);
                 for (c, l) in lin.iter_mut().enumerate() {
                     *l = r_lin * x[(start + i, c)];
                 }

@@ -4,6 +4,7 @@
 //! - [`config`]: the hyper-parameters, checked once before any work;
 //! - [`windows`]: training windows (history, futures, shifts) and standardisation;
 //! - [`features`]: random Fourier feature maps compressed by randomised SVD;
+//! - [`trig`]: sine and cosine of many arguments at once, for the random features;
 //! - [`stage1`]: the per-sample conditional operators regressed on history;
 //! - [`linear`]: the linear path beside the state, fitted before the horizon predictor;
 //! - [`recursive`]: the linear path's recursive form, a one-step nonlinear ARX model rolled out;
@@ -16,5 +17,6 @@ pub mod linear;
 pub mod model;
 pub mod recursive;
 pub mod stage1;
+pub mod trig;
 pub mod two_stage;
 pub mod windows;
