@@ -2,8 +2,9 @@
 //!
 //! At each valid t (L ≤ t ≤ T−k−1) of every training trajectory: history
 //! h_t = [o_{t−L}..o_{t−1} ; a_{t−L}..a_{t−1}], future ō_t = [o_t..o_{t+k−1}],
-//! ā_t = [a_t..a_{t+k−1}], their shifts ō_{t+1}, ā_{t+1}, and the immediate o_t, a_t —
-//! all in standardised units.
+//! ā_t = [a_t..a_{t+k−1}], their shifts ō_{t+1}, ā_{t+1} (stored for each trajectory's last
+//! window only: the others are the next window's), and the immediate o_t, a_t — all in
+//! standardised units.
 
 use crate::data::Trajectory;
 use faer::Mat;
@@ -106,10 +107,14 @@ pub struct Windows {
     pub fut_obs: Mat<f64>,
     /// ā_t (`N × k·d_a`).
     pub fut_act: Mat<f64>,
-    /// ō_{t+1}.
-    pub fut_obs_next: Mat<f64>,
-    /// ā_{t+1}.
-    pub fut_act_next: Mat<f64>,
+    /// The row of each trajectory's last window, in row order. Every other window's shifted
+    /// futures ō_{t+1}, ā_{t+1} are the next row's ō, ā ([`Windows::shifted`]), so only
+    /// these rows store theirs.
+    pub last: Vec<usize>,
+    /// ō_{t+1} of the last windows (`|last| × k·d_o`).
+    pub last_fut_obs_next: Mat<f64>,
+    /// ā_{t+1} of the last windows (`|last| × k·d_a`).
+    pub last_fut_act_next: Mat<f64>,
     /// The window of each row: (trajectory, t).
     pub index: Vec<(usize, usize)>,
 }
@@ -148,10 +153,14 @@ impl Windows {
                 get(a, d_a, t - past + c / d_a, c % d_a)
             }
         });
-        let window = |which_obs: bool, shift: usize, width: usize| {
+        // Rows r of t + 1 is not the next row's t: each trajectory's last window.
+        let last: Vec<usize> = (0..n)
+            .filter(|&r| idx.get(r + 1) != Some(&(idx[r].0, idx[r].1 + 1)))
+            .collect();
+        let window_of = |rows: &[usize], which_obs: bool, shift: usize, width: usize| {
             let d = if which_obs { d_o } else { d_a };
-            Mat::from_fn(n, width * d, |r, c| {
-                let (i, t) = idx[r];
+            Mat::from_fn(rows.len(), width * d, |r, c| {
+                let (i, t) = idx[rows[r]];
                 let m = if which_obs {
                     &std_trajs[i].0
                 } else {
@@ -160,16 +169,41 @@ impl Windows {
                 get(m, d, t + shift + c / d, c % d)
             })
         };
+        let all: Vec<usize> = (0..n).collect();
+        let window = |which_obs: bool, width: usize| window_of(&all, which_obs, 0, width);
         Windows {
             hist,
-            obs: window(true, 0, 1),
-            act: window(false, 0, 1),
-            fut_obs: window(true, 0, k),
-            fut_act: window(false, 0, k),
-            fut_obs_next: window(true, 1, k),
-            fut_act_next: window(false, 1, k),
+            obs: window(true, 1),
+            act: window(false, 1),
+            fut_obs: window(true, k),
+            fut_act: window(false, k),
+            last_fut_obs_next: window_of(&last, true, 1, k),
+            last_fut_act_next: window_of(&last, false, 1, k),
+            last,
             index: idx,
         }
+    }
+
+    /// A per-window quantity of the shifted futures: row r is `this`'s row r + 1 (the next
+    /// window's, the same trajectory one step on), and the j-th last window's row is row j
+    /// of `of_last` (computed from [`Windows::last_fut_obs_next`] or
+    /// [`Windows::last_fut_act_next`]). For the features ψ(ō_{t+1}) this replaces a pass over
+    /// N windows by one over the trajectories' last windows.
+    pub fn shifted(&self, this: &Mat<f64>, of_last: &Mat<f64>) -> Mat<f64> {
+        assert_eq!(
+            of_last.nrows(),
+            self.last.len(),
+            "shifted: one row per last window"
+        );
+        let mut out = Mat::zeros(self.len(), this.ncols());
+        let mut last = self.last.iter().enumerate().peekable();
+        for r in 0..self.len() {
+            match last.next_if(|&(_, &row)| row == r) {
+                Some((j, _)) => out.row_mut(r).copy_from(of_last.row(j)),
+                None => out.row_mut(r).copy_from(this.row(r + 1)),
+            }
+        }
+        out
     }
 }
 
@@ -194,7 +228,43 @@ mod tests {
         assert_eq!(row(&w.obs, 1), vec![3.0]);
         assert_eq!(row(&w.act, 1), vec![103.0]);
         assert_eq!(row(&w.fut_obs, 0), vec![2.0, 3.0, 4.0]);
-        assert_eq!(row(&w.fut_act_next, 1), vec![104.0, 105.0, 106.0]);
-        assert_eq!(row(&w.fut_obs_next, 1), vec![4.0, 5.0, 6.0]);
+        assert_eq!(w.last, vec![1]);
+        assert_eq!(row(&w.last_fut_act_next, 0), vec![104.0, 105.0, 106.0]);
+        assert_eq!(row(&w.last_fut_obs_next, 0), vec![4.0, 5.0, 6.0]);
+        // The shifted futures of every window: the next row's, or the last window's own.
+        let next = w.shifted(&w.fut_obs, &w.last_fut_obs_next);
+        assert_eq!(row(&next, 0), vec![3.0, 4.0, 5.0]);
+        assert_eq!(row(&next, 1), vec![4.0, 5.0, 6.0]);
+    }
+
+    /// Two trajectories: the last window of each stores its own shift, the others take the
+    /// next row's, and the result is ō_{t+1} of every window.
+    #[test]
+    fn shifted_futures_are_the_next_windows_across_trajectories() {
+        let traj = |id: u64, len: usize, base: f64| Trajectory {
+            id,
+            obs: (0..len).map(|x| base + x as f64).collect(),
+            act: (0..len).map(|x| -(base + x as f64)).collect(),
+            first_line: 2,
+        };
+        let (a, b) = (traj(0, 8, 0.0), traj(1, 6, 50.0));
+        let std = Standardizer::fit(&[&a, &b], 1, 1, false);
+        let w = Windows::build(&[&a, &b], &std, 1, 2);
+        assert_eq!(w.len(), 5 + 3);
+        assert_eq!(w.last, vec![4, 7]);
+        let next_obs = w.shifted(&w.fut_obs, &w.last_fut_obs_next);
+        let next_act = w.shifted(&w.fut_act, &w.last_fut_act_next);
+        for r in 0..w.len() {
+            let (i, t) = w.index[r];
+            let (o, a) = if i == 0 {
+                (&a.obs, &a.act)
+            } else {
+                (&b.obs, &b.act)
+            };
+            for c in 0..2 {
+                assert_eq!(next_obs[(r, c)], o[t + 1 + c], "row {r}");
+                assert_eq!(next_act[(r, c)], a[t + 1 + c], "row {r}");
+            }
+        }
     }
 }

@@ -96,10 +96,41 @@ pub fn left_singular_vectors(
     seed: u64,
     what: &str,
 ) -> Result<Mat<f64>, LinalgError> {
+    Ok(range_finder(x, rank, cfg, seed, what, false)?.0)
+}
+
+/// [`left_singular_vectors`] `U` and the projected rows `X·U` (`N×rank`) together.
+///
+/// The last pass of the range finder computes `T = X·Q` chunk by chunk for `B·Bᵀ = TᵀT`; kept
+/// (`N×l` doubles, the order of the `N×rank` result), it gives `X·U = X·Q·E = T·E` without
+/// another pass over `x` — a pass that, for random features, recomputes every sine and
+/// cosine. `T·E` and `X·(Q·E)` agree to rounding.
+pub fn project_on_left_singular_vectors(
+    x: &Rows<'_>,
+    rank: usize,
+    cfg: RsvdConfig,
+    seed: u64,
+    what: &str,
+) -> Result<(Mat<f64>, Mat<f64>), LinalgError> {
+    let (u, projected) = range_finder(x, rank, cfg, seed, what, true)?;
+    let projected = projected.unwrap_or_else(|| x.times(u.as_ref()));
+    Ok((u, projected))
+}
+
+/// The randomised range finder of [`left_singular_vectors`]; with `project`, also `X·U` from
+/// the last pass ([`project_on_left_singular_vectors`]; `None` when `U` is exact, `dim ≤ l`).
+fn range_finder(
+    x: &Rows<'_>,
+    rank: usize,
+    cfg: RsvdConfig,
+    seed: u64,
+    what: &str,
+    project: bool,
+) -> Result<(Mat<f64>, Option<Mat<f64>>), LinalgError> {
     let rank = rank.min(x.dim);
     let l = rank + cfg.oversample;
     if x.dim <= l {
-        return top_eigenvectors(&gram(x), rank, what);
+        return Ok((top_eigenvectors(&gram(x), rank, what)?, None));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // Y = A·Ω = Σ_n x_n ω_nᵀ
@@ -123,17 +154,23 @@ pub fn left_singular_vectors(
         );
         q = orthonormal(&y);
     }
-    // B·Bᵀ = Σ_chunks (X·Q)ᵀ(X·Q)
+    // B·Bᵀ = Σ_chunks TᵀT, T = X·Q (kept with `project`)
     let mut bbt = Mat::<f64>::zeros(l, l);
+    let mut t_all = project.then(|| Mat::<f64>::zeros(x.len, l));
     x.map_chunks(
         |_, c| {
             let t = c * &q;
-            t.transpose() * &t
+            (t.transpose() * &t, t)
         },
-        |_, part| bbt += part,
+        |start, (part, t)| {
+            bbt += part;
+            if let Some(all) = t_all.as_mut() {
+                all.as_mut().subrows_mut(start, t.nrows()).copy_from(&t);
+            }
+        },
     );
     let e = top_eigenvectors(&bbt, rank, what)?;
-    Ok(&q * &e)
+    Ok((&q * &e, t_all.map(|t| &t * &e)))
 }
 
 /// Ridge regression without intercept, `W = (XᵀX + λI)⁻¹XᵀY` (λ not scaled by N), as a
@@ -205,6 +242,21 @@ mod tests {
         let proj = &x * &u * u.transpose();
         let err = (&proj - &x).norm_l2() / x.norm_l2();
         assert!(err < 1e-8, "relative residual {err}");
+        // The projection from the last pass is X·U to rounding, on any thread count.
+        let cfg = RsvdConfig {
+            oversample: 5,
+            power_iters: 2,
+        };
+        let (u2, xu) = project_on_left_singular_vectors(&rows, 3, cfg, 3, "test").unwrap();
+        assert_eq!(u2, u);
+        let direct = &x * &u;
+        assert!((&xu - &direct).norm_l2() < 1e-12 * direct.norm_l2());
+        let xu3 = crate::parallel::with_jobs(3, || {
+            project_on_left_singular_vectors(&rows, 3, cfg, 3, "test")
+                .unwrap()
+                .1
+        });
+        assert_eq!(xu3, xu);
         // Orthonormal columns.
         let utu = u.transpose() * &u;
         for i in 0..3 {
