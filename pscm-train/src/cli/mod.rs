@@ -49,7 +49,9 @@ pub(crate) use {out, outln};
 /// The trajectory file of a command.
 #[derive(Args)]
 pub struct DataArgs {
-    /// Trajectory CSV: header `traj,obs_0..,act_0..`, one row per step.
+    /// Trajectory CSV: header `traj,obs_0..,act_0..`, one row per step. Or the shards of
+    /// one dataset: a directory of CSVs (in name order) or files joined by commas
+    /// (`a.csv,b.csv`), the same header in each and every trajectory id in one file only.
     #[arg(long)]
     pub data: PathBuf,
 }

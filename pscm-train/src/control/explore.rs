@@ -190,6 +190,7 @@ pub fn collect(
             d_o,
             d_a,
             trajectories,
+            shards: Vec::new(),
         },
         returns,
         terminated,

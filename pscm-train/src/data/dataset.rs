@@ -19,6 +19,55 @@ pub struct Dataset {
     pub d_a: usize,
     /// The trajectories in file order.
     pub trajectories: Vec<Trajectory>,
+    /// The files of a dataset read from several ([`Dataset::load`]): each one's path and its
+    /// number of trajectories, which follow one another in `trajectories`. Empty for one
+    /// file (or none: generated data), which `source` then names.
+    pub shards: Vec<(String, usize)>,
+}
+
+/// The files `--data` names: a directory's `.csv` files in name order, the parts of a
+/// comma-joined list (each itself a file or a directory), or the one file.
+fn shard_files(path: &Path) -> Result<Vec<std::path::PathBuf>, DataError> {
+    if path.is_dir() {
+        let entries = std::fs::read_dir(path).map_err(|source| DataError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut files = Vec::new();
+        for entry in entries {
+            let entry = entry.map_err(|source| DataError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            let file = entry.path();
+            let csv = file
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("csv"));
+            if csv && !file.is_dir() {
+                files.push(file);
+            }
+        }
+        files.sort();
+        if files.is_empty() {
+            return Err(DataError::NoShards {
+                path: path.to_path_buf(),
+            });
+        }
+        return Ok(files);
+    }
+    let text = path.to_string_lossy();
+    if path.exists() || !text.contains(',') {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut files = Vec::new();
+    for part in text.split(',') {
+        let part = Path::new(part.trim());
+        if part.as_os_str().is_empty() {
+            continue;
+        }
+        files.extend(shard_files(part)?);
+    }
+    Ok(files)
 }
 
 /// Parses the header; returns (d_o, d_a).
@@ -87,8 +136,94 @@ impl Dataset {
         s
     }
 
-    /// Reads and validates a trajectory CSV.
+    /// Reads and validates a trajectory CSV, or the shards of one dataset: a directory (its
+    /// `.csv` files in name order) or files joined by commas (`a.csv,b.csv`; a path that
+    /// exists is taken whole, commas and all). Shards are merged in that order
+    /// ([`Dataset::merge`]), so a fit on them is the fit on one file holding their rows one
+    /// after the other, to the bit.
     pub fn load(path: &Path) -> Result<Dataset, DataError> {
+        let files = shard_files(path)?;
+        match files.as_slice() {
+            [one] => Self::load_file(one),
+            _ => Self::merge(
+                files
+                    .iter()
+                    .map(|f| Self::load_file(f))
+                    .collect::<Result<_, _>>()?,
+            ),
+        }
+    }
+
+    /// Concatenates datasets of the same dimensions, in order: the trajectories of each after
+    /// those of the one before. Errors when the dimensions differ or an id repeats (naming
+    /// both files and lines).
+    pub fn merge(parts: Vec<Dataset>) -> Result<Dataset, DataError> {
+        let mut parts = parts.into_iter();
+        let Some(first) = parts.next() else {
+            return Err(DataError::NoShards {
+                path: std::path::PathBuf::from(""),
+            });
+        };
+        let mut seen: std::collections::BTreeMap<u64, (usize, u64)> =
+            std::collections::BTreeMap::new();
+        let mut merged = Dataset {
+            source: String::new(),
+            d_o: first.d_o,
+            d_a: first.d_a,
+            trajectories: Vec::new(),
+            shards: Vec::new(),
+        };
+        for part in std::iter::once(first).chain(parts) {
+            if (part.d_o, part.d_a) != (merged.d_o, merged.d_a) {
+                return Err(DataError::DimensionMismatch {
+                    what: format!("{} and {}", merged.shards[0].0, part.source),
+                    a_o: merged.d_o,
+                    a_a: merged.d_a,
+                    b_o: part.d_o,
+                    b_a: part.d_a,
+                });
+            }
+            for t in &part.trajectories {
+                if let Some(&(shard, first_line)) = seen.get(&t.id) {
+                    return Err(DataError::DuplicateId {
+                        path: part.source.clone().into(),
+                        line: t.first_line,
+                        id: t.id,
+                        first_path: merged.shards[shard].0.clone(),
+                        first_line,
+                    });
+                }
+                seen.insert(t.id, (merged.shards.len(), t.first_line));
+            }
+            merged.shards.push((part.source, part.trajectories.len()));
+            merged.trajectories.extend(part.trajectories);
+        }
+        merged.source = merged
+            .shards
+            .iter()
+            .map(|(p, _)| p.as_str())
+            .collect::<Vec<_>>()
+            .join(",");
+        Ok(merged)
+    }
+
+    /// The file trajectory `id` was read from (`source` for a dataset of one file).
+    pub fn file_of(&self, id: u64) -> &str {
+        let Some(index) = self.trajectories.iter().position(|t| t.id == id) else {
+            return &self.source;
+        };
+        let mut end = 0;
+        for (path, count) in &self.shards {
+            end += count;
+            if index < end {
+                return path;
+            }
+        }
+        &self.source
+    }
+
+    /// Reads and validates one trajectory CSV.
+    fn load_file(path: &Path) -> Result<Dataset, DataError> {
         let file = std::fs::File::open(path).map_err(|source| DataError::Io {
             path: path.to_path_buf(),
             source,
@@ -230,6 +365,7 @@ impl Dataset {
             d_o,
             d_a,
             trajectories,
+            shards: Vec::new(),
         })
     }
 
@@ -327,7 +463,7 @@ impl Dataset {
             let len = t.len(self.d_o);
             if len < needed {
                 return Err(DataError::TooShort {
-                    path: self.source.clone(),
+                    path: self.file_of(t.id).to_string(),
                     line: t.first_line,
                     id: t.id,
                     len,
@@ -491,5 +627,89 @@ mod tests {
             let f = write(&text);
             let _ = Dataset::load(f.path());
         }
+    }
+
+    /// Shards: a directory (name order) and a comma-joined list give the trajectories of one
+    /// file holding the same rows one after the other, and so the same fit, to the bit;
+    /// errors name the file and line.
+    #[test]
+    fn shards_merge_into_the_single_files_dataset_and_fit() {
+        use crate::data::synth::{SynthConfig, generate};
+        let whole = generate(&SynthConfig {
+            trajectories: 6,
+            steps: 80,
+            ..SynthConfig::default()
+        });
+        let part = |ids: std::ops::Range<usize>| Dataset {
+            trajectories: whole.trajectories[ids].to_vec(),
+            shards: Vec::new(),
+            ..whole.clone()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = |name: &str| dir.path().join(name);
+        std::fs::write(path("all.csv.txt"), whole.to_csv()).unwrap();
+        std::fs::create_dir(path("shards")).unwrap();
+        std::fs::write(path("shards/b.csv"), part(2..6).to_csv()).unwrap();
+        std::fs::write(path("shards/a.csv"), part(0..2).to_csv()).unwrap();
+        std::fs::write(path("shards/notes.txt"), "not a shard").unwrap();
+        let single = Dataset::load(&path("all.csv.txt")).unwrap();
+        let from_dir = Dataset::load(&path("shards")).unwrap();
+        let list = format!(
+            "{},{}",
+            path("shards/a.csv").display(),
+            path("shards/b.csv").display()
+        );
+        let from_list = Dataset::load(Path::new(&list)).unwrap();
+        let rows = |d: &Dataset| {
+            d.trajectories
+                .iter()
+                .map(|t| (t.id, t.obs.clone(), t.act.clone()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(rows(&from_dir), rows(&single));
+        assert_eq!(rows(&from_list), rows(&single));
+        assert_eq!(from_dir.shards.len(), 2);
+        assert!(from_dir.file_of(1).ends_with("a.csv") && from_dir.file_of(5).ends_with("b.csv"));
+        assert_eq!(from_dir.source, list);
+        let fit = |d: &Dataset| {
+            let train = d.select("0-5").unwrap();
+            let cfg = crate::fit::config::Config {
+                num_freqs: 30,
+                p: 4,
+                ..Default::default()
+            };
+            let m = crate::fit::two_stage::fit(&train, 1, 1, &cfg, &|_| {}).unwrap();
+            serde_json::to_string(&m).unwrap()
+        };
+        assert_eq!(fit(&from_dir), fit(&single));
+        // A short trajectory is reported in its own file, on its own line.
+        let e = from_dir
+            .check_min_len(&from_dir.select("4").unwrap(), 1000, "a test")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("b.csv:") && e.contains("trajectory 4"), "{e}");
+        // An id in two shards; two shards of different dimensions; a directory without CSVs.
+        std::fs::write(path("shards/c.csv"), part(1..2).to_csv()).unwrap();
+        let e = Dataset::load(&path("shards")).unwrap_err().to_string();
+        assert!(
+            e.contains("c.csv:2: trajectory 1 is also in") && e.contains("a.csv (line"),
+            "{e}"
+        );
+        std::fs::write(path("shards/c.csv"), "traj,obs_0,obs_1,act_0\n9,1,2,3\n").unwrap();
+        let e = Dataset::load(&path("shards")).unwrap_err().to_string();
+        assert!(
+            e.contains("dimensions differ: d_o=1, d_a=1 versus d_o=2, d_a=1"),
+            "{e}"
+        );
+        std::fs::create_dir(path("empty")).unwrap();
+        let e = Dataset::load(&path("empty")).unwrap_err().to_string();
+        assert!(e.contains("holds no `.csv` file"), "{e}");
+        let missing = format!(
+            "{},{}",
+            path("shards/a.csv").display(),
+            path("nope.csv").display()
+        );
+        let e = Dataset::load(Path::new(&missing)).unwrap_err().to_string();
+        assert!(e.contains("nope.csv: cannot read"), "{e}");
     }
 }

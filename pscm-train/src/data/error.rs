@@ -150,4 +150,28 @@ pub enum DataError {
         /// Second file's d_a.
         b_a: usize,
     },
+    /// Two shards of one dataset hold the same trajectory id.
+    #[error(
+        "{path}:{line}: trajectory {id} is also in {first_path} (line {first_line}); the ids of the files given together must be distinct"
+    )]
+    DuplicateId {
+        /// The later file.
+        path: PathBuf,
+        /// Where the id starts in it.
+        line: u64,
+        /// The trajectory id.
+        id: u64,
+        /// The earlier file.
+        first_path: String,
+        /// Where the id starts there.
+        first_line: u64,
+    },
+    /// A directory given as data holds no `.csv` file.
+    #[error(
+        "{path}: the directory holds no `.csv` file; give a trajectory CSV, a directory of them, or files joined by commas"
+    )]
+    NoShards {
+        /// The directory.
+        path: PathBuf,
+    },
 }

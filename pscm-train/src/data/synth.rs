@@ -111,6 +111,7 @@ pub fn generate(cfg: &SynthConfig) -> Dataset {
         d_o: 1,
         d_a: 1,
         trajectories,
+        shards: Vec::new(),
     }
 }
 
