@@ -5,7 +5,8 @@
 //! criterion's `elem/s` is training steps per second and linear scaling shows as a constant.
 //! Also the paper's setting at D = 5000, for the comparison with the authors' code, on every
 //! core and on one (`joint_jobs1`), and one refinement epoch on 1 and 2 threads (the model is
-//! the same bits on both).
+//! the same bits on both), and the random features' sine and cosine (`sin_cos`: libm's pair
+//! against `fit::trig`'s blocks).
 //!
 //! `cargo bench -p pscm-train --bench train`
 
