@@ -7,9 +7,11 @@ use super::{
 };
 use anyhow::Result;
 use clap::Args;
+use indicatif::HumanCount;
 use pscm_train::eval::protocol::{Protocol, test_variance};
 use pscm_train::eval::report::{ModelScore, Report};
 use pscm_train::fit::config::Preset;
+use pscm_train::linalg::rows::with_row_progress;
 use pscm_train::output::{check_out_files, write_dir};
 use pscm_train::tune::restarts;
 use std::path::PathBuf;
@@ -90,6 +92,8 @@ pub fn run(a: TrainArgs) -> Result<()> {
         None => a.progress.spinner(),
     };
     let start = Instant::now();
+    // The stage, and while the fit streams its windows the throughput of its passes.
+    let stage = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
     let show = |p: restarts::Progress<'_>| {
         if let (
             Some(n),
@@ -100,9 +104,26 @@ pub fn run(a: TrainArgs) -> Result<()> {
         {
             bar.set_position((restart * n + iteration) as u64);
         }
-        bar.set_message(p.to_string());
+        let message = p.to_string();
+        bar.set_message(message.clone());
+        *stage.borrow_mut() = message;
     };
-    let fits = restarts::fit_all(&train_set, &val_refs, ds.d_o, ds.d_a, &cfg, restarts, &show)?;
+    let throughput = {
+        let (bar, stage, streamed) = (bar.clone(), stage.clone(), std::cell::Cell::new(0u64));
+        move |rows: usize| {
+            streamed.set(streamed.get() + rows as u64);
+            let rate = streamed.get() as f64 / start.elapsed().as_secs_f64().max(1e-3);
+            bar.set_message(format!(
+                "{} · {} window rows through the passes, {}/s",
+                stage.borrow(),
+                HumanCount(streamed.get()),
+                HumanCount(rate as u64)
+            ));
+        }
+    };
+    let fits = with_row_progress(throughput, || {
+        restarts::fit_all(&train_set, &val_refs, ds.d_o, ds.d_a, &cfg, restarts, &show)
+    })?;
     let chosen = restarts::choose(fits, &train_set, &val_refs, cfg.refine.as_ref(), &show)?;
     bar.finish_and_clear();
     let mut files = model_files(&chosen.model)?;

@@ -20,6 +20,40 @@ pub const CACHE_BYTES: usize = 64 << 20;
 /// Rows per chunk.
 pub const CHUNK: usize = 256;
 
+/// A [`with_row_progress`] hook.
+type RowHook = std::rc::Rc<dyn Fn(usize)>;
+
+thread_local! {
+    /// What [`with_row_progress`] set on this thread: told the rows of each chunk combined.
+    static ROW_PROGRESS: std::cell::RefCell<Option<RowHook>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `body` with `report(rows)` called on this thread each time a pass over [`Rows`]
+/// started on it has combined a chunk (`rows` its row count), so that a long fit can show how
+/// fast its passes go. Passes run on other threads (a trial of `tune`) report nothing.
+pub fn with_row_progress<R>(report: impl Fn(usize) + 'static, body: impl FnOnce() -> R) -> R {
+    let before = ROW_PROGRESS.with(|p| p.replace(Some(std::rc::Rc::new(report))));
+    // Restored on unwind too.
+    struct Restore(Option<RowHook>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            ROW_PROGRESS.with(|p| *p.borrow_mut() = self.0.take());
+        }
+    }
+    let _restore = Restore(before);
+    body()
+}
+
+/// Tells this thread's [`with_row_progress`] hook, if any, that `rows` rows were combined.
+fn report_rows(rows: usize) {
+    // Cloned out first: the hook may itself stream rows without a double borrow.
+    let hook = ROW_PROGRESS.with(|p| p.borrow().clone());
+    if let Some(hook) = hook {
+        hook(rows);
+    }
+}
+
 type Fill<'a> = Box<dyn Fn(usize, usize, &mut [f64]) + Sync + 'a>;
 
 /// Where the rows come from: a recipe, a matrix already in memory (viewed, never copied), or
@@ -134,7 +168,10 @@ impl<'a> Rows<'a> {
                 let (start, count) = self.span(i);
                 work(start, chunk(self, start, count, buf), input)
             },
-            |i, r| combine(i * CHUNK, r),
+            |i, r| {
+                combine(i * CHUNK, r);
+                report_rows(self.span(i).1);
+            },
         );
     }
 
@@ -163,7 +200,10 @@ impl<'a> Rows<'a> {
                 let a = chunk(self, start, count, &mut bufs.0);
                 work(start, a, chunk(other, start, count, &mut bufs.1))
             },
-            |i, r| combine(i * CHUNK, r),
+            |i, r| {
+                combine(i * CHUNK, r);
+                report_rows(self.span(i).1);
+            },
         );
     }
 
@@ -209,7 +249,7 @@ impl<'a> Rows<'a> {
                     }
                 }
             },
-            |_, ()| {},
+            |i, ()| report_rows(self.span(i).1),
         );
         v
     }
@@ -257,5 +297,35 @@ pub fn kron_into(a: &[f64], b: &[f64], out: &mut [f64]) {
         for (j, &bj) in b.iter().enumerate() {
             out[i * b.len() + j] = ai * bj;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every combined chunk reports its rows to the hook of the thread that started the pass,
+    /// on any number of threads; outside the hook nothing is counted.
+    #[test]
+    fn a_pass_reports_its_rows_to_the_hook() {
+        let rows = Rows::from_fn(3, 700, |t, out| out.fill(t as f64));
+        let seen = std::rc::Rc::new(std::cell::Cell::new(0usize));
+        let count = seen.clone();
+        let total = with_row_progress(
+            move |n| count.set(count.get() + n),
+            || {
+                crate::parallel::with_jobs(3, || {
+                    let mut total = 0.0;
+                    rows.map_chunks(|_, c| c.col(0).sum(), |_, s| total += s);
+                    total
+                })
+            },
+        );
+        assert_eq!(total, (0..700).sum::<usize>() as f64);
+        assert_eq!(seen.get(), 700);
+        rows.map_chunks(|_, _| (), |_, ()| {});
+        assert_eq!(seen.get(), 700);
+        let v = with_row_progress(|n| assert!(n <= CHUNK), || rows.collect_row_major());
+        assert_eq!(v.len(), 2100);
     }
 }
