@@ -30,7 +30,7 @@ use crate::data::{Trajectory, observation_range};
 use crate::fit::features::{FeatureMap, bandwidth, frequencies};
 use crate::fit::linear::{Shape, Standardise, regressors};
 use crate::linalg::rows::Rows;
-use crate::linalg::{LinalgError, normal_equations, solve_ridge};
+use crate::linalg::{LinalgError, RidgeSystem};
 use faer::Mat;
 use pscm_core::linear::{LinearRef, PathUnits, StepForm};
 use pscm_core::rng::standard_normal;
@@ -257,15 +257,16 @@ impl<'s> Design<'s> {
         form.rewrite(d_o, self.s.d_a, lags, r);
     }
 
-    /// `Σ xxᵀ` and `Σ x yᵀ` over the rows `range` (and, for σ > 0, their noisy copies)
-    /// through `map`, the regressors in `form`.
-    fn gram(
+    /// The ridge system ([`RidgeSystem`]: `Σ xxᵀ` and `Σ x yᵀ`, or with fewer rows than
+    /// columns its dual) over the rows `range` (and, for σ > 0, their noisy copies) through
+    /// `map`, the regressors in `form`.
+    fn system(
         &self,
         map: &FeatureMap,
         form: StepForm,
         range: std::ops::Range<usize>,
         sigma: f64,
-    ) -> (Mat<f64>, Mat<f64>) {
+    ) -> RidgeSystem {
         let (width, d_o, n) = (self.width(), self.s.d_o, self.r.ncols());
         let copies = if sigma > 0.0 { 2 } else { 1 };
         let len = range.len();
@@ -283,7 +284,7 @@ impl<'s> Design<'s> {
             let mut r = vec![0.0; n];
             row_of(j, &mut r, out);
         });
-        normal_equations(&x, &t)
+        RidgeSystem::build(&x, &t)
     }
 
     /// The path of the solution `theta` (weights scaled back to `Δz`'s units; the oldest
@@ -358,7 +359,7 @@ pub fn fit(
         bandwidth_scale: s.bandwidth_scale.unwrap_or(1.0),
     };
     let chosen = if can_score {
-        // (error, choice) of the best so far; each form and σ costs one Gram.
+        // (error, choice) of the best so far; each form and σ costs one ridge system.
         let mut best = (f64::INFINITY, given);
         let score = |best: &mut (f64, Choice),
                      form: StepForm,
@@ -366,9 +367,9 @@ pub fn fit(
                      lambdas: &[f64]|
          -> Result<(), LinalgError> {
             let map = design.map(form, given.bandwidth_scale);
-            let (g, b) = design.gram(&map, form, 0..split, sigma);
+            let system = design.system(&map, form, 0..split, sigma);
             for &lambda in lambdas {
-                let theta = solve_ridge(g.clone(), b.clone(), lambda, "recursive path")?;
+                let theta = system.solve(lambda, "recursive path")?;
                 let c = Choice {
                     form,
                     lambda,
@@ -404,8 +405,9 @@ pub fn fit(
         given
     };
     let map = design.map(chosen.form, chosen.bandwidth_scale);
-    let (g, b) = design.gram(&map, chosen.form, 0..design.rows.len(), chosen.noise);
-    let theta = solve_ridge(g, b, chosen.lambda, "recursive path")?;
+    let theta = design
+        .system(&map, chosen.form, 0..design.rows.len(), chosen.noise)
+        .solve(chosen.lambda, "recursive path")?;
     Ok(design.assemble(&theta, &map, chosen))
 }
 
@@ -419,12 +421,11 @@ fn features(map: &FeatureMap, r: &[f64], out: &mut [f64]) {
         .map(|c| (r[c] - map.offset[c]) * map.inv_scale[c])
         .collect();
     let scale = 1.0 / (nf.max(1) as f64).sqrt();
-    for j in 0..nf {
-        let u: f64 = (0..n).map(|c| s[c] * map.freqs[j * n + c]).sum();
-        let (sin, cos) = u.sin_cos();
-        out[j] = cos * scale;
-        out[nf + j] = sin * scale;
-    }
+    let u: Vec<f64> = (0..nf)
+        .map(|j| (0..n).map(|c| s[c] * map.freqs[j * n + c]).sum())
+        .collect();
+    let (cos, rest) = out.split_at_mut(nf);
+    crate::fit::trig::scaled_sin_cos(&u, scale, &mut rest[..nf], cos);
     for c in 0..n {
         out[2 * nf + c] = if map.inv_scale[c] == 0.0 { 0.0 } else { r[c] };
     }

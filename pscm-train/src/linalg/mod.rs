@@ -199,6 +199,64 @@ pub fn solve_ridge(
     Ok(llt.solve(&r))
 }
 
+/// The sums of a ridge regression `Y ≈ X·W`, kept in whichever form is smaller, for solving at
+/// several λ: the primal `(XᵀX + λI)⁻¹XᵀY` (a `dim×dim` system) or, with fewer rows than
+/// columns, the dual `Xᵀ(XXᵀ + λI)⁻¹Y` (an `N×N` system; the same `W` for every λ > 0 by
+/// the push-through identity, to rounding). With N rows of `dim` columns the primal costs
+/// `N·dim²` to build and `dim³/3` per λ; the dual `N²·dim` and `N³/3` — for the recursive
+/// path on the paper's data (N ≈ 1,900 rows, dim ≈ 4,000) a tenth of the work.
+pub enum RidgeSystem {
+    /// `XᵀX` and `XᵀY`.
+    Primal {
+        /// `XᵀX`.
+        g: Mat<f64>,
+        /// `XᵀY`.
+        b: Mat<f64>,
+    },
+    /// `X`, `XXᵀ` and `Y`.
+    Dual {
+        /// The rows, stored (`N×dim`).
+        x: Mat<f64>,
+        /// `XXᵀ` (`N×N`).
+        k: Mat<f64>,
+        /// The targets (`N×m`).
+        y: Mat<f64>,
+    },
+}
+
+impl RidgeSystem {
+    /// The system of `Y ≈ X·W` in the smaller form (dual when `N < dim`). Its sums are
+    /// combined in chunk order, so the same bits on any number of threads.
+    pub fn build(x: &Rows<'_>, y: &Rows<'_>) -> Self {
+        assert_eq!(x.len, y.len, "ridge system: row counts differ");
+        if x.len >= x.dim {
+            let (g, b) = normal_equations(x, y);
+            return RidgeSystem::Primal { g, b };
+        }
+        let x = x.collect();
+        let y = y.collect();
+        // XXᵀ by blocks of rows: K[block, :] = X_block·Xᵀ.
+        let mut k = Mat::<f64>::zeros(x.nrows(), x.nrows());
+        let xt = x.transpose();
+        Rows::of(&x).map_chunks(
+            |_, c| c * xt,
+            |start, part| k.as_mut().subrows_mut(start, part.nrows()).copy_from(&part),
+        );
+        RidgeSystem::Dual { x, k, y }
+    }
+
+    /// `W` at `lambda` (λ not scaled by N), by Cholesky.
+    pub fn solve(&self, lambda: f64, what: &str) -> Result<Mat<f64>, LinalgError> {
+        match self {
+            RidgeSystem::Primal { g, b } => solve_ridge(g.clone(), b.clone(), lambda, what),
+            RidgeSystem::Dual { x, k, y } => {
+                let alpha = solve_ridge(k.clone(), y.clone(), lambda, what)?;
+                Ok(x.transpose() * alpha)
+            }
+        }
+    }
+}
+
 /// `Wᵀx` for one sample.
 pub fn apply_t(w: MatRef<'_, f64>, x: &[f64], out: &mut [f64]) {
     out.iter_mut().for_each(|o| *o = 0.0);
@@ -264,6 +322,37 @@ mod tests {
                 assert!((utu[(i, j)] - if i == j { 1.0 } else { 0.0 }).abs() < 1e-10);
             }
         }
+    }
+
+    /// The dual form (fewer rows than columns) gives the primal's solution to rounding, at
+    /// every λ, and the same bits on any number of threads.
+    #[test]
+    fn the_dual_ridge_system_solves_the_primal_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let x = Mat::<f64>::from_fn(300, 520, |_, _| StandardNormal.sample(&mut rng));
+        let y = Mat::<f64>::from_fn(300, 2, |_, _| StandardNormal.sample(&mut rng));
+        let dual = RidgeSystem::build(&Rows::of(&x), &Rows::of(&y));
+        assert!(matches!(dual, RidgeSystem::Dual { .. }));
+        let (g, b) = normal_equations(&Rows::of(&x), &Rows::of(&y));
+        for lambda in [1e-3, 1.0, 30.0] {
+            let primal = solve_ridge(g.clone(), b.clone(), lambda, "t").unwrap();
+            let w = dual.solve(lambda, "t").unwrap();
+            let err = (&w - &primal).norm_l2() / primal.norm_l2();
+            assert!(err < 1e-9, "λ = {lambda}: {err}");
+        }
+        let three = crate::parallel::with_jobs(3, || {
+            RidgeSystem::build(&Rows::of(&x), &Rows::of(&y))
+                .solve(1.0, "t")
+                .unwrap()
+        });
+        assert_eq!(three, dual.solve(1.0, "t").unwrap());
+        // More rows than columns: the primal form.
+        let tall = Mat::<f64>::from_fn(600, 520, |i, j| ((i * 31 + j * 7) % 11) as f64);
+        let tall_y = Mat::<f64>::from_fn(600, 2, |i, _| i as f64);
+        assert!(matches!(
+            RidgeSystem::build(&Rows::of(&tall), &Rows::of(&tall_y)),
+            RidgeSystem::Primal { .. }
+        ));
     }
 
     #[test]
