@@ -290,19 +290,28 @@ impl<'a> MapView<'a> {
         self.freqs.len() / self.d.max(1)
     }
 
+    /// `(sin u_j, cos u_j)` of every frequency, `u_j = ω_jᵀs`, in [`crate::fit::trig`]'s
+    /// blocks.
+    fn sin_cos(&self, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let u: Vec<f64> = self
+            .freqs
+            .chunks_exact(self.d.max(1))
+            .map(|row| row.iter().zip(s).fold(0.0, |acc, (&w, &x)| acc + x * w))
+            .collect();
+        let (mut sin, mut cos) = (vec![0.0; u.len()], vec![0.0; u.len()]);
+        crate::fit::trig::scaled_sin_cos(&u, 1.0, &mut sin, &mut cos);
+        (sin, cos)
+    }
+
     /// `out = φ(s) = D^{−1/2}·Σ_j (cos(u_j)·U[j, :] + sin(u_j)·U[D+j, :])`, `u_j = ω_jᵀs`,
     /// for a standardised input `s` (the core's map, in the same order of operations).
     pub(super) fn forward(&self, s: &[f64], out: &mut [f64]) {
         let nf = self.num_freqs();
         let r = 1.0 / (nf as f64).sqrt();
         out.iter_mut().for_each(|x| *x = 0.0);
+        let (sines, cosines) = self.sin_cos(s);
         for j in 0..nf {
-            let u: f64 = self.freqs[j * self.d..(j + 1) * self.d]
-                .iter()
-                .zip(s)
-                .fold(0.0, |acc, (&w, &x)| acc + x * w);
-            let (sin, cos) = u.sin_cos();
-            let (a, b) = (cos * r, sin * r);
+            let (a, b) = (cosines[j] * r, sines[j] * r);
             let uc = &self.proj[j * self.p..(j + 1) * self.p];
             let us = &self.proj[(nf + j) * self.p..(nf + j + 1) * self.p];
             for (o, (&wc, &ws)) in out.iter_mut().zip(uc.iter().zip(us)) {
@@ -318,10 +327,9 @@ impl<'a> MapView<'a> {
     pub(super) fn backward(&self, s: &[f64], g: &[f64], g_freqs: &mut [f64], g_proj: &mut [f64]) {
         let nf = self.num_freqs();
         let r = 1.0 / (nf as f64).sqrt();
+        let (sines, cosines) = self.sin_cos(s);
         for j in 0..nf {
-            let row = &self.freqs[j * self.d..(j + 1) * self.d];
-            let u: f64 = row.iter().zip(s).fold(0.0, |acc, (&w, &x)| acc + x * w);
-            let (sin, cos) = u.sin_cos();
+            let (sin, cos) = (sines[j], cosines[j]);
             let (a, b) = (cos * r, sin * r);
             let (gc, gs) = g_proj.split_at_mut(nf * self.p);
             for (c, &gi) in g.iter().enumerate() {
