@@ -4,7 +4,7 @@
 //! pass that cannot keep the features in memory: 5 maps × D × N pairs, the largest share of
 //! its time when libm's `sincos` (musl's, one branchy call per pair) computed them. Here a
 //! slice of arguments is reduced and evaluated without calls or data-dependent branches in
-//! the common case, which the compiler keeps in registers and partly vectorises:
+//! the common case, in blocks the compiler vectorises (two lanes on the x86-64 baseline):
 //!
 //! - reduction: `k = round(x·2/π)` by the `1.5·2⁵²` trick (plain additions round to nearest),
 //!   `r = x − k·C₁ − k·C₂ − k·C₃` with π/2 = C₁ + C₂ + C₃ split Cody–Waite style (C₁ and C₂ of
@@ -13,7 +13,7 @@
 //!   `cos` summed as `w + ((1 − w) − r²/2 + r⁴·P(r²))`, `w = 1 − r²/2`, as musl does;
 //! - quadrant: k mod 4 swaps and negates the pair.
 //!
-//! |x| beyond [`REDUCED_MAX`] (or non-finite) takes libm's `sincos`, whose reduction is
+//! |x| beyond [`REDUCED_MAX`], ±0 and non-finite x take libm's `sincos`, whose reduction is
 //! exact at any size. The pair is within a few units in the last place of libm's (the test
 //! measures it); the core keeps libm's (device features are computed there, not here).
 
@@ -29,7 +29,8 @@ pub const REDUCED_MAX: f64 = 524_288.0;
 const TWO_OVER_PI: f64 = core::f64::consts::FRAC_2_PI;
 /// 1.5·2⁵²: adding and subtracting it rounds a double of magnitude < 2⁵¹ to an integer.
 const ROUNDER: f64 = 6_755_399_441_055_744.0;
-/// π/2 in three parts (musl's `pio2_1`, `pio2_2`, `pio2_3`: 33, 33 and 53 bits).
+/// π/2 in three parts (musl's `pio2_1`, `pio2_2`, `pio2_3`, 33 significant bits each; the
+/// tail beyond them, ~8.5·10⁻³², is left out: an error of |k|·8.5·10⁻³² in r).
 const C1: f64 = 1.570_796_326_734_125_614_17e+00;
 const C2: f64 = 6.077_100_506_303_965_976_60e-11;
 const C3: f64 = 2.022_266_248_711_166_455_80e-21;
