@@ -67,6 +67,11 @@ fn shard_files(path: &Path) -> Result<Vec<std::path::PathBuf>, DataError> {
         }
         files.extend(shard_files(part)?);
     }
+    if files.is_empty() {
+        return Err(DataError::NoShards {
+            path: path.to_path_buf(),
+        });
+    }
     Ok(files)
 }
 
@@ -703,7 +708,9 @@ mod tests {
         );
         std::fs::create_dir(path("empty")).unwrap();
         let e = Dataset::load(&path("empty")).unwrap_err().to_string();
-        assert!(e.contains("holds no `.csv` file"), "{e}");
+        assert!(e.contains("names no trajectory file"), "{e}");
+        let e = Dataset::load(Path::new(" , ")).unwrap_err().to_string();
+        assert!(e.contains("` , ` names no trajectory file"), "{e}");
         let missing = format!(
             "{},{}",
             path("shards/a.csv").display(),

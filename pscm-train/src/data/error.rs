@@ -166,12 +166,12 @@ pub enum DataError {
         /// Where the id starts there.
         first_line: u64,
     },
-    /// A directory given as data holds no `.csv` file.
+    /// A directory or a comma-joined list given as data names no `.csv` file.
     #[error(
-        "{path}: the directory holds no `.csv` file; give a trajectory CSV, a directory of them, or files joined by commas"
+        "`{path}` names no trajectory file; give a trajectory CSV, a directory of them, or files joined by commas"
     )]
     NoShards {
-        /// The directory.
+        /// The directory or list.
         path: PathBuf,
     },
 }
