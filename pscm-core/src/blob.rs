@@ -46,7 +46,7 @@ pub const ENVIRONMENT_VERSION: u16 = 3;
 pub const POLICY_ONLY_VERSION: u16 = 2;
 /// Longest environment name an agent's blob may hold, in bytes (UTF-8).
 pub const MAX_ENVIRONMENT_NAME: usize = 64;
-/// The version of a blob without a policy section: [`encode`] writes it so, byte for byte
+/// The version of a blob without a policy section: `encode` writes it so, byte for byte
 /// the blob of format 1, which every reader of format 1 still loads.
 pub const MODEL_ONLY_VERSION: u16 = 1;
 /// Bytes before the payload.
@@ -111,155 +111,167 @@ impl Header {
     }
 }
 
-/// A weight tensor on the wire: elements, and per-row scales (empty for f32).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct WeightWire<'a> {
-    /// Little-endian elements, row-major.
-    #[serde(borrow)]
-    pub data: &'a [u8],
-    /// Little-endian f32 scales, one per row (quantised types only).
-    #[serde(borrow)]
-    pub scales: &'a [u8],
-}
+// The payload's sections as postcard writes them. The reader decodes them in place; the writer
+// (the `host` feature) fills them, so they are public there only.
+pub use wire::EnvironmentWire;
+#[cfg(not(feature = "host"))]
+use wire::{LinearWire, MapWire, Payload, PolicyWire, WeightWire};
+#[cfg(feature = "host")]
+pub use wire::{LinearWire, MapWire, Payload, PolicyWire, WeightWire};
 
-/// A feature map on the wire.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct MapWire<'a> {
-    /// Number of frequencies D.
-    pub num_freqs: u32,
-    /// Generator stream of the frequencies.
-    pub stream: u64,
-    /// Bandwidth σ (regenerated frequencies are `n/σ`).
-    pub sigma: f64,
-    /// Standardisation offset, f32 LE (`d`).
-    #[serde(borrow)]
-    pub offset: &'a [u8],
-    /// Standardisation inverse scale, f32 LE (`d`).
-    #[serde(borrow)]
-    pub inv_scale: &'a [u8],
-    /// Frequencies `D×d`, f32 LE; empty when regenerated.
-    #[serde(borrow)]
-    pub freqs: &'a [u8],
-    /// Projection `2D×p`.
-    #[serde(borrow)]
-    pub proj: WeightWire<'a>,
-}
+mod wire {
+    use super::*;
 
-/// The payload: dimensions, scalars and every tensor.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Payload<'a> {
-    /// `[d_o, d_a, k, p, p_o, p_a, p_fo, p_fa, p_ξo, p_ξa, p_oo]`.
-    pub dims: [u32; 11],
-    /// Filter regulariser λ.
-    pub lambda: f64,
-    /// Optional state-norm clamp.
-    pub state_norm_clamp: Option<f64>,
-    /// Seed of the frequencies.
-    pub seed: u64,
-    /// `φ_o`.
-    #[serde(borrow)]
-    pub obs_map: MapWire<'a>,
-    /// `φ_a`.
-    #[serde(borrow)]
-    pub act_map: MapWire<'a>,
-    /// `φ_fa`.
-    #[serde(borrow)]
-    pub fut_act_map: MapWire<'a>,
-    /// `W_ex`, `W_oo`, `U_ξa`, `U_oo`, `U_ξo`, `U_st`, `W_h`, in this order.
-    #[serde(borrow)]
-    pub weights: [WeightWire<'a>; 7],
-    /// `q_0`, obs mean, obs scale, obs min, obs max: f32 LE vectors.
-    #[serde(borrow)]
-    pub vectors: [&'a [u8]; 5],
-}
-
-/// The policy section of a format-2 or format-3 blob (`pscm-core/BLOB.md`).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PolicyWire<'a> {
-    /// What the policy reads besides the state.
-    pub input: InputLayout,
-    /// Hidden units.
-    pub hidden: u32,
-    /// Slope of the leaky ReLU below 0.
-    pub leak: f64,
-    /// W₁ (`n_in × hidden`), in the blob's weight type.
-    #[serde(borrow)]
-    pub w1: WeightWire<'a>,
-    /// W₂ (`hidden × d_a`), in the blob's weight type.
-    #[serde(borrow)]
-    pub w2: WeightWire<'a>,
-    /// Input offset (`n_in`), input inverse scale (`n_in`), b₁ (`hidden`), b₂, log-std,
-    /// lower and upper action bounds (`d_a` each): f32 LE vectors.
-    #[serde(borrow)]
-    pub vectors: [&'a [u8]; 7],
-}
-
-/// The linear path of a model that has one (format 4, after the environment record,
-/// `pscm-core/BLOB.md`): its lags and `W_lin`, always f32 (a few hundred weights whose
-/// quantisation would cost the accuracy they bring).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LinearWire<'a> {
-    /// Lags `L`.
-    pub lags: u32,
-    /// `W_lin` (direct form: `(L·(d_o+d_a) + k·d_a + 1) × k·d_o`; recursive form: `W_1`,
-    /// `(L·(d_o+d_a) + d_a + 1) × d_o`), f32 LE, row-major.
-    #[serde(borrow)]
-    pub w: &'a [u8],
-    /// The recursive form's one-step map (format 5: its own section after this one, its
-    /// weights `U_r` f32 whatever the blob's weight type, its frequencies stored or
-    /// regenerated as the maps' are); `None` for the direct form.
-    #[serde(skip)]
-    pub recursive: Option<MapWire<'a>>,
-    /// How the recursive form sees the history (format 6: a `u8` code after the map's
-    /// section; format 5 is [`StepForm::Levels`]).
-    #[serde(skip)]
-    pub form: StepForm,
-}
-
-/// The environment an agent was trained on (format 3, after the policy section), so that a
-/// device or a simulator refuses to run it on another: its name and the indices of the full
-/// observation it sees. Its observation and action dimensions are the model's d_o and d_a,
-/// its action bounds the policy's.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct EnvironmentWire<'a> {
-    /// The name it is selected by (`pendulum`, `gym:Swimmer-v5`): UTF-8, 1 to
-    /// [`MAX_ENVIRONMENT_NAME`] bytes.
-    #[serde(borrow)]
-    pub name: &'a str,
-    /// The observed indices of the environment's full observation, u16 LE, d_o of them.
-    #[serde(borrow)]
-    pub observe: &'a [u8],
-}
-
-impl EnvironmentWire<'_> {
-    /// The `i`-th observed index.
-    pub fn observed(&self, i: usize) -> Option<u16> {
-        let b = self.observe.get(2 * i..2 * i + 2)?;
-        Some(u16::from_le_bytes([b[0], b[1]]))
+    /// A weight tensor on the wire: elements, and per-row scales (empty for f32).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct WeightWire<'a> {
+        /// Little-endian elements, row-major.
+        #[serde(borrow)]
+        pub data: &'a [u8],
+        /// Little-endian f32 scales, one per row (quantised types only).
+        #[serde(borrow)]
+        pub scales: &'a [u8],
     }
 
-    /// How many indices it holds.
-    pub fn observed_len(&self) -> usize {
-        self.observe.len() / 2
+    /// A feature map on the wire.
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct MapWire<'a> {
+        /// Number of frequencies D.
+        pub num_freqs: u32,
+        /// Generator stream of the frequencies.
+        pub stream: u64,
+        /// Bandwidth σ (regenerated frequencies are `n/σ`).
+        pub sigma: f64,
+        /// Standardisation offset, f32 LE (`d`).
+        #[serde(borrow)]
+        pub offset: &'a [u8],
+        /// Standardisation inverse scale, f32 LE (`d`).
+        #[serde(borrow)]
+        pub inv_scale: &'a [u8],
+        /// Frequencies `D×d`, f32 LE; empty when regenerated.
+        #[serde(borrow)]
+        pub freqs: &'a [u8],
+        /// Projection `2D×p`.
+        #[serde(borrow)]
+        pub proj: WeightWire<'a>,
     }
 
-    /// Checks the record against the model's observation dimension.
-    fn validate(&self, d_o: usize) -> Result<(), Error> {
-        if self.name.is_empty() || self.name.len() > MAX_ENVIRONMENT_NAME {
-            return Err(Error::Dimension {
-                tensor: "environment name",
-                expected: MAX_ENVIRONMENT_NAME,
-                found: self.name.len(),
-            });
+    /// The payload: dimensions, scalars and every tensor.
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct Payload<'a> {
+        /// `[d_o, d_a, k, p, p_o, p_a, p_fo, p_fa, p_ξo, p_ξa, p_oo]`.
+        pub dims: [u32; 11],
+        /// Filter regulariser λ.
+        pub lambda: f64,
+        /// Optional state-norm clamp.
+        pub state_norm_clamp: Option<f64>,
+        /// Seed of the frequencies.
+        pub seed: u64,
+        /// `φ_o`.
+        #[serde(borrow)]
+        pub obs_map: MapWire<'a>,
+        /// `φ_a`.
+        #[serde(borrow)]
+        pub act_map: MapWire<'a>,
+        /// `φ_fa`.
+        #[serde(borrow)]
+        pub fut_act_map: MapWire<'a>,
+        /// `W_ex`, `W_oo`, `U_ξa`, `U_oo`, `U_ξo`, `U_st`, `W_h`, in this order.
+        #[serde(borrow)]
+        pub weights: [WeightWire<'a>; 7],
+        /// `q_0`, obs mean, obs scale, obs min, obs max: f32 LE vectors.
+        #[serde(borrow)]
+        pub vectors: [&'a [u8]; 5],
+    }
+
+    /// The policy section of a format-2 or format-3 blob (`pscm-core/BLOB.md`).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct PolicyWire<'a> {
+        /// What the policy reads besides the state.
+        pub input: InputLayout,
+        /// Hidden units.
+        pub hidden: u32,
+        /// Slope of the leaky ReLU below 0.
+        pub leak: f64,
+        /// W₁ (`n_in × hidden`), in the blob's weight type.
+        #[serde(borrow)]
+        pub w1: WeightWire<'a>,
+        /// W₂ (`hidden × d_a`), in the blob's weight type.
+        #[serde(borrow)]
+        pub w2: WeightWire<'a>,
+        /// Input offset (`n_in`), input inverse scale (`n_in`), b₁ (`hidden`), b₂, log-std,
+        /// lower and upper action bounds (`d_a` each): f32 LE vectors.
+        #[serde(borrow)]
+        pub vectors: [&'a [u8]; 7],
+    }
+
+    /// The linear path of a model that has one (format 4, after the environment record,
+    /// `pscm-core/BLOB.md`): its lags and `W_lin`, always f32 (a few hundred weights whose
+    /// quantisation would cost the accuracy they bring).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct LinearWire<'a> {
+        /// Lags `L`.
+        pub lags: u32,
+        /// `W_lin` (direct form: `(L·(d_o+d_a) + k·d_a + 1) × k·d_o`; recursive form: `W_1`,
+        /// `(L·(d_o+d_a) + d_a + 1) × d_o`), f32 LE, row-major.
+        #[serde(borrow)]
+        pub w: &'a [u8],
+        /// The recursive form's one-step map (format 5: its own section after this one, its
+        /// weights `U_r` f32 whatever the blob's weight type, its frequencies stored or
+        /// regenerated as the maps' are); `None` for the direct form.
+        #[serde(skip)]
+        pub recursive: Option<MapWire<'a>>,
+        /// How the recursive form sees the history (format 6: a `u8` code after the map's
+        /// section; format 5 is [`StepForm::Levels`]).
+        #[serde(skip)]
+        pub form: StepForm,
+    }
+
+    /// The environment an agent was trained on (format 3, after the policy section), so that a
+    /// device or a simulator refuses to run it on another: its name and the indices of the full
+    /// observation it sees. Its observation and action dimensions are the model's d_o and d_a,
+    /// its action bounds the policy's.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+    pub struct EnvironmentWire<'a> {
+        /// The name it is selected by (`pendulum`, `gym:Swimmer-v5`): UTF-8, 1 to
+        /// [`MAX_ENVIRONMENT_NAME`] bytes.
+        #[serde(borrow)]
+        pub name: &'a str,
+        /// The observed indices of the environment's full observation, u16 LE, d_o of them.
+        #[serde(borrow)]
+        pub observe: &'a [u8],
+    }
+
+    impl EnvironmentWire<'_> {
+        /// The `i`-th observed index.
+        pub fn observed(&self, i: usize) -> Option<u16> {
+            let b = self.observe.get(2 * i..2 * i + 2)?;
+            Some(u16::from_le_bytes([b[0], b[1]]))
         }
-        if self.observe.len() != 2 * d_o {
-            return Err(Error::Dimension {
-                tensor: "environment observe",
-                expected: 2 * d_o,
-                found: self.observe.len(),
-            });
+
+        /// How many indices it holds.
+        pub fn observed_len(&self) -> usize {
+            self.observe.len() / 2
         }
-        Ok(())
+
+        /// Checks the record against the model's observation dimension.
+        pub(super) fn validate(&self, d_o: usize) -> Result<(), Error> {
+            if self.name.is_empty() || self.name.len() > MAX_ENVIRONMENT_NAME {
+                return Err(Error::Dimension {
+                    tensor: "environment name",
+                    expected: MAX_ENVIRONMENT_NAME,
+                    found: self.name.len(),
+                });
+            }
+            if self.observe.len() != 2 * d_o {
+                return Err(Error::Dimension {
+                    tensor: "environment observe",
+                    expected: 2 * d_o,
+                    found: self.observe.len(),
+                });
+            }
+            Ok(())
+        }
     }
 }
 
@@ -408,8 +420,8 @@ pub fn environment(blob: &[u8]) -> Result<Option<EnvironmentWire<'_>>, Error> {
 }
 
 /// The [`ModelRef`] a payload (and policy section and linear path, if any) describes
-/// (shapes checked by [`ModelRef::new`]).
-pub fn model_from_payload<'a>(
+/// (shapes checked by `ModelRef::new`).
+pub(crate) fn model_from_payload<'a>(
     header: &Header,
     p: &Payload<'a>,
     policy: Option<&PolicyWire<'a>>,
@@ -532,7 +544,7 @@ pub fn model_from_payload<'a>(
     };
     let w = &p.weights;
     let v = &p.vectors;
-    ModelRef::new(ModelParts {
+    ModelRef::validated(ModelParts {
         dims,
         lambda: p.lambda,
         state_norm_clamp: p.state_norm_clamp,
@@ -600,6 +612,9 @@ pub fn model_from_payload<'a>(
 /// path makes it format 4: the sections of format 3 (policy and environment each possibly
 /// absent), then the linear path's; a recursive linear path format 5, its map's section
 /// after. Each blob is the oldest format that holds it.
+///
+/// The writer's side: the `host` feature only.
+#[cfg(feature = "host")]
 #[allow(clippy::too_many_arguments)]
 pub fn encode(
     payload: &Payload<'_>,

@@ -4,7 +4,11 @@ use core::fmt;
 
 /// Everything that can go wrong in the core. Each variant names the offending item so a
 /// firmware log line is enough to find the cause.
+///
+/// `#[non_exhaustive]`: a later version may add variants (a new section, a new check), so a
+/// `match` on it ends in a wildcard arm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Error {
     /// A parameter tensor does not have the length its dimensions require.
     Dimension {

@@ -58,13 +58,13 @@ impl FeatureMapRef<'_> {
                 found: 0,
             });
         }
-        self.offset.expect(name, d, 1)?;
-        self.inv_scale.expect(name, d, 1)?;
-        self.freqs.expect(name, n_freq, d)?;
+        self.offset.check_shape(name, d, 1)?;
+        self.inv_scale.check_shape(name, d, 1)?;
+        self.freqs.check_shape(name, n_freq, d)?;
         let rows = n_freq
             .checked_mul(2)
             .ok_or(Error::Overflow { what: name })?;
-        self.proj.expect(name, rows, p)
+        self.proj.check_shape(name, rows, p)
     }
 
     /// `out = φ_X(x)` (`out.len() = p`, `x.len() = d`).

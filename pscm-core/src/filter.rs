@@ -49,7 +49,7 @@ impl<S: Real, const P: usize, const W: usize, const H: usize> State<S, P, W, H> 
             scratch: [S::ZERO; W],
         };
         for (i, q) in s.q.iter_mut().take(d.p).enumerate() {
-            *q = model.parts().q0.get(i);
+            *q = model.parts.q0.get(i);
         }
         if let Some(index) = first_non_finite(&s.q[..d.p]) {
             return Err(Error::NonFinite { input: "q0", index });
@@ -124,6 +124,7 @@ impl<S: Real, const P: usize, const W: usize, const H: usize> State<S, P, W, H> 
 
 /// Checks an input vector's length and finiteness (`input` names it in the error): what
 /// [`step`] checks of its action and observation.
+#[doc(hidden)]
 pub fn check_input<S: Real>(input: &'static str, x: &[S], expected: usize) -> Result<(), Error> {
     if x.len() != expected {
         return Err(Error::InputLength {
@@ -162,7 +163,7 @@ pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     obs: &[S],
 ) -> Result<(), Error> {
     let d = model.dims();
-    let m = model.parts();
+    let m = &model.parts;
     check_input("action", action, d.d_a)?;
     check_input("observation", obs, d.d_o)?;
     check_state(model, state)?;
@@ -201,7 +202,7 @@ pub fn step_features<S: Real, const P: usize, const W: usize, const H: usize>(
     phi_o: &[S],
 ) -> Result<(), Error> {
     let d = model.dims();
-    if model.parts().linear.is_some() {
+    if model.parts.linear.is_some() {
         return Err(Error::NeedsRawInputs);
     }
     check_input("action features", phi_a, d.p_a)?;
@@ -242,7 +243,7 @@ fn update<S: Real>(
     phi_o: &[S],
 ) -> Result<(), Error> {
     let d = model.dims();
-    let m = model.parts();
+    let m = &model.parts;
     let q = &q_store[..d.p];
     let [r1, r2, r3] = d.step_regions();
     let mut buf = scratch;

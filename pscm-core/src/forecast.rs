@@ -16,7 +16,7 @@ pub fn forecast<S: Real, const P: usize, const W: usize, const H: usize>(
     out: &mut [S],
 ) -> Result<(), Error> {
     let d = model.dims();
-    let m = model.parts();
+    let m = &model.parts;
     check_input("future_actions", future_actions, d.k * d.d_a)?;
     let n_out = d.k * d.d_o;
     if out.len() != n_out {

@@ -37,6 +37,7 @@ use crate::{Dims, Error, ModelRef, Real, Tensor};
 use serde::{Deserialize, Serialize};
 
 /// The most lags a linear path may have (far beyond ARX's longest, 20).
+#[doc(hidden)]
 pub const MAX_LAGS: usize = 256;
 
 /// How the recursive form's one-step map and `W_1` see the history's observations.
@@ -48,6 +49,7 @@ pub const MAX_LAGS: usize = 256;
 /// collected pendulum, test h = 10: 0.67 and 0.0002).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+#[doc(hidden)]
 pub enum StepForm {
     /// `r_j` as it is: the `L` observations' levels (blob format 5).
     #[default]
@@ -104,6 +106,7 @@ impl StepForm {
 /// history pairs, the step's action, the constant; outputs the increment of `z(o)`), and the
 /// map takes the `L·(d_o+d_a) + d_a` regressors to `d_o` outputs.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[doc(hidden)]
 pub struct LinearRef<'a> {
     /// Lags `L` (≥ 1).
     pub lags: usize,
@@ -119,6 +122,7 @@ pub struct LinearRef<'a> {
 /// observation and action maps' `z`, and the forecast's units (`obs_mean`, `obs_scale`) and
 /// clamp (`obs_min`, `obs_max`), each a `d×1` tensor of the model.
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[doc(hidden)]
 pub struct PathUnits<'a> {
     /// Offset of `z(o)` (`φ_o`'s).
     pub obs_offset: Tensor<'a>,
@@ -178,7 +182,7 @@ impl LinearRef<'_> {
             });
         }
         match &self.recursive {
-            None => self.w.expect(
+            None => self.w.check_shape(
                 "w_lin",
                 Self::regressor_dim(d, self.lags),
                 d.k.saturating_mul(d.d_o),
@@ -186,7 +190,7 @@ impl LinearRef<'_> {
             Some(map) => {
                 let n = Self::step_regressor_dim(d, self.lags);
                 map.validate("recursive path map", n, d.d_o)?;
-                self.w.expect("w_lin", n.saturating_add(1), d.d_o)
+                self.w.check_shape("w_lin", n.saturating_add(1), d.d_o)
             }
         }
     }
@@ -326,6 +330,7 @@ impl LinearRef<'_> {
 }
 
 /// Elements of the history of a linear path with `lags` lags: `lags·(d_o + d_a)`.
+#[doc(hidden)]
 pub const fn history_len(d: &Dims, lags: usize) -> usize {
     lags.saturating_mul(d.d_o.saturating_add(d.d_a))
 }
@@ -333,7 +338,7 @@ pub const fn history_len(d: &Dims, lags: usize) -> usize {
 /// Elements of the history `model` keeps (0 without a linear path).
 pub fn model_history_len(model: &ModelRef<'_>) -> usize {
     model
-        .parts()
+        .parts
         .linear
         .as_ref()
         .map_or(0, |l| history_len(&model.dims(), l.lags))
@@ -352,9 +357,10 @@ fn clamp<S: Real>(x: S, lo: S, hi: S) -> S {
 
 /// Shifts `history` (length [`model_history_len`]) by one pair and appends
 /// `[z(obs), z(action)]`: what [`crate::step`] does after an update.
+#[doc(hidden)]
 pub fn push<S: Real>(model: &ModelRef<'_>, history: &mut [S], action: &[S], obs: &[S]) {
     let d = model.dims();
-    let m = model.parts();
+    let m = &model.parts;
     let pair = d.d_o + d.d_a;
     if history.len() < pair {
         return;
@@ -374,16 +380,17 @@ pub fn push<S: Real>(model: &ModelRef<'_>, history: &mut [S], action: &[S], obs:
 /// `out += ` the linear path's forecast (standardised units) for the history and the planned
 /// actions `ā_t` (`k·d_a`, time-major), in its form ([`LinearRef::add_forecast`]); nothing
 /// without a linear path.
+#[doc(hidden)]
 pub fn add_forecast<S: Real>(
     model: &ModelRef<'_>,
     history: &[S],
     future_actions: &[S],
     out: &mut [S],
 ) {
-    let Some(lin) = model.parts().linear.as_ref() else {
+    let Some(lin) = model.parts.linear.as_ref() else {
         return;
     };
-    let units = PathUnits::of(model.parts());
+    let units = PathUnits::of(&model.parts);
     lin.add_forecast(&model.dims(), &units, history, future_actions, out);
 }
 

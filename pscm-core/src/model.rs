@@ -94,7 +94,10 @@ impl Dims {
     }
 }
 
-/// Every parameter tensor of a model; turn it into a [`ModelRef`] with [`ModelRef::new`].
+/// Every parameter tensor of a model; turn it into a [`ModelRef`] with `ModelRef::new`.
+///
+/// The writer's side (the `host` feature): the trainer builds it, a firmware gets a
+/// [`ModelRef`] from a blob.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelParts<'a> {
     /// The dimensions.
@@ -148,13 +151,19 @@ pub struct ModelParts<'a> {
 /// A validated model: every tensor has the shape and storage its dimensions need.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelRef<'a> {
-    parts: ModelParts<'a>,
+    pub(crate) parts: ModelParts<'a>,
 }
 
 impl<'a> ModelRef<'a> {
     /// Checks every shape and storage length (sizes in checked arithmetic), that every stored
     /// float is finite, λ > 0 and a positive clamp, once; errors name the tensor.
+    #[cfg(feature = "host")]
     pub fn new(parts: ModelParts<'a>) -> Result<Self, Error> {
+        Self::validated(parts)
+    }
+
+    /// [`ModelRef::new`]'s checks, for the blob reader.
+    pub(crate) fn validated(parts: ModelParts<'a>) -> Result<Self, Error> {
         let d = parts.dims;
         if let Some(&(name, _)) = d.named().iter().find(|(_, v)| *v == 0) {
             return Err(Error::ZeroDimension { name });
@@ -185,7 +194,7 @@ impl<'a> ModelRef<'a> {
             ("obs_max", &parts.obs_max, d.d_o, 1),
         ];
         for (name, t, rows, cols) in tensors {
-            t.expect(name, rows, cols)?;
+            t.check_shape(name, rows, cols)?;
         }
         let positive = |x: f64| x.is_finite() && x > 0.0;
         if !positive(parts.lambda) {
@@ -210,7 +219,8 @@ impl<'a> ModelRef<'a> {
         self.parts.dims
     }
 
-    /// The validated parameters.
+    /// The validated parameters (the `host` feature: the trainer's and tests' view).
+    #[cfg(feature = "host")]
     pub fn parts(&self) -> &ModelParts<'a> {
         &self.parts
     }

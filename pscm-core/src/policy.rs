@@ -42,6 +42,7 @@ impl InputLayout {
 
 /// A view of a policy's parameters (the blob's policy section, or host f64 memory).
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[doc(hidden)]
 pub struct PolicyRef<'a> {
     /// What x_t holds.
     pub input: InputLayout,
@@ -130,7 +131,7 @@ impl PolicyRef<'_> {
             (d.d_a, 1),
         ];
         for ((name, t), (rows, cols)) in self.tensors().into_iter().zip(shapes) {
-            t.expect(name, rows, cols)?;
+            t.check_shape(name, rows, cols)?;
         }
         if !(self.leak.is_finite() && (0.0..=1.0).contains(&self.leak)) {
             return Err(Error::InvalidParameter {
@@ -155,14 +156,14 @@ impl PolicyRef<'_> {
 /// the last two observations, 0 for one that reads the state only (or for no policy).
 pub fn recent_len(model: &ModelRef<'_>) -> usize {
     model
-        .parts()
+        .parts
         .policy
         .map_or(0, |p| p.input.recent_observations() * model.dims().d_o)
 }
 
 /// The policy of `model`, or [`Error::NoPolicy`].
 fn policy_of<'m, 'a>(model: &'m ModelRef<'a>) -> Result<&'m PolicyRef<'a>, Error> {
-    model.parts().policy.as_ref().ok_or(Error::NoPolicy)
+    model.parts.policy.as_ref().ok_or(Error::NoPolicy)
 }
 
 /// μ(x_t) into `mu[..d_a]`; errors on bad inputs or a non-finite result.

@@ -131,6 +131,7 @@ impl Real for f32 {
 
 /// Largest |x| [`sin_cos_f32`] reduces in single precision: `k = round(2x/π)` stays within
 /// 13 bits, so `k·C₁` and `k·C₂` are exact (C₁, C₂ have 8 and 11 significant bits).
+#[doc(hidden)]
 pub const SIN_COS_F32_REDUCED_MAX: f32 = 8192.0;
 
 /// `(sin x, cos x)` in single precision throughout, for the f32 path's features.
@@ -146,6 +147,7 @@ pub const SIN_COS_F32_REDUCED_MAX: f32 = 8192.0;
 /// 1 is 1.19e-7). Larger or non-finite arguments take `libm::sincosf`. Plain f32 operations
 /// only (Rust never fuses a multiply and an add), so every target computes the same bits.
 #[inline]
+#[doc(hidden)]
 pub fn sin_cos_f32(x: f32) -> (f32, f32) {
     // C₁ + C₂ + C₃ = π/2 (Cephes' DP1…DP3 for π/4, doubled).
     const C1: f32 = 1.570_312_5;
@@ -177,6 +179,7 @@ pub fn sin_cos_f32(x: f32) -> (f32, f32) {
 }
 
 /// Index of the first non-finite element of `xs`, if any.
+#[doc(hidden)]
 pub fn first_non_finite<S: Real>(xs: &[S]) -> Option<usize> {
     xs.iter().position(|x| !x.is_finite())
 }

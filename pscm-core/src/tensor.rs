@@ -175,7 +175,7 @@ impl<'a> Tensor<'a> {
     }
 
     /// Checks the shape against what the model's dimensions require, then the storage.
-    pub fn expect(&self, name: &'static str, rows: usize, cols: usize) -> Result<(), Error> {
+    pub fn check_shape(&self, name: &'static str, rows: usize, cols: usize) -> Result<(), Error> {
         if self.rows != rows || self.cols != cols {
             return Err(Error::Dimension {
                 tensor: name,

@@ -120,7 +120,7 @@ fn fixture() -> &'static Fixture {
         assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 6);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::F32, p));
-        let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("smoke/model.pscm");
+        let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("../pscm-core/golden/agent.pscm");
         Fixture {
             data,
             blobs,

@@ -12,7 +12,7 @@ use pscm_train::data::Dataset;
 use std::path::Path;
 
 /// The smoke firmware's model (p = 4): a valid blob for the firmware harness.
-pub static SMOKE_BLOB: &[u8] = include_bytes!("../../pscm-firmware-sim/smoke/model.pscm");
+pub static SMOKE_BLOB: &[u8] = include_bytes!("../../pscm-core/golden/agent.pscm");
 
 /// The device precision with the host's capacities.
 type DeviceState = State<f32, HOST_STATE_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_HISTORY_CAPACITY>;

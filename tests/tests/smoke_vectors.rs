@@ -1,5 +1,6 @@
 //! The smoke firmware's embedded agent (a PSCM with its policy, format 2), input sequence and
-//! expected outputs (`pscm-firmware-sim/smoke/*.bin`, `model.pscm`) agree with the host core:
+//! expected outputs (`pscm-firmware-sim/smoke/*.bin`; the blob is `pscm-core/golden/agent.pscm`,
+//! which pscm-core's crate example runs too) agree with the host core:
 //! the firmware, built `no_std`, must reproduce them bit for bit — every state, every action
 //! and the final forecast. Run with `PSCM_REGENERATE_SMOKE=1` to
 //! rewrite the files after a deliberate format or arithmetic change.
@@ -16,6 +17,8 @@ use pscm_train::fit::two_stage;
 use std::path::Path;
 
 const DIR: &str = "../pscm-firmware-sim/smoke";
+/// The smoke firmware's blob, in pscm-core so that its crate example runs it.
+const BLOB: &str = "../pscm-core/golden/agent.pscm";
 
 /// After each step: q, then the policy's action from q and `[o_t, o_{t−1}]` (both the
 /// first observation before the first step); at the end the forecast.
@@ -82,11 +85,11 @@ fn smoke_firmware_vectors_match_the_host_core() {
             .flat_map(|i| [t.act[i] as f32, t.obs[i] as f32])
             .flat_map(f32::to_le_bytes)
             .collect();
-        std::fs::write(dir.join("model.pscm"), &blob_bytes).unwrap();
+        std::fs::write(BLOB, &blob_bytes).unwrap();
         std::fs::write(dir.join("sequence.bin"), &sequence).unwrap();
         std::fs::write(dir.join("expected.bin"), outputs(&blob_bytes, &sequence)).unwrap();
     }
-    let blob_bytes = std::fs::read(dir.join("model.pscm")).unwrap();
+    let blob_bytes = std::fs::read(BLOB).unwrap();
     let sequence = std::fs::read(dir.join("sequence.bin")).unwrap();
     let expected = std::fs::read(dir.join("expected.bin")).unwrap();
     assert_eq!(outputs(&blob_bytes, &sequence), expected);

@@ -12,7 +12,7 @@
 
 use pscm_core::{State, act, blob, crc32::crc32, forecast, step};
 
-static BLOB: &[u8] = include_bytes!("../model.pscm");
+static BLOB: &[u8] = include_bytes!("../../../pscm-core/golden/agent.pscm");
 /// (a_t, o_t) pairs, f32 LE.
 static SEQUENCE: &[u8] = include_bytes!("../sequence.bin");
 /// q and the action after every step, then the final forecast, f32 LE.

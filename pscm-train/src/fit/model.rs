@@ -3,8 +3,8 @@
 
 use crate::fit::config::Config;
 use crate::fit::features::FeatureMap;
+use pscm_core::ModelParts;
 use pscm_core::linear::{LinearRef, StepForm};
-use pscm_core::model::ModelParts;
 use pscm_core::{Dims, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
 use std::path::Path;

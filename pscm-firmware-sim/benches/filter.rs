@@ -6,7 +6,8 @@
 //! path by `pscm-firmware-sim`'s instrumented f32, so criterion's `elem/s` is multiply-adds
 //! per second. Models are trained on the project's synthetic system (seed 1).
 //!
-//! `cargo bench -p pscm-core --bench filter`
+//! `cargo bench -p pscm-firmware-sim --bench filter` (here, not in pscm-core: it trains its
+//! models with the trainer, which pscm-core's own tests must not build)
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use pscm_core::blob::{self, WeightType};
