@@ -219,6 +219,19 @@ impl<'a> ModelRef<'a> {
         self.parts.dims
     }
 
+    /// The blob carries a policy (an agent's blob): [`act`](crate::act) needs one.
+    pub fn has_policy(&self) -> bool {
+        self.parts.policy.is_some()
+    }
+
+    /// The feature maps φ_a, φ_o and φ_fa, for a firmware that times them on their own (the
+    /// QEMU conformance firmware's per-phase counts); `step` and `forecast` apply them.
+    #[doc(hidden)]
+    pub fn feature_maps(&self) -> [&FeatureMapRef<'a>; 3] {
+        let m = &self.parts;
+        [&m.act_map, &m.obs_map, &m.fut_act_map]
+    }
+
     /// The validated parameters (the `host` feature: the trainer's and tests' view).
     #[cfg(feature = "host")]
     pub fn parts(&self) -> &ModelParts<'a> {

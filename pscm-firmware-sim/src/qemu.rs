@@ -656,8 +656,8 @@ pub fn estimate(board: &Board, blob_bytes: &[u8]) -> Result<(f64, f64)> {
     let b = crate::sim::budget(blob_bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
     let p = crate::profiles::find(board.profile).context("the board's profile")?;
     Ok((
-        p.cycles(&b.step, b.normals_step),
-        p.cycles(&b.forecast, b.normals_forecast),
+        p.cycles(&b.step, b.normals_step, b.weights),
+        p.cycles(&b.forecast, b.normals_forecast, b.weights),
     ))
 }
 

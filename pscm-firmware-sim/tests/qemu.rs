@@ -174,7 +174,8 @@ fn conforms_on(board: &str, target: &str) {
         }
         assert!(r["instructions_per_act"].is_null());
         // The board's profile, calibrated on these boards, estimates within the fit's spread
-        // (−34 … +20 % over the calibration models), here with room for a model outside them.
+        // (−16 … +15 % over the calibration models, each weight type priced on its own), here
+        // with room for a model outside them (p = 5, D = 24).
         let ratio = r["estimated_cycles_per_step"].as_f64().unwrap()
             / r["instructions_per_step"].as_f64().unwrap();
         assert!(

@@ -189,7 +189,7 @@ fn main() -> ! {
         Ok(s) => s,
         Err(e) => fail(&mut out, "state", e),
     };
-    let has_policy = model.parts().policy.is_some();
+    let has_policy = model.has_policy();
     // [o_t, o_{t−1}], both the first observation before the first step.
     let mut recent = [0.0f32; IO_CAP];
     for c in 0..d_o {
@@ -236,17 +236,15 @@ fn main() -> ! {
     }
     // Where the time goes: the features of the last step's (a, o) — the very calls `step`
     // makes first — and of the plan, the forecast's first call, timed on their own.
-    let parts = model.parts();
+    let [act_map, obs_map, fut_act_map] = model.feature_maps();
     let mut phi = [0.0f32; P_CAP];
     let ((), step_features) = timed(syst, || {
-        parts.act_map.apply(&a[..d_a], &mut phi[..d.p_a]);
-        parts.obs_map.apply(&o[..d_o], &mut phi[..d.p_o]);
+        act_map.apply(&a[..d_a], &mut phi[..d.p_a]);
+        obs_map.apply(&o[..d_o], &mut phi[..d.p_o]);
     });
     core::hint::black_box(&phi);
     let ((), forecast_features) = timed(syst, || {
-        parts
-            .fut_act_map
-            .apply(&plan[..plan_len], &mut phi[..d.p_fa]);
+        fut_act_map.apply(&plan[..plan_len], &mut phi[..d.p_fa]);
     });
     core::hint::black_box(&phi);
     let mut fc = [0.0f32; IO_CAP];

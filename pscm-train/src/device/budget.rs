@@ -3,6 +3,7 @@
 
 use super::counted::{Counted, OpCounts, counts};
 use super::profiles::Profile;
+use pscm_core::blob::WeightType;
 use pscm_core::filter::{HOST_HISTORY_CAPACITY, HOST_SCRATCH_CAPACITY, HOST_STATE_CAPACITY};
 use pscm_core::{Error, State, Storage, blob};
 use serde::Serialize;
@@ -27,6 +28,17 @@ pub struct Budget {
     pub normals_step: u64,
     /// Frequencies regenerated per forecast.
     pub normals_forecast: u64,
+    /// The blob's weight type, which prices its multiplications (`f32`, `i16`, `i8`).
+    #[serde(serialize_with = "weight_name")]
+    pub weights: WeightType,
+}
+
+fn weight_name<S: serde::Serializer>(w: &WeightType, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(match w {
+        WeightType::F32 => "f32",
+        WeightType::I16 => "i16",
+        WeightType::I8 => "i8",
+    })
 }
 
 fn regenerated(t: &pscm_core::Tensor<'_>) -> u64 {
@@ -50,6 +62,7 @@ pub fn ram_needed<S>(model: &pscm_core::ModelRef<'_>) -> usize {
 /// takes 0, its first increment), one forecast of zero actions and, for an agent, one `act`,
 /// with [`Counted`] arithmetic through `pscm_core`; the counts do not depend on the values.
 pub fn budget(blob_bytes: &[u8]) -> Result<Budget, Error> {
+    let weights = blob::parse_header(blob_bytes)?.weights;
     let model = blob::load(blob_bytes)?;
     let d = model.dims();
     let p = *model.parts();
@@ -98,6 +111,7 @@ pub fn budget(blob_bytes: &[u8]) -> Result<Budget, Error> {
                 .as_ref()
                 .and_then(|l| l.recursive.as_ref())
                 .map_or(0, |m| regenerated(&m.freqs) * d.k as u64),
+        weights,
     })
 }
 
@@ -131,9 +145,10 @@ impl Fit {
 impl Budget {
     /// The estimate on `profile` at `rate_hz` ticks per second.
     pub fn on(&self, profile: &Profile, rate_hz: f64, with_forecast: bool) -> Fit {
-        let step_us = profile.micros(&self.step, self.normals_step);
-        let forecast_us = profile.micros(&self.forecast, self.normals_forecast);
-        let act_us = self.act.as_ref().map(|a| profile.micros(a, 0));
+        let w = self.weights;
+        let step_us = profile.micros(&self.step, self.normals_step, w);
+        let forecast_us = profile.micros(&self.forecast, self.normals_forecast, w);
+        let act_us = self.act.as_ref().map(|a| profile.micros(a, 0, w));
         let per_tick =
             step_us + act_us.unwrap_or(0.0) + if with_forecast { forecast_us } else { 0.0 };
         Fit {

@@ -5,27 +5,26 @@
 //! of a weight and an operand, the index arithmetic and the bounds checks), so they are not
 //! instruction latencies. For the three Arm profiles they are **measured**: the firmware of
 //! `cortex-m/`, run under QEMU with instruction counting (`pscm-firmware-sim qemu`), on 27
-//! synth models (p ∈ {5, 10, 20} × D ∈ {50, 100, 300} × f32/i16/i8), fitted by least squares
-//! to the counted operations of each step and forecast: per multiply-add, per sine or cosine,
-//! per division or square root (which also carries the solve's per-pivot work), and per
-//! regenerated frequency (an f64 Box–Muller) from blobs with `--regenerate-features`. Boards
-//! (fitted 2026-12-21, after the column-block kernels; `docs/DEVICE.md`): STM32F405
-//! (`cortex-m4f`: a multiply-add 7.3 instructions, a sine or cosine 76, a division or square
-//! root 150), MPS2 AN500 Cortex-M7 with a double-precision FPU (`cortex-m7`: 6.4, 76 and
-//! 100), both fitted for the least largest relative error; nRF51 Cortex-M0 (`cortex-m0plus`,
-//! the same ARMv6-M instruction set: 265 and 1,341, all in soft float, by least squares, its
-//! division and square root held at an earlier fit's 450, which the fits leave
-//! undetermined). The fit is within −19…+19 % (M4F), −22…+22 % (M7: the quantised types'
-//! conversions, which one cost per multiply-add cannot follow, put it 2 points outside
-//! ±20 %) and −12…+12 % (M0) of every measured step and forecast. The regenerated
-//! frequency's cost (6,260, 411 and 18,870)
-//! is the former fit's: that path did not change. They count
-//! instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
+//! synth models (p ∈ {5, 10, 20} × D ∈ {50, 100, 300} × f32/i16/i8), fitted to the counted
+//! operations of each step and forecast: per multiply-add *of a model of that weight type*
+//! (the quantised rows convert each weight and fold a scale: `mul_i16`, `mul_i8`), per sine or cosine, per division or square root (which also carries the solve's
+//! per-pivot work), and per regenerated frequency (an f64 Box–Muller) from blobs with
+//! `--regenerate-features`. Boards (fitted 2026-12-21 for the least largest relative error;
+//! `docs/DEVICE.md`): STM32F405 (`cortex-m4f`: a multiply-add 6.7 / 8.0 / 7.9 instructions in
+//! an f32 / i16 / i8 model, a sine or cosine 71.5, a division or square root 202), MPS2 AN500
+//! Cortex-M7 with a double-precision FPU (`cortex-m7`: 5.8 / 7.1 / 7.1, 69.3 and 186), nRF51
+//! Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.8 / 264.3 / 256.9 and
+//! 1,756, all in soft float, the addition priced as the f32 multiplication, its division and
+//! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
+//! within −14…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
+//! forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
+//! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
 //! Xtensa LX7 has a single-precision FPU with pipelined add/mul/madd but no divide or square
 //! root; ±50 %). A profile file (`--profile-file`) overrides them with figures of your own.
 
 use super::counted::OpCounts;
+use pscm_core::blob::WeightType;
 use serde::{Deserialize, Serialize};
 
 /// One target.
@@ -43,8 +42,15 @@ pub struct Profile {
     pub ram_bytes: usize,
     /// Cycles per addition or subtraction.
     pub add: f64,
-    /// Cycles per multiplication, with its operand loads.
+    /// Cycles per multiplication, with its operand loads, in a model of f32 weights.
     pub mul: f64,
+    /// Cycles per multiplication in a model of i16 weights (the row kernels convert each
+    /// weight to float and fold its row's scale); `mul` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mul_i16: Option<f64>,
+    /// Cycles per multiplication in a model of i8 weights; `mul` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mul_i8: Option<f64>,
     /// Cycles per division.
     pub div: f64,
     /// Cycles per square root.
@@ -64,6 +70,7 @@ fn profile(
     flash_kib: usize,
     ram_kib: usize,
     ops: [f64; 7],
+    quantised_mul: Option<[f64; 2]>,
 ) -> Profile {
     let [add, mul, div, sqrt, trig, cmp, normal] = ops;
     Profile {
@@ -74,6 +81,8 @@ fn profile(
         ram_bytes: ram_kib * 1024,
         add,
         mul,
+        mul_i16: quantised_mul.map(|m| m[0]),
+        mul_i8: quantised_mul.map(|m| m[1]),
         div,
         sqrt,
         trig,
@@ -91,7 +100,8 @@ pub fn builtin() -> Vec<Profile> {
             168.0,
             1024,
             192,
-            [1.0, 6.3, 150.0, 150.0, 76.0, 2.0, 6260.0],
+            [1.0, 5.7, 202.0, 202.0, 71.5, 2.0, 6260.0],
+            Some([7.0, 6.9]),
         ),
         profile(
             "cortex-m7",
@@ -99,7 +109,8 @@ pub fn builtin() -> Vec<Profile> {
             480.0,
             2048,
             1024,
-            [1.0, 5.4, 100.0, 100.0, 76.0, 1.0, 411.0],
+            [1.0, 4.8, 186.0, 186.0, 69.3, 1.0, 411.0],
+            Some([6.1, 6.1]),
         ),
         profile(
             "cortex-m0plus",
@@ -107,7 +118,8 @@ pub fn builtin() -> Vec<Profile> {
             64.0,
             512,
             144,
-            [132.3, 132.3, 450.0, 450.0, 1341.0, 30.0, 18870.0],
+            [104.4, 104.4, 450.0, 450.0, 1755.5, 30.0, 18870.0],
+            Some([159.9, 152.5]),
         ),
         profile(
             "esp32-s3",
@@ -116,6 +128,7 @@ pub fn builtin() -> Vec<Profile> {
             8192,
             512,
             [1.0, 3.0, 30.0, 30.0, 100.0, 2.0, 2000.0],
+            None,
         ),
     ]
 }
@@ -126,10 +139,20 @@ pub fn find(name: &str) -> Option<Profile> {
 }
 
 impl Profile {
-    /// Estimated cycles for `ops` plus `normals` regenerated frequencies.
-    pub fn cycles(&self, ops: &OpCounts, normals: u64) -> f64 {
+    /// Cycles per multiplication in a model of `weights`.
+    pub fn mul_of(&self, weights: WeightType) -> f64 {
+        match weights {
+            WeightType::F32 => self.mul,
+            WeightType::I16 => self.mul_i16.unwrap_or(self.mul),
+            WeightType::I8 => self.mul_i8.unwrap_or(self.mul),
+        }
+    }
+
+    /// Estimated cycles for `ops` plus `normals` regenerated frequencies, in a model of
+    /// `weights`.
+    pub fn cycles(&self, ops: &OpCounts, normals: u64, weights: WeightType) -> f64 {
         ops.add as f64 * self.add
-            + ops.mul as f64 * self.mul
+            + ops.mul as f64 * self.mul_of(weights)
             + ops.div as f64 * self.div
             + ops.sqrt as f64 * self.sqrt
             + ops.trig as f64 * self.trig
@@ -137,9 +160,10 @@ impl Profile {
             + normals as f64 * self.normal
     }
 
-    /// Estimated microseconds for `ops` plus `normals` regenerated frequencies.
-    pub fn micros(&self, ops: &OpCounts, normals: u64) -> f64 {
-        1e6 * self.cycles(ops, normals) / self.clock_hz
+    /// Estimated microseconds for `ops` plus `normals` regenerated frequencies, in a model of
+    /// `weights`.
+    pub fn micros(&self, ops: &OpCounts, normals: u64, weights: WeightType) -> f64 {
+        1e6 * self.cycles(ops, normals, weights) / self.clock_hz
     }
 }
 
@@ -158,11 +182,32 @@ mod tests {
             trig: 2,
             cmp: 0,
         };
-        // 100·1 + 100·6.3 + 150 + 150 + 2·76 = 1182 cycles at 168 MHz
-        assert!((p.cycles(&ops, 0) - 1182.0).abs() < 1e-9);
-        assert!((p.micros(&ops, 0) - 1182.0 / 168.0).abs() < 1e-9);
-        assert!((p.cycles(&OpCounts::default(), 2) - 12520.0).abs() < 1e-9);
+        // 100·1 + 100·5.7 + 202 + 202 + 2·71.5 = 1217 cycles at 168 MHz
+        let f32 = WeightType::F32;
+        assert!((p.cycles(&ops, 0, f32) - 1217.0).abs() < 1e-9);
+        assert!((p.micros(&ops, 0, f32) - 1217.0 / 168.0).abs() < 1e-9);
+        assert!((p.cycles(&OpCounts::default(), 2, f32) - 12520.0).abs() < 1e-9);
+        // The quantised types' multiplications: 7.0 and 6.9 cycles, not 5.7.
+        assert!((p.cycles(&ops, 0, WeightType::I16) - (1217.0 + 130.0)).abs() < 1e-9);
+        assert!((p.cycles(&ops, 0, WeightType::I8) - (1217.0 + 120.0)).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
+    }
+
+    /// A profile file written before the per-type costs still reads: its multiplications
+    /// cost `mul` in every weight type; a file that gives them is read back whole.
+    #[test]
+    fn a_profile_without_quantised_costs_prices_every_type_alike() {
+        let mut old = serde_json::to_value(find("esp32-s3").unwrap()).unwrap();
+        assert!(old.get("mul_i16").is_none(), "{old}");
+        old["mul"] = 4.0.into();
+        let p: Profile = serde_json::from_value(old).unwrap();
+        for w in [WeightType::F32, WeightType::I16, WeightType::I8] {
+            assert_eq!(p.mul_of(w), 4.0);
+        }
+        let m7 = find("cortex-m7").unwrap();
+        let back: Profile = serde_json::from_str(&serde_json::to_string(&m7).unwrap()).unwrap();
+        assert_eq!(back, m7);
+        assert_eq!(back.mul_of(WeightType::I16), 6.1);
     }
 }
