@@ -1,4 +1,4 @@
-//! Projected random Fourier features, `φ_X(x) = U_Xᵀ z(x)` (ALGORITHM.md §2).
+//! Projected random Fourier features, `φ_X(x) = U_Xᵀ z(x)` (docs/algorithm.md §2).
 //!
 //! `z(x) = D^{−1/2}·[cos(V_Xᵀs) ; sin(V_Xᵀs)]` with `s` the standardised input
 //! `s_i = (x_i − offset_i)·inv_scale_i`; it approximates the Gaussian kernel

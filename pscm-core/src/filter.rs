@@ -1,5 +1,5 @@
 //! The PSCM filter, `q_{t+1} = f(q_t, a_t, o_t)`: kernel Bayes rule on the extended state
-//! (ALGORITHM.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
+//! (docs/algorithm.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
 
 use crate::linalg::{add_rows, cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
 use crate::linear::{model_history_len, push};
@@ -152,7 +152,7 @@ fn zero<S: Real>(x: &mut [S]) {
     x.iter_mut().for_each(|v| *v = S::ZERO);
 }
 
-/// One filter update `q ← f(q, a_t, o_t)` (ALGORITHM.md §5), in the precision `S`:
+/// One filter update `q ← f(q, a_t, o_t)` (docs/algorithm.md §5), in the precision `S`:
 /// the features φa = φ_a(a_t), φo = φ_o(o_t), then [`step_features`]'s update.
 ///
 /// On any error (bad input, singular solve, non-finite result) `q` is left exactly as it was.

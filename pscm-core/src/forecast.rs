@@ -1,4 +1,4 @@
-//! The k-step forecast (ALGORITHM.md §6):
+//! The k-step forecast (docs/algorithm.md §6):
 //! `[ô_t..ô_{t+k−1}] = reshape(W_hᵀ(q_t ⊗ φ_fa(ā_t)) + W_linᵀ x_t, k×d_o)`, from a state that
 //! has not yet seen `o_t`, given the planned actions `ā_t = [a_t..a_{t+k−1}]` (time-major);
 //! the second term is the linear path's ([`crate::linear`]), if the model has one.

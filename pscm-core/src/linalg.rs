@@ -90,7 +90,7 @@ pub fn mat_t_vec<S: Real>(w: &[S], x: &[S], y: &mut [S]) -> Result<(), Error> {
 
 /// `C = A·B` with `A` row-major `m×n` and `B` given transposed, `B_t` row-major `p×n`:
 /// `C[r, j] = A[r, :]·B_t[j, :]` (`m×p`, row-major), each sum in index order. The filter's
-/// `C = C_ξ·B` (ALGORITHM.md §5 step 2); `pscm-core/benches/nalgebra.rs` measures it against
+/// `C = C_ξ·B` (docs/algorithm.md §5 step 2); `pscm-core/benches/nalgebra.rs` measures it against
 /// nalgebra's `gemm` on views of the same buffers.
 pub fn mat_mul_bt<S: Real>(
     a: &[S],
@@ -173,7 +173,7 @@ pub const fn conditional_operator_scratch(da: usize, db: usize) -> usize {
         .saturating_add(da.saturating_mul(db).saturating_mul(2))
 }
 
-/// The regularised conditional operator of stage 1 (ALGORITHM.md §3), trainer only (feature
+/// The regularised conditional operator of stage 1 (docs/algorithm.md §3), trainer only (feature
 /// `host`):
 ///
 /// `Q = Ĉ_AB · Ĉ_BB · (Ĉ_BBᵀĈ_BB + λI)⁻¹`, with `Ĉ_AB` `da×db` and `Ĉ_BB` `db×db`, row-major.

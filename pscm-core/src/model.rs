@@ -1,4 +1,4 @@
-//! [`ModelRef`]: a checked view of every parameter of a PSCM (ALGORITHM.md §2–6).
+//! [`ModelRef`]: a checked view of every parameter of a PSCM (docs/algorithm.md §2–6).
 //!
 //! Parameters are [`Tensor`]s, so the host points them at `f64` memory and a device at the
 //! bytes of a blob in flash. [`ModelRef::new`] checks every shape once; the filter trusts them.
@@ -70,7 +70,7 @@ impl Dims {
         )
     }
 
-    /// The three matrix regions of the step's scratch (ALGORITHM.md §5), reused as the step
+    /// The three matrix regions of the step's scratch (docs/algorithm.md §5), reused as the step
     /// goes: R1 holds C_ξ, then C_oo, then A; R2 holds B, then G; R3 holds C.
     pub const fn step_regions(&self) -> [usize; 3] {
         [
@@ -143,7 +143,7 @@ pub struct ModelParts<'a> {
     /// the last `L` (observation, action) pairs and the planned actions; `None` for a PSCM
     /// alone.
     pub linear: Option<LinearRef<'a>>,
-    /// The reactive policy over the state, for an agent (ALGORITHM.md §9); `None` for a
+    /// The reactive policy over the state, for an agent (docs/algorithm.md §9); `None` for a
     /// forecasting model.
     pub policy: Option<PolicyRef<'a>>,
 }

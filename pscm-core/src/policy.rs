@@ -1,4 +1,4 @@
-//! The reactive policy on the device (ALGORITHM.md §9): the Gaussian policy RPSP trains over
+//! The reactive policy on the device (docs/algorithm.md §9): the Gaussian policy RPSP trains over
 //! the predictive state, evaluated with no heap and no panic.
 //!
 //! The policy's input x_t is the state q_t, optionally followed by the last two raw

@@ -1,5 +1,5 @@
 //! `pscm-train`: the host side of pscm. Loads trajectories, learns a predictive state
-//! controlled model by two-stage regression (ALGORITHM.md §1–4), refines it by
+//! controlled model by two-stage regression (docs/algorithm.md §1–4), refines it by
 //! back-propagation through time (§7), evaluates its k-step forecasts by the paper's protocol
 //! (§8) against reference models, exports it for the device, and trains policies over its
 //! predictive states (§9). The filter and forecast arithmetic is `pscm-core`'s, instantiated

@@ -1,4 +1,4 @@
-//! The optimiser shared by the refinement (ALGORITHM.md §7) and the GRU baseline: Adam (or
+//! The optimiser shared by the refinement (docs/algorithm.md §7) and the GRU baseline: Adam (or
 //! SGD) with decoupled weight decay over parameter blocks, global gradient-norm clipping, and
 //! the step schedule of validation early stopping — after `patience` epochs without a new
 //! best the best weights come back and the step is halved, and after `max_halvings` halvings

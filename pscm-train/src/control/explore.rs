@@ -1,4 +1,4 @@
-//! Exploration (ALGORITHM.md §9): i.i.d. random actions, clipped to the bounds, and the
+//! Exploration (docs/algorithm.md §9): i.i.d. random actions, clipped to the bounds, and the
 //! collection of the trajectories a PSCM is first fitted on, as a [`Dataset`] in the CSV
 //! format every forecasting command reads (row t = the applied action a_t and the
 //! observation o_t after it).

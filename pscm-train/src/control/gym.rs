@@ -4,7 +4,7 @@
 use super::adapter::{Adapter, AdapterError, AdapterOptions, Reply, Request};
 use super::env::{EnvError, Environment, Spec, Transition};
 
-/// The positions-only observation indices of the MuJoCo benchmarks (ALGORITHM.md §9); `None`
+/// The positions-only observation indices of the MuJoCo benchmarks (docs/algorithm.md §9); `None`
 /// for other environments, which observe everything unless `--observe` says otherwise.
 pub fn positions_only(name: &str) -> Option<std::ops::Range<usize>> {
     match name {

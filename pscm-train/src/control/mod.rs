@@ -1,4 +1,4 @@
-//! Control (ALGORITHM.md §9): environments that show positions only, so that a policy needs
+//! Control (docs/algorithm.md §9): environments that show positions only, so that a policy needs
 //! a filter; the exploration that collects the trajectories a PSCM is first fitted on; and
 //! RPSP — a reactive policy over the PSCM's predictive state, trained with TRPO — beside its
 //! finite-memory and GRU baselines.

@@ -116,7 +116,7 @@ impl Observer for Recent {
 }
 
 /// The PSCM's predictive state, `q_{t+1} = f(q_t, a_t, o_t)` by `pscm_core::step` in f64
-/// (ALGORITHM.md §5), from q_0 at each episode start. A model of increments is fed
+/// (docs/algorithm.md §5), from q_0 at each episode start. A model of increments is fed
 /// `o_t − o_{t−1}` (0 at the first step, as [`crate::data::Trajectory::increments`]).
 ///
 /// It computes the features φ_a(a_t), φ_o(o_t) itself and updates by

@@ -1,4 +1,4 @@
-//! The reactive Gaussian policy of RPSP (ALGORITHM.md §9): one hidden layer of leaky-ReLU
+//! The reactive Gaussian policy of RPSP (docs/algorithm.md §9): one hidden layer of leaky-ReLU
 //! units over a normalised input, a linear output initialised to zero as the mean, and a
 //! state-independent diagonal log-std initialised to 0,
 //!
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 /// Slope of the leaky ReLU for negative inputs.
 pub const LEAK: f64 = 0.01;
 
-/// Hidden units (ALGORITHM.md §9).
+/// Hidden units (docs/algorithm.md §9).
 pub const DEFAULT_HIDDEN: usize = 16;
 
 /// The log-std ℓ a policy file may hold: σ = e^ℓ stays a normal f32 and e^{−2ℓ} (in
@@ -82,7 +82,7 @@ struct Pass {
 
 impl MlpPolicy {
     /// A policy with W₁ drawn ~ N(0, 1/n_in)·`draw` (Glorot-like), b₁ = 0, W₂ = 0, b₂ = 0,
-    /// ℓ = 0 — the mean starts at 0 and the spread at 1 (ALGORITHM.md §9).
+    /// ℓ = 0 — the mean starts at 0 and the spread at 1 (docs/algorithm.md §9).
     pub fn new(
         n_in: usize,
         hidden: usize,

@@ -1,4 +1,4 @@
-//! RPSP's update of the PSCM (ALGORITHM.md §9): Adam steps on W_ex, W_oo and q_0 of the
+//! RPSP's update of the PSCM (docs/algorithm.md §9): Adam steps on W_ex, W_oo and q_0 of the
 //! k-step prediction loss of the new batch by back-propagation through time (the
 //! refinement's gradient), plus a weight on the policy-gradient loss through the filter
 //! ([`PolicyLoss`]); the batch's sequences reuse the features the filter took while acting.
@@ -94,8 +94,8 @@ impl UpdateBatch {
 }
 
 /// The PSCM update's objective on `batch`, `L_pred + w·L_pg`, and its gradient in W_ex,
-/// W_oo and q_0 (W_h's is zero: the update moves the filter, as ALGORITHM.md §9 says).
-/// L_pred is the k-step prediction loss (ALGORITHM.md §7); L_pg ([`PolicyLoss`]) reaches
+/// W_oo and q_0 (W_h's is zero: the update moves the filter, as docs/algorithm.md §9 says).
+/// L_pred is the k-step prediction loss (docs/algorithm.md §7); L_pg ([`PolicyLoss`]) reaches
 /// the parameters through the states q_t, by the same back-propagation through time.
 /// Returns (L_pred, gradient).
 pub fn pscm_objective(

@@ -1,4 +1,4 @@
-//! RPSP and its baselines under one training loop (ALGORITHM.md §9).
+//! RPSP and its baselines under one training loop (docs/algorithm.md §9).
 //!
 //! Each iteration samples a batch with the current policy, fits the value baseline, takes
 //! one TRPO step on the policy and — RPSP only — Adam steps on the PSCM's W_ex, W_oo and q_0

@@ -1,5 +1,5 @@
 //! Trust-region policy optimisation (Schulman et al. 2015) of a Gaussian policy with a
-//! state-independent log-std ℓ, as ALGORITHM.md §9 uses it:
+//! state-independent log-std ℓ, as docs/algorithm.md §9 uses it:
 //!
 //! maximise `L(θ) = (1/N) Σ_i exp(log π_θ(a_i|x_i) − log π_old(a_i|x_i)) Â_i`
 //! subject to `KL̄(θ) = (1/N) Σ_i KL(π_old(·|x_i) ‖ π_θ(·|x_i)) ≤ δ`.

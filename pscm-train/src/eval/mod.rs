@@ -1,4 +1,4 @@
-//! Scoring forecasts (ALGORITHM.md §8): the protocol every model is run through, the
+//! Scoring forecasts (docs/algorithm.md §8): the protocol every model is run through, the
 //! reference models scored beside the PSCM, and what people read of the scores.
 //!
 //! - [`protocol`]: the [`Forecaster`](protocol::Forecaster) trait and the paper's protocol;

@@ -1,4 +1,4 @@
-//! The paper's evaluation protocol (ALGORITHM.md §8).
+//! The paper's evaluation protocol (docs/algorithm.md §8).
 //!
 //! Each model runs over each test trajectory from its start. At every i ≥ burn-in with
 //! i+k−1 < T it forecasts o_i..o_{i+k−1} from what it has seen up to o_{i−1} and the planned

@@ -4,7 +4,7 @@ use crate::optim::Optimizer;
 use serde::{Deserialize, Serialize};
 
 /// Steps at the start of every trajectory that are scored by no loss and no metric: the
-/// filter's warm-up from q_0. The evaluation protocol (ALGORITHM.md §8) starts its windows at
+/// filter's warm-up from q_0. The evaluation protocol (docs/algorithm.md §8) starts its windows at
 /// i ≥ `BURN_IN`, and the refinement's loss skips the same steps by default.
 pub const BURN_IN: usize = 10;
 
@@ -60,7 +60,7 @@ impl Preset {
     }
 }
 
-/// Which stage-1 regression estimates the conditional operators (ALGORITHM.md §3).
+/// Which stage-1 regression estimates the conditional operators (docs/algorithm.md §3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Stage1Method {

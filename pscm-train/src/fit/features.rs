@@ -1,4 +1,4 @@
-//! Random Fourier feature maps, fitted on training rows (ALGORITHM.md §2):
+//! Random Fourier feature maps, fitted on training rows (docs/algorithm.md §2):
 //! bandwidth by the median trick, frequencies from the core's portable generator, projection
 //! by randomised SVD. Applying a fitted map in batch is the same formula as
 //! [`pscm_core::FeatureMapRef::apply`], computed with faer's matrix product.

@@ -1,4 +1,4 @@
-//! The two-stage fit (ALGORITHM.md §1–4): from training trajectories to a PSCM, consistent and
+//! The two-stage fit (docs/algorithm.md §1–4): from training trajectories to a PSCM, consistent and
 //! free of local optima.
 //!
 //! - [`config`]: the hyper-parameters, checked once before any work;

@@ -47,7 +47,7 @@ impl From<DimsRecord> for Dims {
     }
 }
 
-/// A trained PSCM (ALGORITHM.md §2–6). Matrices are row-major `input × output`.
+/// A trained PSCM (docs/algorithm.md §2–6). Matrices are row-major `input × output`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Model {
     /// [`MODEL_FORMAT`].
@@ -225,7 +225,7 @@ impl Model {
     }
 
     /// Training range `(min, max)` of the observations per coordinate: the clamp of the
-    /// evaluation protocol (ALGORITHM.md §8), in the units forecasts are scored in.
+    /// evaluation protocol (docs/algorithm.md §8), in the units forecasts are scored in.
     pub fn observation_range(&self) -> (&[f64], &[f64]) {
         match &self.level_range {
             Some((lo, hi)) => (lo, hi),

@@ -1,4 +1,4 @@
-//! Stage 1 (ALGORITHM.md §3): per-sample conditional operators `Q_{A|B,t}` from history.
+//! Stage 1 (docs/algorithm.md §3): per-sample conditional operators `Q_{A|B,t}` from history.
 //!
 //! - Joint: regress `Y_t = [A_t⊗B_t ; B_t⊗B_t]` on the history features `H_t` by ridge
 //!   (`W = (HᵀH + λI)⁻¹HᵀY`), then per sample `Ĉ_AB = mat(H_tᵀW_AB)`, `Ĉ_BB = mat(H_tᵀW_BB)`

@@ -1,4 +1,4 @@
-//! Two-stage regression, end to end (ALGORITHM.md §1–4): windows → features → stage 1 →
+//! Two-stage regression, end to end (docs/algorithm.md §1–4): windows → features → stage 1 →
 //! state projection → stage 2 → horizon predictor. Consistent, with no local optima.
 
 use crate::data::{Trajectory, observation_range};

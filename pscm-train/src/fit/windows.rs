@@ -1,4 +1,4 @@
-//! Training windows (ALGORITHM.md §1) and the standardisation of raw coordinates.
+//! Training windows (docs/algorithm.md §1) and the standardisation of raw coordinates.
 //!
 //! At each valid t (L ≤ t ≤ T−k−1) of every training trajectory: history
 //! h_t = [o_{t−L}..o_{t−1} ; a_{t−L}..a_{t−1}], future ō_t = [o_t..o_{t+k−1}],

@@ -1,4 +1,4 @@
-//! Local refinement by back-propagation through time (ALGORITHM.md §7).
+//! Local refinement by back-propagation through time (docs/algorithm.md §7).
 //!
 //! Two-stage regression is consistent but statistically inefficient; it initialises a local
 //! optimisation of the k-step forecast loss over the training trajectories,

@@ -1,6 +1,6 @@
 //! The forward pass of the refinement's loss: the refined parameters ([`Params`]), a
 //! trajectory as the filter sees it ([`Sequence`]), the tensors held fixed, and one filter
-//! step (ALGORITHM.md §5) that keeps every intermediate on a tape for the reverse sweep.
+//! step (docs/algorithm.md §5) that keeps every intermediate on a tape for the reverse sweep.
 //! A test holds it equal to `pscm_core::step`.
 
 use crate::data::Trajectory;
@@ -584,7 +584,7 @@ pub(super) fn zeroed(v: &mut Vec<f64>, n: usize) {
     v.resize(n, 0.0);
 }
 
-/// One step of the filter (ALGORITHM.md §5) keeping its intermediates; returns q_{t+1}.
+/// One step of the filter (docs/algorithm.md §5) keeping its intermediates; returns q_{t+1}.
 #[cfg(test)]
 pub(super) fn forward_step(
     f: &Fixed<'_>,
