@@ -72,6 +72,7 @@ fn fixture() -> &'static Fixture {
             method: "rpsp".into(),
             env: "pendulum".into(),
             observe: env.observed().to_vec(),
+            obs_noise: 0.0,
             policy_input: PolicyInput::StateObs,
             seed: 4,
             act_low: spec.act_low.iter().map(|&b| Some(b)).collect(),

@@ -72,6 +72,55 @@ fn collect(dir: &Path, name: &str, env: &str, extra: &[&str], python: Option<&Pa
     out
 }
 
+/// `--obs-noise σ`: the same episodes (actions, start states) seen through Gaussian sensor
+/// noise of that σ; the same bytes twice; a bad σ is refused before anything is written.
+#[test]
+fn collect_with_obs_noise_sees_the_same_episodes_through_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["--trajectories", "4", "--steps", "100", "--seed", "2"];
+    let plain = collect(dir.path(), "plain.csv", "pendulum", &args, None);
+    let noisy_args = [&args[..], &["--obs-noise", "0.05"]].concat();
+    let a = collect(dir.path(), "a.csv", "pendulum", &noisy_args, None);
+    let b = collect(dir.path(), "b.csv", "pendulum", &noisy_args, None);
+    let (plain, a) = (
+        std::fs::read_to_string(plain).unwrap(),
+        std::fs::read_to_string(a).unwrap(),
+    );
+    assert_eq!(a, std::fs::read_to_string(b).unwrap());
+    let rows = |t: &str| -> Vec<Vec<f64>> {
+        t.lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+            .collect()
+    };
+    let (p, n) = (rows(&plain), rows(&a));
+    assert_eq!(p.len(), n.len());
+    let mut sq = 0.0;
+    for (p, n) in p.iter().zip(&n) {
+        assert_eq!((p[0], p[3]), (n[0], n[3]), "the trajectory and its action");
+        sq += (n[1] - p[1]).powi(2) + (n[2] - p[2]).powi(2);
+    }
+    let sd = (sq / (2 * p.len()) as f64).sqrt();
+    assert!((sd - 0.05).abs() < 0.005, "the noise's spread: {sd}");
+    for bad in ["-0.1", "nan", "inf"] {
+        let out = dir.path().join(format!("bad{bad}.csv"));
+        let o = run(&[
+            "collect",
+            "--env",
+            "pendulum",
+            "--trajectories",
+            "1",
+            "--obs-noise",
+            bad,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("--obs-noise"), "{}", stderr(&o));
+        assert!(!out.exists());
+    }
+}
+
 #[test]
 fn collect_on_pendulum_writes_1000_rows_and_the_same_bytes_twice() {
     let dir = tempfile::tempdir().unwrap();

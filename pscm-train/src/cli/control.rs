@@ -239,6 +239,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
                     method: name.clone(),
                     env: env_name.clone(),
                     observe: env.observed().to_vec(),
+                    obs_noise: env.obs_noise(),
                     policy_input: trained.policy_input,
                     seed,
                     act_low: bound(&spec.act_low),
@@ -270,6 +271,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
     }
     let report = ControlReport {
         env: env_name.clone(),
+        obs_noise: env.obs_noise(),
         iterations: a.iterations,
         samples_per_iteration: a.samples,
         seeds: seeds.clone(),

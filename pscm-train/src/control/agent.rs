@@ -28,6 +28,10 @@ pub struct AgentFile {
     pub env: String,
     /// Indices of the environment's observation it sees (`--observe`).
     pub observe: Vec<usize>,
+    /// The sensor noise's σ it was trained under (`--obs-noise`; 0, and absent in files
+    /// written before the flag: none).
+    #[serde(default)]
+    pub obs_noise: f64,
     /// What an RPSP policy reads besides the state.
     pub policy_input: PolicyInput,
     /// Seed of the run.

@@ -45,6 +45,11 @@ pub struct EnvArgs {
     /// Swimmer-v5, Hopper-v5, Walker2d-v5 and InvertedPendulum-v5; everything otherwise).
     #[arg(long, value_delimiter = ',')]
     pub observe: Option<Vec<usize>>,
+    /// Sensor noise: Gaussian noise of this standard deviation (the observation's units) on
+    /// every observed value the filter and the policy see; the dynamics and the rewards are
+    /// the environment's own (default 0: none).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub obs_noise: f64,
     /// How `gym:` environments are served.
     #[command(flatten)]
     pub adapter: AdapterArgs,
@@ -53,13 +58,16 @@ pub struct EnvArgs {
 impl EnvArgs {
     /// Opens the environment (starting the adapter for `gym:` ones).
     pub fn open(&self) -> Result<Env> {
+        // Before an adapter starts.
+        super::env::check_obs_noise(self.obs_noise)?;
         if let Some(observe) = &self.observe {
             let mut seen = std::collections::BTreeSet::new();
             if let Some(i) = observe.iter().find(|&&i| !seen.insert(i)) {
                 anyhow::bail!("--observe lists index {i} twice");
             }
         }
-        let env = super::open(&self.env, self.observe.as_deref(), &self.adapter.options()?)?;
+        let env = super::open(&self.env, self.observe.as_deref(), &self.adapter.options()?)?
+            .with_obs_noise(self.obs_noise)?;
         if self.observe.is_none() {
             if let Some(id) = self.env.strip_prefix("gym:") {
                 if super::gym::positions_only(id).is_none() {

@@ -2,6 +2,9 @@
 //! checked view every caller uses ([`Env`]), which clips actions to the bounds, refuses
 //! non-finite ones, enforces the episode length and picks the observed indices.
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use thiserror::Error;
 
 /// What an environment is: dimensions, bounds and the episode length.
@@ -89,6 +92,12 @@ pub enum EnvError {
         /// `observation` or `reward`.
         what: &'static str,
     },
+    /// A sensor-noise σ that is negative, not finite or too large.
+    #[error(
+        "--obs-noise {0}: the sensor noise's standard deviation must be a number from 0 to {max}",
+        max = MAX_OBS_NOISE
+    )]
+    ObsNoise(f64),
     /// An environment name that is neither built in nor `gym:NAME`.
     #[error(
         "unknown environment `{0}`: expected pendulum, cartpole or gym:NAME (e.g. gym:Swimmer-v5)"
@@ -133,6 +142,29 @@ pub struct Env {
     applied: Vec<f64>,
     steps: usize,
     phase: Phase,
+    noise: Option<SensorNoise>,
+}
+
+/// Gaussian sensor noise on what the caller sees: σ in the observation's units, drawn from a
+/// generator seeded by the episode's seed (so an episode's noise depends on its seed alone).
+struct SensorNoise {
+    sigma: f64,
+    rng: ChaCha8Rng,
+}
+
+/// Mixed into an episode's seed for its sensor noise, so that the noise is not the draw of the
+/// environment's own start state.
+const NOISE_STREAM: u64 = 0x6f62_735f_6e6f_6973;
+
+/// The largest `--obs-noise` σ taken: far beyond any sensor, still far from overflow.
+pub const MAX_OBS_NOISE: f64 = 1e6;
+
+/// A sensor-noise σ [`Env::with_obs_noise`] takes: finite, from 0 to [`MAX_OBS_NOISE`].
+pub fn check_obs_noise(sigma: f64) -> Result<(), EnvError> {
+    match sigma.is_finite() && (0.0..=MAX_OBS_NOISE).contains(&sigma) {
+        true => Ok(()),
+        false => Err(EnvError::ObsNoise(sigma)),
+    }
 }
 
 impl Env {
@@ -160,7 +192,27 @@ impl Env {
             spec,
             steps: 0,
             phase: Phase::Fresh,
+            noise: None,
         })
+    }
+
+    /// Adds Gaussian noise of standard deviation `sigma` (the observation's units) to every
+    /// observed coordinate of every observation it returns, o_t + σ·ε_t with ε_t ~ N(0, I):
+    /// sensor noise on what the filter and the policy see, not on the dynamics or the reward.
+    /// `sigma` = 0 is no noise; a negative, non-finite or larger than [`MAX_OBS_NOISE`] σ is
+    /// an error.
+    pub fn with_obs_noise(mut self, sigma: f64) -> Result<Env, EnvError> {
+        check_obs_noise(sigma)?;
+        self.noise = (sigma > 0.0).then(|| SensorNoise {
+            sigma,
+            rng: ChaCha8Rng::seed_from_u64(NOISE_STREAM),
+        });
+        Ok(self)
+    }
+
+    /// The sensor noise's σ (0 without noise).
+    pub fn obs_noise(&self) -> f64 {
+        self.noise.as_ref().map_or(0.0, |n| n.sigma)
     }
 
     /// The observed spec: `obs_dim` is the number of observed indices.
@@ -190,6 +242,9 @@ impl Env {
         self.check_output(None)?;
         self.steps = 0;
         self.phase = Phase::Running;
+        if let Some(n) = &mut self.noise {
+            n.rng = ChaCha8Rng::seed_from_u64(seed ^ NOISE_STREAM);
+        }
         self.select(obs);
         Ok(())
     }
@@ -249,9 +304,15 @@ impl Env {
         })
     }
 
-    fn select(&self, obs: &mut [f64]) {
+    fn select(&mut self, obs: &mut [f64]) {
         for (o, &i) in obs.iter_mut().zip(&self.observe) {
             *o = self.full[i];
+        }
+        if let Some(n) = &mut self.noise {
+            for o in obs.iter_mut() {
+                let e: f64 = n.rng.sample(StandardNormal);
+                *o += n.sigma * e;
+            }
         }
     }
 }
@@ -299,6 +360,54 @@ mod tests {
             max_steps,
         };
         Env::new(Box::new(Integrator { spec, x: 0.0 }), observe).unwrap()
+    }
+
+    /// `--obs-noise`: the observations carry N(0, σ²) noise, the dynamics and rewards do not;
+    /// an episode's noise depends on its seed alone; σ = 0 is the plain environment.
+    #[test]
+    fn sensor_noise_moves_the_observations_only() {
+        let run = |sigma: f64, seed: u64| {
+            let mut env = integrator(Some(2000), Some(&[0, 1]))
+                .with_obs_noise(sigma)
+                .unwrap();
+            let mut o = [0.0; 2];
+            env.reset(seed, &mut o).unwrap();
+            let (mut obs, mut rewards) = (vec![o], vec![]);
+            for t in 0..2000 {
+                let a = if t % 2 == 0 { 0.5 } else { -0.5 };
+                rewards.push(env.step(&[a], &mut o).unwrap().reward);
+                obs.push(o);
+            }
+            (obs, rewards, env.obs_noise())
+        };
+        let (plain, plain_r, s0) = run(0.0, 3);
+        let (noisy, noisy_r, s1) = run(0.1, 3);
+        assert_eq!((s0, s1), (0.0, 0.1));
+        assert_eq!(plain_r, noisy_r, "the rewards are the dynamics'");
+        // The noise: independent N(0, 0.01) on both coordinates (2001 draws each).
+        for c in 0..2 {
+            let e: Vec<f64> = plain.iter().zip(&noisy).map(|(p, n)| n[c] - p[c]).collect();
+            let n = e.len() as f64;
+            let mean = e.iter().sum::<f64>() / n;
+            let sd = (e.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+            assert!(
+                mean.abs() < 4.0 * 0.1 / n.sqrt(),
+                "coordinate {c}: mean {mean}"
+            );
+            assert!((sd - 0.1).abs() < 0.01, "coordinate {c}: sd {sd}");
+        }
+        let (again, _, _) = run(0.1, 3);
+        assert_eq!(again, noisy, "the same seed, the same noise");
+        let (other, _, _) = run(0.1, 4);
+        assert_ne!(
+            other[5][0] - 4.0,
+            noisy[5][0] - 3.0,
+            "another seed, other noise"
+        );
+        for bad in [-0.1, f64::NAN, f64::INFINITY, 2e6] {
+            let e = integrator(None, None).with_obs_noise(bad).err().unwrap();
+            assert!(e.to_string().contains("--obs-noise"), "{e}");
+        }
     }
 
     #[test]

@@ -35,6 +35,8 @@ pub struct MethodReport {
 pub struct ControlReport {
     /// The environment.
     pub env: String,
+    /// The sensor noise's σ on the observations (`--obs-noise`; 0: none).
+    pub obs_noise: f64,
     /// Iterations per run.
     pub iterations: usize,
     /// Environment steps per iteration.
