@@ -94,8 +94,7 @@ pub enum EnvError {
     },
     /// A sensor-noise σ that is negative, not finite or too large.
     #[error(
-        "--obs-noise {0}: the sensor noise's standard deviation must be a number from 0 to {max}",
-        max = MAX_OBS_NOISE
+        "--obs-noise {0:?}: the sensor noise's standard deviation must be a number from 0 to 1e6"
     )]
     ObsNoise(f64),
     /// An environment name that is neither built in nor `gym:NAME`.
@@ -156,7 +155,8 @@ struct SensorNoise {
 /// environment's own start state.
 const NOISE_STREAM: u64 = 0x6f62_735f_6e6f_6973;
 
-/// The largest `--obs-noise` σ taken: far beyond any sensor, still far from overflow.
+/// The largest `--obs-noise` σ taken: far beyond any sensor, still far from overflow (the
+/// error message names it).
 pub const MAX_OBS_NOISE: f64 = 1e6;
 
 /// A sensor-noise σ [`Env::with_obs_noise`] takes: finite, from 0 to [`MAX_OBS_NOISE`].
