@@ -162,6 +162,36 @@ pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     action: &[S],
     obs: &[S],
 ) -> Result<(), Error> {
+    step_probed(model, state, action, obs, |_| {})
+}
+
+/// The parts of a filter step, in the order [`step_probed`] reports their ends.
+#[doc(hidden)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// φa = φ_a(a_t) and φo = φ_o(o_t).
+    Features = 0,
+    /// §5 steps 1–2: C_ξ = mat(W_exᵀq), B and C = C_ξ·B.
+    ExtendedState = 1,
+    /// §5 step 3: c = mat(W_ooᵀq)·φa and C_oo = mat(U_oo·c).
+    Covariance = 2,
+    /// §5 step 4: G = C_ooᵀC_oo + λI, C_ooᵀφo and the Cholesky solve.
+    Solve = 3,
+    /// §5 steps 5–6: A and q_{t+1} = U_stᵀ vec(A·C).
+    NewState = 4,
+}
+
+/// [`step`], calling `probe(phase)` as each [`Phase`] ends: a firmware that counts cycles
+/// per part of the step (the QEMU conformance firmware) reads its timer there. The same
+/// arithmetic and bits as [`step`], which is this with a probe that does nothing.
+#[doc(hidden)]
+pub fn step_probed<S: Real, const P: usize, const W: usize, const H: usize>(
+    model: &ModelRef<'_>,
+    state: &mut State<S, P, W, H>,
+    action: &[S],
+    obs: &[S],
+    mut probe: impl FnMut(Phase),
+) -> Result<(), Error> {
     let d = model.dims();
     let m = &model.parts;
     check_input("action", action, d.d_a)?;
@@ -179,7 +209,8 @@ pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     // φa = φ_a(a_t), φo = φ_o(o_t)
     m.act_map.apply(action, phi_a);
     m.obs_map.apply(obs, phi_o);
-    update(model, q_store, buf, phi_a, phi_o)?;
+    probe(Phase::Features);
+    update(model, q_store, buf, phi_a, phi_o, &mut probe)?;
     // The linear path's history takes the pair only once the update has succeeded.
     if let Some(history) = history.get_mut(..model_history_len(model)) {
         push(model, history, action, obs);
@@ -214,7 +245,7 @@ pub fn step_features<S: Real, const P: usize, const W: usize, const H: usize>(
         ..
     } = state;
     let buf = &mut scratch[d.p_a + d.p_o..d.step_scratch()];
-    update(model, q_store, buf, phi_a, phi_o)
+    update(model, q_store, buf, phi_a, phi_o, &mut |_| {})
 }
 
 /// Errors unless `state` was made for `model` and `model` fits its capacities.
@@ -241,6 +272,7 @@ fn update<S: Real>(
     scratch: &mut [S],
     phi_a: &[S],
     phi_o: &[S],
+    probe: &mut impl FnMut(Phase),
 ) -> Result<(), Error> {
     let d = model.dims();
     let m = &model.parts;
@@ -275,6 +307,7 @@ fn update<S: Real>(
     }
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
     mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
+    probe(Phase::ExtendedState);
 
     // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: w = W_ooᵀq ∈ R^{p_oo·p_a} in one block of long rows
     //    (R1 is free until C_oo), then c_r = w[(r, :)]·φa.
@@ -304,6 +337,7 @@ fn update<S: Real>(
     let n = d.p_o;
     let c_oo = &mut reg1[..n * n];
     m.u_oo.dot_rows(0, c_vec, c_oo);
+    probe(Phase::Covariance);
 
     // 4. Kernel Bayes rule: v = (C_ooᵀC_oo + λI)⁻¹·C_ooᵀφo                        [R2]
     let g = &mut reg2[..n * n];
@@ -329,6 +363,7 @@ fn update<S: Real>(
     }
     cholesky_in_place(g, n)?;
     cholesky_solve_in_place(g, n, v)?;
+    probe(Phase::Solve);
 
     // 5. A[i, m] = Σ_j v_j·U_ξo[(i, j), m] ∈ R^{p_fo×p_ξo}                        [R1]
     let a_op = &mut reg1[..d.p_fo * d.p_xo];
@@ -345,6 +380,7 @@ fn update<S: Real>(
         add_rows(&a_op[i * d.p_xo..(i + 1) * d.p_xo], c, d.p_fa, ac_row);
         m.u_st.axpy_rows(i * d.p_fa, ac_row, q_next);
     }
+    probe(Phase::NewState);
 
     // Optional safety valve: scale q back onto the ball ‖q‖ ≤ clamp.
     if let Some(bound) = m.state_norm_clamp {
@@ -364,4 +400,34 @@ fn update<S: Real>(
     }
     q_store[..d.p].copy_from_slice(q_next);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::blob;
+
+    /// `step_probed` is `step` to the bit, and tells each phase's end once, in order.
+    #[test]
+    fn a_probed_step_has_the_bits_of_a_step_and_tells_every_phase_in_order() {
+        let bytes = include_bytes!("../golden/agent.pscm");
+        let model = blob::load(bytes).unwrap();
+        let mut plain: State<f32, 16, 1024> = State::initial(&model).unwrap();
+        let mut probed = plain;
+        let mut seen = [99u8; 8];
+        let mut n = 0;
+        for t in 0..5 {
+            let (a, o) = ([0.3 * t as f32 - 0.5], [0.1 * t as f32]);
+            step(&model, &mut plain, &a, &o).unwrap();
+            n = 0;
+            step_probed(&model, &mut probed, &a, &o, |p| {
+                seen[n] = p as u8;
+                n += 1;
+            })
+            .unwrap();
+            assert_eq!(plain.as_slice(), probed.as_slice());
+        }
+        assert_eq!(n, 5);
+        assert_eq!(seen[..5], [0, 1, 2, 3, 4]);
+    }
 }

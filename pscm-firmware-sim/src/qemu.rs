@@ -213,6 +213,21 @@ pub fn host_outputs(blob_bytes: &[u8], input: &Input) -> Result<Outputs> {
     Ok(out)
 }
 
+/// Instructions of the parts of one filter step (`pscm_core::filter::Phase`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct StepPhases {
+    /// φa = φ_a(a_t) and φo = φ_o(o_t).
+    pub features: f64,
+    /// §5 steps 1–2: C_ξ = mat(W_exᵀq), B, C = C_ξ·B.
+    pub extended_state: f64,
+    /// §5 step 3: c = mat(W_ooᵀq)·φa, C_oo = mat(U_oo·c).
+    pub covariance: f64,
+    /// §5 step 4: G = C_ooᵀC_oo + λI, C_ooᵀφo, the Cholesky factor and solve.
+    pub solve: f64,
+    /// §5 steps 5–6: A, q_{t+1} = U_stᵀ vec(A·C).
+    pub new_state: f64,
+}
+
 /// What the firmware reported.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FirmwareReport {
@@ -229,6 +244,10 @@ pub struct FirmwareReport {
     /// Ticks of the feature maps alone: the action and observation maps of one step (the
     /// last one's inputs), and the planned actions' map of the forecast.
     pub feature_ticks: (u64, u64),
+    /// Ticks of the parts of one step (the last inputs once more, from the final state): the
+    /// features, the extended state (§5 steps 1–2), the covariance (3), the solve (4) and the
+    /// new state (5–6).
+    pub phase_ticks: [u64; 5],
     /// Stack high-water mark, bytes.
     pub stack_bytes: u64,
 }
@@ -243,7 +262,7 @@ impl FirmwareReport {
 /// Parses the firmware's semihosting output; an `err` line or a missing `done` is an error.
 pub fn parse(text: &str) -> Result<FirmwareReport> {
     let mut r = FirmwareReport::default();
-    let (mut done, mut features) = (false, false);
+    let (mut done, mut features, mut phases) = (false, false, false);
     let num = |s: Option<&str>, what: &str| -> Result<u64> {
         s.and_then(|v| v.parse().ok())
             .with_context(|| format!("the firmware's `{what}` line is malformed"))
@@ -278,6 +297,12 @@ pub fn parse(text: &str) -> Result<FirmwareReport> {
                         num(w.next(), "ticks features")?,
                     )
                 }
+                Some("phases") => {
+                    phases = true;
+                    for t in &mut r.phase_ticks {
+                        *t = num(w.next(), "ticks phases")?;
+                    }
+                }
                 _ => bail!("the firmware printed an unknown line `{line}`"),
             },
             Some("stack") => r.stack_bytes = num(w.next(), "stack")?,
@@ -288,8 +313,11 @@ pub fn parse(text: &str) -> Result<FirmwareReport> {
     if !done {
         bail!("the firmware stopped before its report was complete");
     }
-    if !features {
-        bail!("the firmware's report has no `ticks features` line (is it an older firmware?)");
+    if !features || !phases {
+        bail!(
+            "the firmware's report has no `ticks {}` line (is it an older firmware?)",
+            if features { "phases" } else { "features" }
+        );
     }
     Ok(r)
 }
@@ -585,6 +613,9 @@ pub struct QemuReport {
     pub instructions_features_per_step: f64,
     /// Instructions of the forecast's feature map `φ_fa(ā_t)` (the rest is the readout).
     pub instructions_features_per_forecast: f64,
+    /// Instructions of the parts of one step, timed on the last inputs once more (the probe
+    /// reads the timer between them, a few instructions each).
+    pub instructions_phases_per_step: StepPhases,
     /// Mean instructions of one `act` (agents' blobs).
     pub instructions_per_act: Option<f64>,
     /// Instructions per SysTick tick, from the calibration loop.
@@ -642,6 +673,16 @@ pub fn compare(
         instructions_per_forecast: fw.forecast_ticks as f64 * ipt,
         instructions_features_per_step: fw.feature_ticks.0 as f64 * ipt,
         instructions_features_per_forecast: fw.feature_ticks.1 as f64 * ipt,
+        instructions_phases_per_step: {
+            let [f, e, c, s, n] = fw.phase_ticks.map(|t| t as f64 * ipt);
+            StepPhases {
+                features: f,
+                extended_state: e,
+                covariance: c,
+                solve: s,
+                new_state: n,
+            }
+        },
         instructions_per_act: has_policy.then(|| fw.act_ticks as f64 * ipt / steps),
         instructions_per_tick: ipt,
         steps: fw.step_ticks.2 as usize,
@@ -667,7 +708,7 @@ mod tests {
 
     #[test]
     fn the_report_parses_and_a_broken_one_is_an_error() {
-        let text = "board nrf51\ncal 2000000 32000\nq 0 3f800000 00000000\na 0 bf800000\nf 0 40000000\nticks step 6400 6400 1\nticks act 64\nticks forecast 320\nticks features 3200 160\nstack 7000\ndone\n";
+        let text = "board nrf51\ncal 2000000 32000\nq 0 3f800000 00000000\na 0 bf800000\nf 0 40000000\nticks step 6400 6400 1\nticks act 64\nticks forecast 320\nticks features 3200 160\nticks phases 3200 1000 400 800 1000\nstack 7000\ndone\n";
         let r = parse(text).unwrap();
         assert_eq!(r.outputs, vec![0x3f80_0000, 0, 0xbf80_0000, 0x4000_0000]);
         assert_eq!(r.instructions_per_tick(), 62.5);
@@ -695,6 +736,27 @@ mod tests {
             ),
             (200_000.0, 10_000.0)
         );
+        let ph = &rep.instructions_phases_per_step;
+        assert_eq!(
+            [
+                ph.features,
+                ph.extended_state,
+                ph.covariance,
+                ph.solve,
+                ph.new_state
+            ],
+            [200_000.0, 62_500.0, 25_000.0, 50_000.0, 62_500.0]
+        );
+        for (cut, named) in [
+            ("ticks phases 3200 1000 400 800 1000\n", "ticks phases"),
+            (
+                "ticks phases 3200 1000 400 800 1000",
+                "ticks phases 3200 1000 400 800",
+            ),
+        ] {
+            let e = parse(&text.replace(cut, named)).unwrap_err().to_string();
+            assert!(e.contains("ticks phases"), "{e}");
+        }
         assert!(
             parse(&text.replace("ticks features 3200 160\n", ""))
                 .unwrap_err()

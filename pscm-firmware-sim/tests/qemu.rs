@@ -173,6 +173,21 @@ fn conforms_on(board: &str, target: &str) {
             assert!(r[key].as_f64().unwrap() > 1000.0, "{key}: {r}");
         }
         assert!(r["instructions_per_act"].is_null());
+        // The step's parts, timed once more on the last inputs, add up to a step.
+        let ph = &r["instructions_phases_per_step"];
+        let parts: Vec<f64> = [
+            "features",
+            "extended_state",
+            "covariance",
+            "solve",
+            "new_state",
+        ]
+        .iter()
+        .map(|k| ph[k].as_f64().unwrap_or_else(|| panic!("{k}: {r}")))
+        .collect();
+        assert!(parts.iter().all(|&x| x > 0.0), "{r}");
+        let whole = parts.iter().sum::<f64>() / r["instructions_per_step"].as_f64().unwrap();
+        assert!((0.8..1.2).contains(&whole), "parts / step = {whole}: {r}");
         // The board's profile, calibrated on these boards, estimates within the fit's spread
         // (−16 … +15 % over the calibration models, each weight type priced on its own), here
         // with room for a model outside them (p = 5, D = 24).

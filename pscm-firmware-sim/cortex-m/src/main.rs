@@ -262,6 +262,31 @@ fn main() -> ! {
     out.line(format_args!(
         "ticks features {step_features} {forecast_features}"
     ));
+    // Where a step goes: the last (a, o) once more, from a copy of the final state, the timer
+    // read as each phase ends (features, extended state, covariance, solve, new state).
+    let mut probe_state = state;
+    let mut marks = [0u32; 6];
+    let mut n_marks = 1;
+    marks[0] = SYST::get_current();
+    let r = pscm_core::filter::step_probed(&model, &mut probe_state, &a[..d_a], &o[..d_o], |_| {
+        if let Some(m) = marks.get_mut(n_marks) {
+            *m = SYST::get_current();
+        }
+        n_marks += 1;
+    });
+    if let Err(e) = r {
+        fail(&mut out, "probed step", e);
+    }
+    // The counter runs down and wraps at RELOAD + 1; each phase is far shorter than a wrap.
+    let span = |i: usize| marks[i - 1].wrapping_sub(marks[i]) & RELOAD;
+    out.line(format_args!(
+        "ticks phases {} {} {} {} {}",
+        span(1),
+        span(2),
+        span(3),
+        span(4),
+        span(5)
+    ));
     out.line(format_args!("stack {}", stack_high_water()));
     out.line(format_args!("done"));
     debug::exit(debug::EXIT_SUCCESS);

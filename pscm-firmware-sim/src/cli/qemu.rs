@@ -173,6 +173,15 @@ pub fn run(a: QemuArgs) -> Result<()> {
             report.instructions_features_per_forecast,
             report.instructions_per_forecast - report.instructions_features_per_forecast
         )?;
+        let ph = &report.instructions_phases_per_step;
+        outln!(
+            "a step's parts: features {:.0}, extended state {:.0}, covariance {:.0}, solve {:.0}, new state {:.0}",
+            ph.features,
+            ph.extended_state,
+            ph.covariance,
+            ph.solve,
+            ph.new_state
+        )?;
         outln!(
             "profile {} estimates {:.0} cycles per step ({:.2}× the instructions), {:.0} per forecast ({:.2}×)",
             report.profile,
