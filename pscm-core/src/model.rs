@@ -219,6 +219,13 @@ impl<'a> ModelRef<'a> {
         self.parts.dims
     }
 
+    /// A model of observation increments: [`step`](crate::step) takes `o_t − o_{t−1}` and
+    /// forecasts are increments, which [`crate::increments::integrate`] sums onto the last
+    /// observation (the blob header's flag bit 3).
+    pub fn increments(&self) -> bool {
+        self.parts.increments
+    }
+
     /// The blob carries a policy (an agent's blob): [`act`](crate::act) needs one.
     pub fn has_policy(&self) -> bool {
         self.parts.policy.is_some()

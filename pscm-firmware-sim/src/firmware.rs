@@ -323,7 +323,7 @@ impl<'a, S: Real> Firmware<'a, S> {
         }
         // What the filter takes: the observation, or for a model of increments its change
         // since the last observation taken (0 at the first); the range check applies to it.
-        let input: Sample<f32> = match (&self.level, self.model.parts().increments) {
+        let input: Sample<f32> = match (&self.level, self.model.increments()) {
             (Some(level), true) => obs.iter().zip(level).map(|(o, l)| o - l).collect(),
             (None, true) => obs.iter().map(|_| 0.0).collect(),
             (_, false) => convert(obs, |x| x),
@@ -371,7 +371,7 @@ impl<'a, S: Real> Firmware<'a, S> {
         let plan: heapless::Vec<S, MAX_FORECAST> = convert(plan, S::from_f32);
         let mut o: heapless::Vec<S, MAX_FORECAST> = out.iter().map(|_| S::ZERO).collect();
         forecast(&self.model, &self.state, &plan, &mut o)?;
-        if self.model.parts().increments {
+        if self.model.increments() {
             let level = self.level.as_ref().ok_or(Error::InvalidParameter {
                 name: "level (a model of increments forecasts after its first observation)",
             })?;

@@ -136,13 +136,13 @@ pub fn conform(
             Firmware::boot(blob_bytes, usize::MAX).map_err(|e| e.to_string())?;
         let mut sr: Box<HostState> =
             Box::new(HostState::initial(&core).map_err(|e| e.to_string())?);
-        let fed = t.filter_input(d_o, core.parts().increments);
+        let fed = t.filter_input(d_o, core.increments());
         let (mut out_ref, mut out_dev) = (vec![0.0f64; k * d_o], vec![0.0f32; k * d_o]);
         for i in 0..t.len(d_o) {
             if i >= BURN_IN && i + k <= t.len(d_o) {
                 let plan = &t.act[i * d_a..(i + k) * d_a];
                 pscm_core::forecast(&core, &*sr, plan, &mut out_ref).map_err(|e| e.to_string())?;
-                if core.parts().increments {
+                if core.increments() {
                     pscm_core::increments::integrate(&t.obs[(i - 1) * d_o..i * d_o], &mut out_ref);
                 }
                 let plan32: Vec<f32> = plan.iter().map(|&x| x as f32).collect();
@@ -294,7 +294,7 @@ pub fn soak(
         match fw.tick(&[u as f32], Some(&[x[0] as f32])) {
             // The reference takes the same update; on a refused tick both hold their state.
             Ok(()) => {
-                let input = match (level, core.parts().increments) {
+                let input = match (level, core.increments()) {
                     (Some(l), true) => x[0] - l,
                     (None, true) => 0.0,
                     (_, false) => x[0],
