@@ -5,7 +5,7 @@
 
 use crate::linear::LinearRef;
 use crate::policy::PolicyRef;
-use crate::{Error, FeatureMapRef, Tensor};
+use crate::{Error, FeatureMapRef, Real, Tensor};
 
 /// The dimensions of a model. All matrices are row-major, shaped `input × output`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -224,6 +224,12 @@ impl<'a> ModelRef<'a> {
     /// observation (the blob header's flag bit 3).
     pub fn increments(&self) -> bool {
         self.parts.increments
+    }
+
+    /// The training range [min, max] of observation coordinate `i` (forecasts are clamped to
+    /// it; a firmware's sensor checks can use it too); `None` past `d_o`.
+    pub fn observation_range<S: Real>(&self, i: usize) -> Option<(S, S)> {
+        (i < self.parts.dims.d_o).then(|| (self.parts.obs_min.get(i), self.parts.obs_max.get(i)))
     }
 
     /// The blob carries a policy (an agent's blob): [`act`](crate::act) needs one.

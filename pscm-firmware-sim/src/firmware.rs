@@ -217,10 +217,9 @@ impl<'a, S: Real> Firmware<'a, S> {
             }
         }
         let state = Box::new(State::initial(&model).map_err(BootError::Blob)?);
-        let p = model.parts();
         let (mut lo, mut hi) = (Sample::new(), Sample::new());
         for i in 0..d.d_o {
-            let (a, b) = (p.obs_min.get::<f32>(i), p.obs_max.get::<f32>(i));
+            let (a, b) = model.observation_range::<f32>(i).unwrap_or((0.0, 0.0));
             let margin = 0.5 * (b - a).abs().max(1e-6);
             // Capacity checked above.
             let _ = (lo.push(a - margin), hi.push(b + margin));
