@@ -248,6 +248,41 @@ pub fn step_features<S: Real, const P: usize, const W: usize, const H: usize>(
     update(model, q_store, buf, phi_a, phi_o, &mut |_| {})
 }
 
+/// `g[i·n + j] = Σ_r c[r·n + i]·c[r·n + j]` for j ≤ i (G = CᵀC's lower triangle; the rest of
+/// `g` is left) and `v[i] = Σ_r c[r·n + i]·f[r]` (Cᵀf), every sum over r = 0..n in order from
+/// zero. Four j at a time hold their sums in registers across the rows, so a row's setup is
+/// paid once per four products, not per row of the triangle.
+fn gram_lower<S: Real>(c: &[S], f: &[S], n: usize, g: &mut [S], v: &mut [S]) {
+    let rows = || c.chunks_exact(n.max(1)).take(n);
+    for i in 0..n.min(v.len()) {
+        let mut j = 0;
+        while j + 4 <= i + 1 {
+            let mut s = [S::ZERO; 4];
+            for row in rows() {
+                let (ci, r) = (row[i], &row[j..j + 4]);
+                s[0] += ci * r[0];
+                s[1] += ci * r[1];
+                s[2] += ci * r[2];
+                s[3] += ci * r[3];
+            }
+            g[i * n + j..i * n + j + 4].copy_from_slice(&s);
+            j += 4;
+        }
+        for j in j..=i {
+            let mut s = S::ZERO;
+            for row in rows() {
+                s += row[i] * row[j];
+            }
+            g[i * n + j] = s;
+        }
+        let mut s = S::ZERO;
+        for (row, &fr) in rows().zip(f) {
+            s += row[i] * fr;
+        }
+        v[i] = s;
+    }
+}
+
 /// Errors unless `state` was made for `model` and `model` fits its capacities.
 fn check_state<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
@@ -342,19 +377,10 @@ fn update<S: Real>(
     // 4. Kernel Bayes rule: v = (C_ooᵀC_oo + λI)⁻¹·C_ooᵀφo                        [R2]
     let g = &mut reg2[..n * n];
     let lambda = S::from_f64(m.lambda);
-    //    G = C_ooᵀC_oo + λI and C_ooᵀφo, accumulated a row of C_oo at a time (contiguous
-    //    reads): each sum still runs over r = 0..n in order, then λ — the same bits as the
-    //    column-wise sums; G's lower triangle, mirrored.
-    zero(g);
-    zero(v);
-    for (row, &fo) in c_oo.chunks_exact(n.max(1)).zip(phi_o.iter()) {
-        for (i, (&ci, vi)) in row.iter().zip(v.iter_mut()).enumerate() {
-            for (gij, &cj) in g[i * n..i * n + i + 1].iter_mut().zip(row) {
-                *gij += ci * cj;
-            }
-            *vi += ci * fo;
-        }
-    }
+    //    G = C_ooᵀC_oo + λI and C_ooᵀφo: G[i, j] = Σ_r C_oo[r, i]·C_oo[r, j] for j ≤ i, four
+    //    j at a time with their sums in registers over every row r (in order, from 0: the
+    //    bits of the textbook sums), then λ on the diagonal; the upper triangle mirrored.
+    gram_lower(c_oo, phi_o, n, g, v);
     for i in 0..n {
         g[i * n + i] += lambda;
         for j in 0..i {
@@ -429,5 +455,43 @@ mod tests {
         }
         assert_eq!(n, 5);
         assert_eq!(seen[..5], [0, 1, 2, 3, 4]);
+    }
+
+    /// `gram_lower` has the bits of the row-by-row sums it replaced (every n through two
+    /// blocks and their remainders), in f32 and f64.
+    #[test]
+    fn the_gram_kernel_has_the_bits_of_the_row_by_row_sums() {
+        fn check<S: Real>() {
+            for n in 1..=9usize {
+                let mut c = [S::ZERO; 81];
+                let mut f = [S::ZERO; 9];
+                for (k, x) in c.iter_mut().enumerate().take(n * n) {
+                    *x = S::from_f64(((k as f64 * 0.731).sin() * 3.0).exp() - 1.5);
+                }
+                for (k, x) in f.iter_mut().enumerate().take(n) {
+                    *x = S::from_f64((k as f64 * 1.37).cos());
+                }
+                let (mut g, mut v) = ([S::ZERO; 81], [S::ZERO; 9]);
+                gram_lower(&c[..n * n], &f[..n], n, &mut g[..n * n], &mut v[..n]);
+                // The former loop: a row of C at a time.
+                let (mut g0, mut v0) = ([S::ZERO; 81], [S::ZERO; 9]);
+                for r in 0..n {
+                    for i in 0..n {
+                        for j in 0..=i {
+                            g0[i * n + j] += c[r * n + i] * c[r * n + j];
+                        }
+                        v0[i] += c[r * n + i] * f[r];
+                    }
+                }
+                for i in 0..n {
+                    for j in 0..=i {
+                        assert_eq!(g[i * n + j].to_f64(), g0[i * n + j].to_f64(), "n {n}");
+                    }
+                    assert_eq!(v[i].to_f64(), v0[i].to_f64(), "n {n}");
+                }
+            }
+        }
+        check::<f32>();
+        check::<f64>();
     }
 }

@@ -26,11 +26,12 @@ fn at_least(input: &'static str, found: usize, needed: usize) -> Result<(), Erro
 /// (row-major; only the lower triangle is read, `L` overwrites it).
 pub fn cholesky_in_place<S: Real>(g: &mut [S], n: usize) -> Result<(), Error> {
     at_least("cholesky matrix", g.len(), product(n, n, "cholesky n×n")?)?;
+    // The sums over k run in order over row slices (one bounds check a row, not two a term):
+    // the bits of the indexed loops.
     for j in 0..n {
         // L[j,j] = sqrt(G[j,j] − Σ_{k<j} L[j,k]²)
         let mut d = g[j * n + j];
-        for k in 0..j {
-            let l = g[j * n + k];
+        for &l in &g[j * n..j * n + j] {
             d -= l * l;
         }
         if d.partial_cmp(&S::ZERO) != Some(core::cmp::Ordering::Greater) {
@@ -41,8 +42,8 @@ pub fn cholesky_in_place<S: Real>(g: &mut [S], n: usize) -> Result<(), Error> {
         // L[i,j] = (G[i,j] − Σ_{k<j} L[i,k]·L[j,k]) / L[j,j]
         for i in j + 1..n {
             let mut s = g[i * n + j];
-            for k in 0..j {
-                s -= g[i * n + k] * g[j * n + k];
+            for (&a, &b) in g[i * n..i * n + j].iter().zip(&g[j * n..j * n + j]) {
+                s -= a * b;
             }
             g[i * n + j] = s / d;
         }
@@ -57,16 +58,16 @@ pub fn cholesky_solve_in_place<S: Real>(l: &[S], n: usize, b: &mut [S]) -> Resul
     // Forward: L·y = b.
     for i in 0..n {
         let mut s = b[i];
-        for k in 0..i {
-            s -= l[i * n + k] * b[k];
+        for (&a, &y) in l[i * n..i * n + i].iter().zip(&b[..i]) {
+            s -= a * y;
         }
         b[i] = s / l[i * n + i];
     }
-    // Backward: Lᵀ·x = y.
+    // Backward: Lᵀ·x = y (the column L[k, i] for k > i, read a row at a time).
     for i in (0..n).rev() {
         let mut s = b[i];
-        for k in i + 1..n {
-            s -= l[k * n + i] * b[k];
+        for (row, &x) in l[(i + 1) * n..n * n].chunks_exact(n).zip(&b[i + 1..n]) {
+            s -= row[i] * x;
         }
         b[i] = s / l[i * n + i];
     }
@@ -370,6 +371,74 @@ mod tests {
         assert_eq!(y.map(f32::to_bits), want.map(f32::to_bits));
         add_rows(&a[..7], &b_t, 0, &mut y);
         add_rows(&a, &b_t[..15], 10, &mut y);
+    }
+
+    #[test]
+    fn the_sliced_cholesky_has_the_bits_of_the_indexed_loops() {
+        fn textbook<S: Real>(g: &mut [S], n: usize, b: &mut [S]) {
+            for j in 0..n {
+                let mut d = g[j * n + j];
+                for k in 0..j {
+                    d -= g[j * n + k] * g[j * n + k];
+                }
+                let d = d.sqrt();
+                g[j * n + j] = d;
+                for i in j + 1..n {
+                    let mut s = g[i * n + j];
+                    for k in 0..j {
+                        s -= g[i * n + k] * g[j * n + k];
+                    }
+                    g[i * n + j] = s / d;
+                }
+            }
+            for i in 0..n {
+                let mut s = b[i];
+                for k in 0..i {
+                    s -= g[i * n + k] * b[k];
+                }
+                b[i] = s / g[i * n + i];
+            }
+            for i in (0..n).rev() {
+                let mut s = b[i];
+                for k in i + 1..n {
+                    s -= g[k * n + i] * b[k];
+                }
+                b[i] = s / g[i * n + i];
+            }
+        }
+        fn check<S: Real>() {
+            for n in 1..=9usize {
+                // G = MᵀM + I, positive definite.
+                let mut g = [S::ZERO; 81];
+                for i in 0..n {
+                    for j in 0..n {
+                        let mut s = if i == j { S::ONE } else { S::ZERO };
+                        for r in 0..n {
+                            let m =
+                                |a: usize, b: usize| S::from_f64(((7 * a + 3 * b) as f64).sin());
+                            s += m(r, i) * m(r, j);
+                        }
+                        g[i * n + j] = s;
+                    }
+                }
+                let mut b = [S::ZERO; 9];
+                for (i, x) in b.iter_mut().enumerate().take(n) {
+                    *x = S::from_f64(i as f64 - 2.5);
+                }
+                let (mut g0, mut b0) = (g, b);
+                textbook(&mut g0[..n * n], n, &mut b0[..n]);
+                cholesky_in_place(&mut g[..n * n], n).unwrap();
+                cholesky_solve_in_place(&g[..n * n], n, &mut b[..n]).unwrap();
+                for k in 0..n * n {
+                    assert_eq!(g[k].to_f64().to_bits(), g0[k].to_f64().to_bits(), "n {n}");
+                }
+                for k in 0..n {
+                    assert_eq!(b[k].to_f64().to_bits(), b0[k].to_f64().to_bits(), "n {n}");
+                }
+            }
+        }
+        check::<f32>();
+        check::<f64>();
     }
 
     #[test]
