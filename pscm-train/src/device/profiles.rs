@@ -10,13 +10,13 @@
 //! (the quantised rows convert each weight and fold a scale: `mul_i16`, `mul_i8`), per sine or cosine, per division or square root (which also carries the solve's
 //! per-pivot work), and per regenerated frequency (an f64 Box–Muller) from blobs with
 //! `--regenerate-features`. Boards (fitted 2026-12-21 for the least largest relative error;
-//! `docs/DEVICE.md`): STM32F405 (`cortex-m4f`: a multiply-add 6.7 / 8.0 / 7.9 instructions in
-//! an f32 / i16 / i8 model, a sine or cosine 71.5, a division or square root 202), MPS2 AN500
-//! Cortex-M7 with a double-precision FPU (`cortex-m7`: 5.8 / 7.1 / 7.1, 69.3 and 186), nRF51
-//! Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.8 / 264.3 / 256.9 and
-//! 1,756, all in soft float, the addition priced as the f32 multiplication, its division and
+//! `docs/DEVICE.md`): STM32F405 (`cortex-m4f`: a multiply-add 6.5 / 7.8 / 7.7 instructions in
+//! an f32 / i16 / i8 model, a sine or cosine 73.2, a division or square root 215), MPS2 AN500
+//! Cortex-M7 with a double-precision FPU (`cortex-m7`: 5.5 / 6.9 / 6.8, 72.2 and 191), nRF51
+//! Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.0 / 264.1 / 256.8 and
+//! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
 //! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
-//! within −14…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
+//! within −13…+13 % (M4F), −15…+15 % (M7) and −10…+10 % (M0) of every measured step and
 //! forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
@@ -100,8 +100,8 @@ pub fn builtin() -> Vec<Profile> {
             168.0,
             1024,
             192,
-            [1.0, 5.7, 202.0, 202.0, 71.5, 2.0, 6260.0],
-            Some([7.0, 6.9]),
+            [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
+            Some([6.8, 6.7]),
         ),
         profile(
             "cortex-m7",
@@ -109,8 +109,8 @@ pub fn builtin() -> Vec<Profile> {
             480.0,
             2048,
             1024,
-            [1.0, 4.8, 186.0, 186.0, 69.3, 1.0, 411.0],
-            Some([6.1, 6.1]),
+            [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
+            Some([5.9, 5.8]),
         ),
         profile(
             "cortex-m0plus",
@@ -118,8 +118,8 @@ pub fn builtin() -> Vec<Profile> {
             64.0,
             512,
             144,
-            [104.4, 104.4, 450.0, 450.0, 1755.5, 30.0, 18870.0],
-            Some([159.9, 152.5]),
+            [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
+            Some([160.1, 152.8]),
         ),
         profile(
             "esp32-s3",
@@ -182,14 +182,14 @@ mod tests {
             trig: 2,
             cmp: 0,
         };
-        // 100·1 + 100·5.7 + 202 + 202 + 2·71.5 = 1217 cycles at 168 MHz
+        // 100·1 + 100·5.5 + 215 + 215 + 2·73.2 = 1226.4 cycles at 168 MHz
         let f32 = WeightType::F32;
-        assert!((p.cycles(&ops, 0, f32) - 1217.0).abs() < 1e-9);
-        assert!((p.micros(&ops, 0, f32) - 1217.0 / 168.0).abs() < 1e-9);
+        assert!((p.cycles(&ops, 0, f32) - 1226.4).abs() < 1e-9);
+        assert!((p.micros(&ops, 0, f32) - 1226.4 / 168.0).abs() < 1e-9);
         assert!((p.cycles(&OpCounts::default(), 2, f32) - 12520.0).abs() < 1e-9);
-        // The quantised types' multiplications: 7.0 and 6.9 cycles, not 5.7.
-        assert!((p.cycles(&ops, 0, WeightType::I16) - (1217.0 + 130.0)).abs() < 1e-9);
-        assert!((p.cycles(&ops, 0, WeightType::I8) - (1217.0 + 120.0)).abs() < 1e-9);
+        // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
+        assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
+        assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
     }
@@ -208,6 +208,6 @@ mod tests {
         let m7 = find("cortex-m7").unwrap();
         let back: Profile = serde_json::from_str(&serde_json::to_string(&m7).unwrap()).unwrap();
         assert_eq!(back, m7);
-        assert_eq!(back.mul_of(WeightType::I16), 6.1);
+        assert_eq!(back.mul_of(WeightType::I16), 5.9);
     }
 }
