@@ -162,7 +162,7 @@ pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     action: &[S],
     obs: &[S],
 ) -> Result<(), Error> {
-    step_probed(model, state, action, obs, |_| {})
+    step_probed(model, state, action, obs, &mut |_| {})
 }
 
 /// The parts of a filter step, in the order [`step_probed`] reports their ends.
@@ -183,14 +183,16 @@ pub enum Phase {
 
 /// [`step`], calling `probe(phase)` as each [`Phase`] ends: a firmware that counts cycles
 /// per part of the step (the QEMU conformance firmware) reads its timer there. The same
-/// arithmetic and bits as [`step`], which is this with a probe that does nothing.
+/// arithmetic and bits as [`step`], which is this with a probe that does nothing; the probe
+/// is a `dyn` call (five a step), so the step's code exists once however many probes a
+/// firmware uses.
 #[doc(hidden)]
 pub fn step_probed<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
     state: &mut State<S, P, W, H>,
     action: &[S],
     obs: &[S],
-    mut probe: impl FnMut(Phase),
+    probe: &mut dyn FnMut(Phase),
 ) -> Result<(), Error> {
     let d = model.dims();
     let m = &model.parts;
@@ -210,7 +212,7 @@ pub fn step_probed<S: Real, const P: usize, const W: usize, const H: usize>(
     m.act_map.apply(action, phi_a);
     m.obs_map.apply(obs, phi_o);
     probe(Phase::Features);
-    update(model, q_store, buf, phi_a, phi_o, &mut probe)?;
+    update(model, q_store, buf, phi_a, phi_o, probe)?;
     // The linear path's history takes the pair only once the update has succeeded.
     if let Some(history) = history.get_mut(..model_history_len(model)) {
         push(model, history, action, obs);
@@ -307,7 +309,7 @@ fn update<S: Real>(
     scratch: &mut [S],
     phi_a: &[S],
     phi_o: &[S],
-    probe: &mut impl FnMut(Phase),
+    probe: &mut dyn FnMut(Phase),
 ) -> Result<(), Error> {
     let d = model.dims();
     let m = &model.parts;
@@ -446,7 +448,7 @@ mod tests {
             let (a, o) = ([0.3 * t as f32 - 0.5], [0.1 * t as f32]);
             step(&model, &mut plain, &a, &o).unwrap();
             n = 0;
-            step_probed(&model, &mut probed, &a, &o, |p| {
+            step_probed(&model, &mut probed, &a, &o, &mut |p| {
                 seen[n] = p as u8;
                 n += 1;
             })

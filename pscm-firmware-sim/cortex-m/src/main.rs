@@ -268,12 +268,13 @@ fn main() -> ! {
     let mut marks = [0u32; 6];
     let mut n_marks = 1;
     marks[0] = SYST::get_current();
-    let r = pscm_core::filter::step_probed(&model, &mut probe_state, &a[..d_a], &o[..d_o], |_| {
-        if let Some(m) = marks.get_mut(n_marks) {
-            *m = SYST::get_current();
-        }
-        n_marks += 1;
-    });
+    let r =
+        pscm_core::filter::step_probed(&model, &mut probe_state, &a[..d_a], &o[..d_o], &mut |_| {
+            if let Some(m) = marks.get_mut(n_marks) {
+                *m = SYST::get_current();
+            }
+            n_marks += 1;
+        });
     if let Err(e) = r {
         fail(&mut out, "probed step", e);
     }
