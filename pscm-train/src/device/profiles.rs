@@ -16,7 +16,7 @@
 //! Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.0 / 264.1 / 256.8 and
 //! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
 //! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
-//! within −13…+13 % (M4F), −15…+15 % (M7) and −10…+10 % (M0) of every measured step and
+//! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
 //! forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
