@@ -891,6 +891,7 @@ fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
     let c = config(&pscm);
     assert_eq!(c["linear"]["lags"], 2, "{c}");
     assert_eq!(c["linear"]["recursive"]["features"], 2000, "{c}");
+    assert_eq!(c["linear"]["recursive"]["refine"], 60, "{c}");
     assert_eq!(c["refine"]["scope"], "filter", "{c}");
     assert_eq!(c["refine"]["iterations"], 3, "{c}");
     let small = [

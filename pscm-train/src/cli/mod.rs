@@ -278,6 +278,14 @@ pub struct HyperArgs {
     /// Default: chosen on validation as the λ is.
     #[arg(long, value_name = "FORM")]
     pub recursive_form: Option<StepFormArg>,
+    /// Epochs of the recursive form's refinement through its rollout: U_r and W_1 moved from
+    /// the ridge's one-step solution by the gradient of the k-step forecast error (each step
+    /// fed the forecasts before it), stopped on the validation trajectories (without any, on
+    /// the last fifth of the training ones). 0 = the ridge's weights. The frequencies stay
+    /// the seed's; the blob is unchanged in form. Default: `train`'s preset (60 with
+    /// `--preset pscm`), 0 in `bench` and `control`.
+    #[arg(long, value_name = "EPOCHS")]
+    pub recursive_refine: Option<usize>,
 }
 
 /// `--recursive-form`'s values.
@@ -335,6 +343,16 @@ impl HyperArgs {
                 "--recursive {recursive}: the recursive form is a form of the linear path; give it lags with --linear L (L ≥ 1)"
             );
         }
+        if let (Some(epochs @ 1..), 0) = (self.recursive_refine, recursive) {
+            anyhow::bail!(
+                "--recursive-refine {epochs}: it refines the recursive form's rollout, and this model's linear path is {} (give --recursive D, D ≥ 1, or drop --recursive-refine)",
+                if self.linear == Some(0) {
+                    "off"
+                } else {
+                    "the direct form"
+                }
+            );
+        }
         let refine = self.refine.unwrap_or(preset.refine_epochs());
         let refine_scope = self.refine_scope.unwrap_or(preset.refine_scope());
         let cfg = Config {
@@ -364,6 +382,9 @@ impl HyperArgs {
                     noise: self.recursive_noise,
                     bandwidth: self.recursive_bandwidth,
                     form: self.recursive_form.map(StepFormArg::form),
+                    refine: self
+                        .recursive_refine
+                        .unwrap_or(preset.recursive_refine_epochs()),
                 }),
             }),
             refine: (refine > 0).then_some(RefineConfig {
@@ -482,6 +503,33 @@ mod tests {
         };
         assert_eq!(pscm.linear.as_ref().map(|l| l.lags), Some(2));
         assert_eq!(features(&pscm), Some(2000));
+        let rollout_epochs = |c: &Config| {
+            c.linear
+                .as_ref()
+                .and_then(|l| l.recursive.as_ref())
+                .map(|r| r.refine)
+        };
+        assert_eq!(rollout_epochs(&pscm), Some(60));
+        let given = config(&["--recursive-refine", "0"], Preset::Pscm);
+        assert_eq!(rollout_epochs(&given), Some(0));
+        // Asked of a model without the recursive form: refused, saying why.
+        for args in [
+            &["--recursive", "0", "--recursive-refine", "5"][..],
+            &["--linear", "0", "--recursive-refine", "5"],
+            &["--recursive-refine", "5"],
+        ] {
+            let preset = if args.len() == 2 {
+                Preset::Paper
+            } else {
+                Preset::Pscm
+            };
+            let parsed =
+                Hyper::try_parse_from(std::iter::once("t").chain(args.iter().copied())).unwrap();
+            let err = parsed.h.config_with(3, preset).unwrap_err().to_string();
+            assert!(err.contains("--recursive-refine 5"), "{args:?}: {err}");
+        }
+        // The preset's 60 does not stand in the way of the direct form.
+        assert_eq!(features(&config(&["--recursive", "0"], Preset::Pscm)), None);
         let direct = config(&["--recursive", "0"], Preset::Pscm);
         assert_eq!(direct.linear.as_ref().map(|l| l.lags), Some(5));
         assert_eq!(features(&direct), None);
@@ -494,6 +542,7 @@ mod tests {
         let rolled = config(&["--recursive", "100"], Preset::Paper);
         assert_eq!(rolled.linear.as_ref().map(|l| l.lags), Some(2));
         assert_eq!(features(&rolled), Some(100));
+        assert_eq!(rollout_epochs(&rolled), Some(0));
         let r = pscm.refine.as_ref().unwrap();
         assert_eq!(
             (r.iterations, r.scope, r.seed),

@@ -15,10 +15,11 @@ pub const BURN_IN: usize = 10;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// A recursive linear path of 2 lags and 2000 random features beside the state, and
-    /// 300 epochs of refinement of the whole filter but its frequencies (`--linear 2
-    /// --recursive 2000 --refine 300 --refine-scope filter`; `--recursive 0` gives the
-    /// direct path, of 5 lags unless `--linear` says otherwise).
+    /// A recursive linear path of 2 lags and 2000 random features beside the state, refined
+    /// through its rollout for up to 60 epochs, and 300 epochs of refinement of the whole
+    /// filter but its frequencies (`--linear 2 --recursive 2000 --recursive-refine 60
+    /// --refine 300 --refine-scope filter`; `--recursive 0` gives the direct path, of 5 lags
+    /// unless `--linear` says otherwise).
     Pscm,
     /// The paper's PSCM: no linear path, no refinement.
     Paper,
@@ -39,6 +40,14 @@ impl Preset {
     pub fn recursive_features(self) -> usize {
         match self {
             Preset::Pscm => 2000,
+            Preset::Paper => 0,
+        }
+    }
+
+    /// Epochs of the recursive path's refinement through its rollout (0: none).
+    pub fn recursive_refine_epochs(self) -> usize {
+        match self {
+            Preset::Pscm => 60,
             Preset::Paper => 0,
         }
     }
@@ -180,6 +189,14 @@ pub struct RecursiveConfig {
     /// chooses it from [`crate::fit::recursive::FORMS`] as λ is chosen.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub form: Option<pscm_core::linear::StepForm>,
+    /// Epochs of the refinement through the rollout
+    /// ([`crate::fit::recursive::rollout::refine`]; 0, omitted from `config.json`: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub refine: usize,
+}
+
+fn is_zero(x: &usize) -> bool {
+    *x == 0
 }
 
 impl RecursiveConfig {
@@ -191,6 +208,7 @@ impl RecursiveConfig {
             noise: None,
             bandwidth: None,
             form: None,
+            refine: 0,
         }
     }
 }

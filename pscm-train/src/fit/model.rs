@@ -128,6 +128,9 @@ pub struct LinearPath {
     /// The bandwidth multiple the recursive form was fitted with (chosen or given).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recursive_bandwidth: Option<f64>,
+    /// What the refinement through the rollout did (absent when it did not run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recursive_refined: Option<crate::fit::recursive::rollout::Refined>,
 }
 
 fn is_levels(f: &StepForm) -> bool {

@@ -307,6 +307,7 @@ pub fn fit_validated(
                         recursive_lambda: None,
                         recursive_noise: None,
                         recursive_bandwidth: None,
+                        recursive_refined: None,
                     };
                     (left, path)
                 }
@@ -334,6 +335,7 @@ pub fn fit_validated(
                         seed: cfg.seed,
                         bandwidth_percentile: cfg.bandwidth_percentile,
                         bandwidth_rows: cfg.bandwidth_rows,
+                        refine: rc.refine,
                         z,
                         obs_mean: &std.obs_mean,
                         obs_scale: &std.obs_scale,
@@ -358,6 +360,7 @@ pub fn fit_validated(
                         recursive_lambda: Some(fitted.lambda),
                         recursive_noise: Some(fitted.noise),
                         recursive_bandwidth: Some(fitted.bandwidth_scale),
+                        recursive_refined: fitted.refined,
                     };
                     (left, path)
                 }
@@ -589,8 +592,43 @@ mod recursive_tests {
             crate::device::export::to_blob(&recursive, pscm_core::blob::WeightType::F32, true)
                 .unwrap();
         assert_eq!(pscm_core::blob::parse_header(&blob).unwrap().version, 5);
+        device_agrees(&protocol, blob, test, &r);
+
+        // Refined through its rollout (stopped on validation): recorded, no worse on the
+        // stopping trajectories, exported in the same format and run by the core alike.
+        let (fit_on, val) = train.split_at(7);
+        let refined_cfg = path(Some(RecursiveConfig {
+            refine: 5,
+            ..RecursiveConfig::new(200)
+        }));
+        let refined = fit_validated(fit_on, val, 1, 1, &refined_cfg, &|_| {}).unwrap();
+        let lin = refined.linear.as_ref().unwrap();
+        let report = lin.recursive_refined.unwrap();
+        assert!(report.epochs >= 1, "{report:?}");
+        assert!(report.stop_after <= report.stop_before, "{report:?}");
+        let plain = fit_validated(
+            fit_on,
+            val,
+            1,
+            1,
+            &path(Some(RecursiveConfig::new(200))),
+            &|_| {},
+        )
+        .unwrap();
+        assert!(plain.linear.as_ref().unwrap().recursive_refined.is_none());
+        if report.best_epoch > 0 {
+            assert_ne!(lin.w, plain.linear.as_ref().unwrap().w, "the weights moved");
+        }
+        let r = protocol.mse(&refined, test).unwrap();
+        let blob = crate::device::export::to_blob(&refined, pscm_core::blob::WeightType::F32, true)
+            .unwrap();
+        device_agrees(&protocol, blob, test, &r);
+    }
+
+    /// The f32 blob's forecasts score within 0.1 % of the f64 model's `host` MSE.
+    fn device_agrees(protocol: &Protocol, blob: Vec<u8>, test: &[&Trajectory], host: &[f64]) {
         let device = protocol.mse(&DeviceModel { blob }, test).unwrap();
-        for (h, (a, b)) in device.iter().zip(&r).enumerate() {
+        for (h, (a, b)) in device.iter().zip(host).enumerate() {
             assert!(
                 (a - b).abs() <= 1e-3 * b.max(1e-6),
                 "h = {}: f32 {a} against f64 {b}",

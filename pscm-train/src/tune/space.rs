@@ -16,7 +16,7 @@ pub struct Structure(pub [usize; STRUCTURE_AXES]);
 pub struct Refinement(pub [usize; REFINEMENT_AXES]);
 
 /// Number of structural settings searched.
-pub const STRUCTURE_AXES: usize = 12;
+pub const STRUCTURE_AXES: usize = 13;
 /// Number of refinement settings searched.
 pub const REFINEMENT_AXES: usize = 4;
 
@@ -50,6 +50,9 @@ pub struct Space {
     /// Random features of the linear path's recursive form (0 = the direct form; ignored
     /// without a linear path or with increments).
     pub recursive: Vec<usize>,
+    /// Epochs of the recursive form's refinement through its rollout (0 = none; ignored
+    /// without the recursive form).
+    pub recursive_refine: Vec<usize>,
     /// Refinement step size.
     pub learning_rate: Vec<f64>,
     /// Refinement weight decay.
@@ -85,6 +88,7 @@ impl Space {
             linear: vec![0, 2, 5, 10, 20],
             orthogonal: vec![false, true],
             recursive: vec![0, 500, 1000, 2000],
+            recursive_refine: vec![0, 60],
             learning_rate: vec![3e-4, 1e-3, 3e-3],
             weight_decay: vec![0.0, 0.1, 1.0],
             batch: vec![1, 2, 0],
@@ -108,6 +112,7 @@ impl Space {
             self.linear.len(),
             self.orthogonal.len(),
             self.recursive.len(),
+            self.recursive_refine.len(),
         ]
     }
 
@@ -162,6 +167,14 @@ impl Space {
                     .as_ref()
                     .and_then(|l| l.recursive.as_ref())
                     .map_or(0, |r| r.features);
+                log(v as f64 + 1.0, c as f64 + 1.0)
+            }),
+            near(&self.recursive_refine, |v| {
+                let c = cfg
+                    .linear
+                    .as_ref()
+                    .and_then(|l| l.recursive.as_ref())
+                    .map_or(0, |r| r.refine);
                 log(v as f64 + 1.0, c as f64 + 1.0)
             }),
         ])
@@ -220,6 +233,7 @@ impl Space {
             lin,
             orth,
             rec,
+            rec_refine,
         ] = s.0;
         let linear_lambda = base.linear.as_ref().map_or(1e-3, |l| l.lambda);
         Config {
@@ -243,6 +257,7 @@ impl Space {
                         noise: None,
                         bandwidth: None,
                         form: None,
+                        refine: self.recursive_refine[rec_refine],
                     }
                 }),
             }),

@@ -25,6 +25,13 @@
 //! λ and a tenth of it. The error is measured on the validation trajectories when there are
 //! any (the fit then uses every training trajectory), else on the last fifth of the training
 //! trajectories, and the fit redone on them all.
+//!
+//! **Refined through the rollout** (`refine` epochs, [`rollout`]): the ridge minimises the
+//! one-step error; the forecast feeds its own steps back, and [`rollout::refine`] then moves
+//! `U_r` and `W_1` by the gradient of the k-step rollout's error, stopped on the trajectories
+//! the choice above is scored on.
+
+pub mod rollout;
 
 use crate::data::{Trajectory, observation_range};
 use crate::fit::features::{FeatureMap, bandwidth, frequencies};
@@ -78,6 +85,9 @@ pub struct Setup<'a> {
     pub bandwidth_percentile: f64,
     /// Rows the bandwidth is estimated on.
     pub bandwidth_rows: usize,
+    /// Epochs of the refinement through the rollout ([`rollout::refine`]; 0: the ridge's
+    /// weights as they are).
+    pub refine: usize,
     /// The regressors' standardisation (the observation and action maps').
     pub z: Standardise<'a>,
     /// The forecast's units: observation mean and scale.
@@ -102,6 +112,8 @@ pub struct Fitted {
     pub bandwidth_scale: f64,
     /// The form used.
     pub form: StepForm,
+    /// What the refinement through the rollout did (`None`: not run).
+    pub refined: Option<rollout::Refined>,
 }
 
 /// The one-step rows of `trajs`: `(trajectory, t)` for every `t ≥ L`.
@@ -313,6 +325,7 @@ impl<'s> Design<'s> {
             noise: c.noise,
             bandwidth_scale: c.bandwidth_scale,
             form: c.form,
+            refined: None,
         }
     }
 }
@@ -408,7 +421,21 @@ pub fn fit(
     let theta = design
         .system(&map, chosen.form, 0..design.rows.len(), chosen.noise)
         .solve(chosen.lambda, "recursive path")?;
-    Ok(design.assemble(&theta, &map, chosen))
+    let mut fitted = design.assemble(&theta, &map, chosen);
+    if s.refine > 0 {
+        // Stopped on the validation trajectories, or on the last fifth of the training ones
+        // (refined then on the rest); the clamp is the model's, the range of all of `trajs`.
+        let (train, stop) = if !val.is_empty() {
+            (trajs, val)
+        } else {
+            let held = trajs.len() - trajs.len().div_ceil(5).min(trajs.len() / 2);
+            trajs.split_at(held)
+        };
+        let (lo, hi) = observation_range(trajs, s.d_o);
+        let report = rollout::refine(s, &mut fitted, train, stop, &lo, &hi, s.refine);
+        fitted.refined = Some(report);
+    }
+    Ok(fitted)
 }
 
 /// Row of the solve's design for the regressor `r`:
@@ -564,14 +591,14 @@ mod tests {
     use crate::data::synth::{SynthConfig, generate};
 
     /// A standardisation-only map (what `z` reads of `φ_o`, `φ_a`).
-    fn z_map(offset: f64, inv_scale: f64) -> FeatureMap {
+    pub(super) fn z_map(offset: Vec<f64>, inv_scale: Vec<f64>) -> FeatureMap {
         FeatureMap {
             seed: 0,
             stream: 0,
             sigma: 1.0,
             num_freqs: 0,
-            offset: vec![offset],
-            inv_scale: vec![inv_scale],
+            offset,
+            inv_scale,
             out_dim: 0,
             proj: Vec::new(),
             freqs: Vec::new(),
@@ -593,7 +620,7 @@ mod tests {
             ..SynthConfig::default()
         });
         let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
-        let (obs, act) = (z_map(0.1, 1.7), z_map(0.0, 3.0));
+        let (obs, act) = (z_map(vec![0.1], vec![1.7]), z_map(vec![0.0], vec![3.0]));
         let (mean, scale) = ([0.05], [0.6]);
         let setup = |k, lags, lambda, noise, form| Setup {
             d_o: 1,
@@ -608,6 +635,7 @@ mod tests {
             seed: 4,
             bandwidth_percentile: 50.0,
             bandwidth_rows: 500,
+            refine: 0,
             z: Standardise {
                 obs: &obs,
                 act: &act,
