@@ -419,7 +419,7 @@ fn export_and_inspect() {
         .unwrap();
     assert_eq!(flash as u64, std::fs::metadata(&blob).unwrap().len());
     assert!(
-        text.contains("MSE f32 device") && text.contains("state error"),
+        text.contains("MSE device (f32, I16)") && text.contains("state error"),
         "{text}"
     );
     let o = run(&["inspect", blob.to_str().unwrap()]);

@@ -179,7 +179,8 @@ pub fn run(a: ExportArgs) -> Result<()> {
             (1..=k).map(|h| format!("{h:>10}")).collect::<String>()
         )?;
         row("MSE f64 reference", &reference)?;
-        row("MSE f32 device", &dev)?;
+        // The device computes in f32 whatever its weights are stored as.
+        row(&format!("MSE device (f32, {:?})", a.weights.kind()), &dev)?;
         let change: Vec<f64> = reference
             .iter()
             .zip(&dev)
