@@ -139,6 +139,7 @@ impl Space {
                 .unwrap_or(0)
         }
         let log = |a: f64, b: f64| (a.ln() - b.ln()).abs();
+        let recursive = cfg.linear.as_ref().and_then(|l| l.recursive.as_ref());
         Structure([
             near(&self.p, |v| log(v as f64, cfg.p as f64)),
             near(&self.lambda, |v| log(v, cfg.lambda)),
@@ -162,20 +163,16 @@ impl Space {
                 f64::from(u8::from(v != cfg.orthogonal_features))
             }),
             near(&self.recursive, |v| {
-                let c = cfg
-                    .linear
-                    .as_ref()
-                    .and_then(|l| l.recursive.as_ref())
-                    .map_or(0, |r| r.features);
-                log(v as f64 + 1.0, c as f64 + 1.0)
+                log(
+                    v as f64 + 1.0,
+                    recursive.map_or(0, |r| r.features) as f64 + 1.0,
+                )
             }),
             near(&self.recursive_refine, |v| {
-                let c = cfg
-                    .linear
-                    .as_ref()
-                    .and_then(|l| l.recursive.as_ref())
-                    .map_or(0, |r| r.refine);
-                log(v as f64 + 1.0, c as f64 + 1.0)
+                log(
+                    v as f64 + 1.0,
+                    recursive.map_or(0, |r| r.refine) as f64 + 1.0,
+                )
             }),
         ])
     }
