@@ -528,11 +528,12 @@ mod tests {
             let err = parsed.h.config_with(3, preset).unwrap_err().to_string();
             assert!(err.contains("--recursive-refine 5"), "{args:?}: {err}");
         }
-        // The preset's 60 does not stand in the way of the direct form.
-        assert_eq!(features(&config(&["--recursive", "0"], Preset::Pscm)), None);
+        // The preset's 60 epochs through the rollout do not stand in the way of the direct
+        // form (it has no rollout to refine).
         let direct = config(&["--recursive", "0"], Preset::Pscm);
         assert_eq!(direct.linear.as_ref().map(|l| l.lags), Some(5));
         assert_eq!(features(&direct), None);
+        assert_eq!(rollout_epochs(&direct), None);
         let five = config(&["--linear", "5"], Preset::Pscm);
         assert_eq!(five.linear.as_ref().map(|l| l.lags), Some(5));
         assert_eq!(features(&five), Some(2000));
