@@ -118,7 +118,7 @@ fn three_iterations_of_every_method_give_valid_json_and_repeat_with_the_seeds() 
     let said = String::from_utf8_lossy(&e.stdout).into_owned();
     assert!(
         said.contains(
-            "policy: rpsp agent for pendulum, input State (8 values), 16 hidden units, 1 actions"
+            "policy: rpsp agent for pendulum, input StateAndLastTwoObservations (12 values), 16 hidden units, 1 actions"
         ),
         "{said}"
     );
@@ -269,12 +269,12 @@ fn what_the_exploration_cannot_give_is_said_first() {
         "4",
         "--quiet",
     ];
-    // Pendulum episodes last 200 steps: L + k + 1 = 251 cannot be had.
+    // Pendulum episodes last 200 steps: L + k + 1 = 246 (`control`'s k = 5) cannot be had.
     let o = run(&[&base[..], &["--methods", "fm1,rpsp", "--past", "240"]].concat());
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
     assert!(
-        e.contains("every one of the 4 exploration trajectories of seed 0 in pendulum is shorter than the L + k + 1 = 251 steps")
+        e.contains("every one of the 4 exploration trajectories of seed 0 in pendulum is shorter than the L + k + 1 = 246 steps")
             && e.contains("the longest has 200 steps"),
         "{e}"
     );
@@ -412,7 +412,8 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
     let theta = |pf: &mut serde_json::Value| -> Vec<serde_json::Value> {
         pf["policy"]["Mlp"]["theta"].as_array().unwrap().clone()
     };
-    // p = 8 inputs, 16 hidden units, 1 action: 16·8 + 16 + 16 + 2 = 162 parameters.
+    // `control`'s default input, the state and the last two observations: p + 2·d_o = 12
+    // inputs, 16 hidden units, 1 action: 16·12 + 16 + 16 + 2 = 226 parameters.
     type Edit<'a> = Box<dyn FnOnce(&mut serde_json::Value) + 'a>;
     let cases: Vec<(&str, Edit, &str)> = vec![
         (
@@ -422,7 +423,7 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
                 t.pop();
                 pf["policy"]["Mlp"]["theta"] = t.into();
             }),
-            "policy.Mlp.theta has 161 elements, expected 162 (too short)",
+            "policy.Mlp.theta has 225 elements, expected 226 (too short)",
         ),
         (
             "long",
@@ -431,7 +432,7 @@ fn an_agent_file_of_the_wrong_shape_is_refused_in_words_and_nothing_is_exported(
                 t.push(0.5.into());
                 pf["policy"]["Mlp"]["theta"] = t.into();
             }),
-            "policy.Mlp.theta has 163 elements, expected 162 (too long)",
+            "policy.Mlp.theta has 227 elements, expected 226 (too long)",
         ),
         (
             "log-std",

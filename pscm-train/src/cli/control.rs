@@ -18,6 +18,23 @@ use std::path::PathBuf;
 
 /// Train RPSP and baseline policies with TRPO; report returns per iteration over seeds.
 #[derive(Args)]
+// The PSCM's defaults here are `control`'s own, not `train`'s (the paper's): the settings
+// chosen on tuning seeds of both built-in environments (docs/CONTROL.md, "`control`'s
+// defaults"). A flag the user gives is kept.
+#[command(
+    mut_arg("num_freqs", |a| a.default_value("200")),
+    mut_arg("p", |a| a.default_value("10")),
+    mut_arg("past", |a| a.default_value("5")),
+    mut_arg("horizon", |a| a.default_value("5")),
+    mut_arg("lambda_filter", |a| a.default_value("1e-2")),
+    mut_arg("increments", |a| a
+        .action(clap::ArgAction::Set)
+        .value_parser(clap::value_parser!(bool))
+        .num_args(0..=1)
+        .default_value("true")
+        .default_missing_value("true")
+        .help("The PSCM models the observation increments o_t − o_{t−1}; `--increments false` models the observations themselves")),
+)]
 pub struct ControlArgs {
     #[command(flatten)]
     env: EnvArgs,
@@ -40,7 +57,7 @@ pub struct ControlArgs {
     #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     explore_std: f64,
     /// What the RPSP policy reads: the predictive state, or it and the last 2 observations.
-    #[arg(long, value_enum, default_value_t = PolicyInput::State)]
+    #[arg(long, value_enum, default_value_t = PolicyInput::StateObs)]
     policy_input: PolicyInput,
     /// Hidden leaky-ReLU units of every policy.
     #[arg(long, default_value_t = 16)]
@@ -58,15 +75,15 @@ pub struct ControlArgs {
     #[arg(long, default_value_t = 0.97, allow_negative_numbers = true)]
     gae_lambda: f64,
     /// Adam step of RPSP's PSCM update (0 = no update, as rpsp-frozen).
-    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     pscm_learning_rate: f64,
     /// Adam steps of the PSCM per iteration.
     #[arg(long, default_value_t = 1)]
     pscm_steps: usize,
     /// Weight w of the policy-gradient loss in RPSP's PSCM update, L_pred + w·L_pg (0: the
-    /// prediction loss alone). The default, with the default learning rate, is the setting
-    /// chosen on the pendulum (README "Control").
-    #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
+    /// prediction loss alone, the default: with `control`'s other defaults the term did not
+    /// pay on the tuning seeds, docs/CONTROL.md).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pscm_policy_weight: f64,
     /// The PSCM's two-stage settings (and `--refine N` to refine it after the fit).
     #[command(flatten)]
@@ -327,4 +344,71 @@ pub fn run(a: ControlArgs) -> Result<()> {
         out!("{}", report.table())?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Control {
+        #[command(flatten)]
+        a: ControlArgs,
+    }
+
+    fn parse(args: &[&str]) -> ControlArgs {
+        let argv = ["t", "--env", "pendulum"]
+            .into_iter()
+            .chain(args.iter().copied());
+        Control::try_parse_from(argv).unwrap().a
+    }
+
+    /// (D, p, L, k, λ_filter, increments) of the PSCM `a` fits.
+    fn pscm_settings(a: &ControlArgs) -> (usize, usize, usize, usize, f64, bool) {
+        let c = a.hyper.config(0).unwrap();
+        let l = c.lambda_filter;
+        (c.num_freqs, c.p, c.past, c.horizon, l, c.increments)
+    }
+
+    /// `control`'s PSCM defaults are its own (not `train`'s), and a flag the user gives is
+    /// kept, `--increments false` included.
+    #[test]
+    fn control_has_its_own_pscm_defaults_and_keeps_given_flags() {
+        let a = parse(&[]);
+        let got = pscm_settings(&a);
+        assert_eq!(got, (200, 10, 5, 5, 1e-2, true));
+        assert_eq!(a.policy_input, PolicyInput::StateObs);
+        assert_eq!((a.pscm_learning_rate, a.pscm_policy_weight), (1e-4, 0.0));
+        let a = parse(&[
+            "--num-freqs",
+            "1000",
+            "--p",
+            "20",
+            "--past",
+            "20",
+            "--horizon",
+            "10",
+            "--lambda-filter",
+            "1e-3",
+            "--increments",
+            "false",
+            "--policy-input",
+            "state",
+        ]);
+        let got = pscm_settings(&a);
+        assert_eq!(got, (1000, 20, 20, 10, 1e-3, false));
+        assert_eq!(a.policy_input, PolicyInput::State);
+        // The bare flag, as README's commands write it, still turns increments on.
+        assert!(parse(&["--increments", "--p", "8"]).hyper.increments);
+        assert!(Control::try_parse_from(["t", "--env", "x", "--increments", "maybe"]).is_err());
+        // The other commands keep the paper's: no increments unless given, p = 20.
+        #[derive(Parser)]
+        struct Hyper {
+            #[command(flatten)]
+            h: HyperArgs,
+        }
+        let h = Hyper::try_parse_from(["t"]).unwrap().h;
+        assert_eq!((h.increments, h.p, h.past), (false, 20, 20));
+    }
 }
