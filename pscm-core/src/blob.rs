@@ -72,6 +72,9 @@ pub enum WeightType {
     I16 = 1,
     /// i8 with one f32 scale per row.
     I8 = 2,
+    /// The bytes of [`WeightType::I16`], run by the integer path: the filter's and the
+    /// feature maps' sums of products over the weights in integers ([`crate::fixed`]).
+    Q15 = 3,
 }
 
 impl WeightType {
@@ -79,7 +82,7 @@ impl WeightType {
     pub const fn bytes(self) -> usize {
         match self {
             WeightType::F32 => 4,
-            WeightType::I16 => 2,
+            WeightType::I16 | WeightType::Q15 => 2,
             WeightType::I8 => 1,
         }
     }
@@ -306,7 +309,7 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         0 => WeightType::F32,
         1 => WeightType::I16,
         2 => WeightType::I8,
-        _ => return Err(Error::BadFlags { found: flags }),
+        _ => WeightType::Q15,
     };
     if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS) != 0 {
         return Err(Error::BadFlags { found: flags });
@@ -463,6 +466,10 @@ pub(crate) fn model_from_payload<'a>(
                 scales: w.scales,
             },
             WeightType::I8 => Storage::I8 {
+                data: w.data,
+                scales: w.scales,
+            },
+            WeightType::Q15 => Storage::Q15 {
                 data: w.data,
                 scales: w.scales,
             },
@@ -826,8 +833,11 @@ mod tests {
             );
         }
         let mut b = GOLDEN;
+        b[6] = 0x10;
+        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 0x10 }));
+        // Weight type 3 (q15) passes the flags; the changed byte then fails the CRC.
         b[6] = 3;
-        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 3 }));
+        assert!(matches!(parse_header(&b), Err(Error::Crc { .. })));
         assert_eq!(
             parse_header(&GOLDEN[..20]),
             Err(Error::Length {

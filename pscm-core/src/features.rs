@@ -6,6 +6,7 @@
 //! `U_X` (2D×p) keeps the top-p left singular vectors of the training features.
 //! `z` is never stored: each frequency's cos/sin is folded into `φ` as soon as it is computed.
 
+use crate::fixed;
 use crate::tensor::{Elements, F32s, F64s, I8s, I16s};
 use crate::{Error, Real, Storage, Tensor};
 
@@ -64,7 +65,16 @@ impl FeatureMapRef<'_> {
         let rows = n_freq
             .checked_mul(2)
             .ok_or(Error::Overflow { what: name })?;
-        self.proj.check_shape(name, rows, p)
+        self.proj.check_shape(name, rows, p)?;
+        // The integer path multiplies the stored integers by the Q15 pair directly: one scale
+        // for every row of a Q15 projection.
+        if let Storage::Q15 { scales, .. } = self.proj.storage {
+            let first = scales.get(..4);
+            if scales.chunks_exact(4).any(|b| Some(b) != first) {
+                return Err(Error::InvalidParameter { name });
+            }
+        }
+        Ok(())
     }
 
     /// `out = φ_X(x)` (`out.len() = p`, `x.len() = d`).
@@ -97,8 +107,77 @@ impl FeatureMapRef<'_> {
             (Storage::F32(f), Storage::I8 { data, scales }) => {
                 apply_kinds(s, F32s(f), I8s { data, scales }, n_freq, d, p, r, out)
             }
+            (_, Storage::Q15 { data, scales }) => self.apply_q15(s, r, data, scales, out),
             _ => self.accumulate(s, r, out),
         }
+    }
+
+    /// `out = r·scale·Σ_j (cos(ω_jᵀs)·q[j, :] + sin(ω_jᵀs)·q[D+j, :])` for a Q15 projection,
+    /// the integer path ([`crate::fixed`]): its rows share one scale (checked at load), so the
+    /// pair `(sin u_j, cos u_j)` in Q15 ([`fixed::sin_cos_q15`]) multiplies the stored integers
+    /// directly; 16 frequencies' 32 products summed in `i64` for each output, one conversion a
+    /// block, and `r·scale` once an output at the end (`out` starts at zero). The order of a
+    /// block's products does not matter: integer sums are exact.
+    #[inline(never)]
+    fn apply_q15<S: Real>(&self, s: &[S], r: S, data: &[u8], scales: &[u8], out: &mut [S]) {
+        const FREQS: usize = fixed::BLOCK / 2;
+        const OUTS: usize = 16;
+        let (n_freq, p) = (self.num_freqs(), self.proj.cols);
+        let scale = match scales.get(..4) {
+            Some(b) => S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            None => S::ZERO,
+        };
+        let mut m = [0i32; fixed::BLOCK];
+        let mut j0 = 0;
+        while j0 < n_freq {
+            let n = FREQS.min(n_freq - j0);
+            let mut finite = true;
+            for (i, pair) in m.chunks_exact_mut(2).take(n).enumerate() {
+                // u_j = ω_jᵀ s, and its pair in Q15
+                match fixed::sin_cos_q15(self.freqs.dot_row(j0 + i, 0, s)) {
+                    Some((sin, cos)) => (pair[0], pair[1]) = (cos, sin),
+                    None => finite = false,
+                }
+            }
+            if !finite {
+                fixed::poison(out);
+            } else {
+                // 16 outputs at a time, their sums in registers while each frequency's cos
+                // and sin rows add their products (the rows read as contiguous slices).
+                let row_bytes = p.saturating_mul(2);
+                let cos_rows = data.get(j0.saturating_mul(row_bytes)..).unwrap_or(&[]);
+                let sin_at = n_freq.saturating_add(j0).saturating_mul(row_bytes);
+                let sin_rows = data.get(sin_at..).unwrap_or(&[]);
+                let width = p.min(out.len());
+                for (chunk, outs) in out[..width].chunks_mut(OUTS).enumerate() {
+                    let c0 = chunk * OUTS;
+                    let mut acc = [0i64; OUTS];
+                    let rows = cos_rows.chunks(row_bytes.max(1));
+                    let rows = rows.zip(sin_rows.chunks(row_bytes.max(1)));
+                    for (pair, (cos_row, sin_row)) in m[..2 * n].chunks_exact(2).zip(rows) {
+                        let (Some(cr), Some(sr)) = (
+                            cos_row.get(2 * c0..2 * (c0 + outs.len())),
+                            sin_row.get(2 * c0..2 * (c0 + outs.len())),
+                        ) else {
+                            break;
+                        };
+                        S::note_integer_products(2 * outs.len());
+                        let (mc, ms) = (pair[0], pair[1]);
+                        let qs = cr.chunks_exact(2).zip(sr.chunks_exact(2));
+                        for (t, (wc, ws)) in acc.iter_mut().zip(qs) {
+                            *t += (mc * i16::from_le_bytes([wc[0], wc[1]]) as i32) as i64;
+                            *t += (ms * i16::from_le_bytes([ws[0], ws[1]]) as i32) as i64;
+                        }
+                    }
+                    for (o, &t) in outs.iter_mut().zip(&acc) {
+                        *o += fixed::block_sum::<S>(t, -fixed::MANTISSA_BITS);
+                    }
+                }
+            }
+            j0 += n;
+        }
+        let factor = r * scale;
+        out.iter_mut().take(p).for_each(|o| *o *= factor);
     }
 
     /// `out += Σ_j r·(cos(ω_jᵀs)·U[j, :] + sin(ω_jᵀs)·U[D+j, :])` through the row kernels
@@ -236,6 +315,73 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A Q15 projection (one scale for every row: the integer path) gives the features of the
+    /// same integers read as i16 within 2^−12 of their size; a Q15 projection whose rows'
+    /// scales differ is refused at load.
+    #[test]
+    fn the_integer_features_are_close_to_the_float_ones_and_need_one_scale() {
+        let (offset, inv_scale) = (draw::<D_IN>(1), draw::<D_IN>(2));
+        let freqs = draw::<{ N_FREQ * D_IN }>(3);
+        let proj = draw::<{ 2 * N_FREQ * P }>(4);
+        let freq_bytes: [u8; 4 * N_FREQ * D_IN] =
+            core::array::from_fn(|i| (freqs[i / 4] as f32).to_le_bytes()[i % 4]);
+        let max = proj.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let s16 = (max / 32767.0) as f32;
+        let mut data = [0u8; 2 * 2 * N_FREQ * P];
+        for (i, &w) in proj.iter().enumerate() {
+            let q = libm::round(w / s16 as f64) as i16;
+            data[2 * i..2 * i + 2].copy_from_slice(&q.to_le_bytes());
+        }
+        let mut scales = [0u8; 4 * 2 * N_FREQ];
+        for r in 0..2 * N_FREQ {
+            scales[4 * r..4 * r + 4].copy_from_slice(&s16.to_le_bytes());
+        }
+        let map = |storage| FeatureMapRef {
+            offset: Tensor::vector(&offset),
+            inv_scale: Tensor::vector(&inv_scale),
+            freqs: Tensor {
+                storage: Storage::F32(&freq_bytes),
+                rows: N_FREQ,
+                cols: D_IN,
+            },
+            proj: Tensor {
+                storage,
+                rows: 2 * N_FREQ,
+                cols: P,
+            },
+        };
+        let integer = map(Storage::Q15 {
+            data: &data,
+            scales: &scales,
+        });
+        let float = map(Storage::I16 {
+            data: &data,
+            scales: &scales,
+        });
+        integer.validate("test", D_IN, P).unwrap();
+        for k in 0..100u64 {
+            let x: [f32; D_IN] =
+                core::array::from_fn(|i| (3.0 * standard_normal(5, k, i as u64)) as f32);
+            let (mut got, mut want) = ([0.0f32; P], [0.0f32; P]);
+            integer.apply(&x, &mut got);
+            float.apply(&x, &mut want);
+            let size = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= size * 2f32.powi(-12), "{g} {w}");
+            }
+        }
+        let mut uneven_scales = scales;
+        uneven_scales[4..8].copy_from_slice(&(2.0 * s16).to_le_bytes());
+        let uneven = map(Storage::Q15 {
+            data: &data,
+            scales: &uneven_scales,
+        });
+        assert_eq!(
+            uneven.validate("test", D_IN, P),
+            Err(Error::InvalidParameter { name: "test" })
+        );
     }
 
     /// The f64 maps' loop is a speed-up only: the same bits as the row kernels, in f64 and f32.

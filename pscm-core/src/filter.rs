@@ -1,10 +1,11 @@
 //! The PSCM filter, `q_{t+1} = f(q_t, a_t, o_t)`: kernel Bayes rule on the extended state
 //! (docs/algorithm.md §5). "step(q, a_t, o_t)" means "did a_t, then saw o_t".
 
+use crate::fixed::Quantised;
 use crate::linalg::{add_rows, cholesky_in_place, cholesky_solve_in_place, mat_mul_bt};
 use crate::linear::{model_history_len, push};
 use crate::real::first_non_finite;
-use crate::{Error, ModelRef, Real};
+use crate::{Error, ModelRef, Real, Storage};
 
 /// State capacity of the host reference: the largest `p` (and feature dimension) it takes.
 /// Host only (feature `host`): firmware names its own capacities in [`State`].
@@ -285,6 +286,68 @@ fn gram_lower<S: Real>(c: &[S], f: &[S], n: usize, g: &mut [S], v: &mut [S]) {
     }
 }
 
+/// The integer path's `C = C_ξ·B` (a Q15 model, [`crate::fixed`]): `Bᵀ` quantised by rows
+/// once, each row of `C_ξ` one block, every dot in integers. False (nothing written) when the
+/// operands do not fit [`Quantised`] or are not finite: the float product runs instead.
+#[inline(never)]
+fn fixed_mat_mul_bt<S: Real>(
+    c_xi: &[S],
+    b_t: &[S],
+    c: &mut [S],
+    p_xo: usize,
+    p_xa: usize,
+    p_fa: usize,
+) -> bool {
+    let mut bq = Quantised::new();
+    if !bq.fill_by_rows(b_t, p_fa, p_xa) {
+        return false;
+    }
+    for (a_row, c_row) in c_xi
+        .chunks_exact(p_xa.max(1))
+        .zip(c.chunks_exact_mut(p_fa.max(1)))
+        .take(p_xo)
+    {
+        bq.dots_with_rows(a_row, c_row);
+    }
+    true
+}
+
+/// The integer path's `G = C_ooᵀC_oo` (lower triangle) and `v = C_ooᵀφo`: `C_oo` quantised by
+/// columns, `φo` one block. False as for [`fixed_mat_mul_bt`].
+#[inline(never)]
+fn fixed_gram_lower<S: Real>(c_oo: &[S], phi_o: &[S], n: usize, g: &mut [S], v: &mut [S]) -> bool {
+    let mut cq = Quantised::new();
+    if !cq.fill_by_columns(c_oo, n, n) {
+        return false;
+    }
+    cq.gram_lower(g);
+    cq.combine_rows(phi_o, v);
+    true
+}
+
+/// The integer path's `q' = U_stᵀ vec(A·C)`: `C` quantised by columns once, each row of `A`
+/// one block, each row of `A·C` then through `U_st`'s integer kernel. False as for
+/// [`fixed_mat_mul_bt`] (with `q'` untouched).
+#[inline(never)]
+fn fixed_new_state<S: Real>(
+    model: &ModelRef<'_>,
+    a_op: &[S],
+    c: &[S],
+    ac_row: &mut [S],
+    q_next: &mut [S],
+) -> bool {
+    let d = model.dims();
+    let mut cq = Quantised::new();
+    if !cq.fill_by_columns(c, d.p_xo, d.p_fa) {
+        return false;
+    }
+    for (i, a_row) in a_op.chunks_exact(d.p_xo.max(1)).take(d.p_fo).enumerate() {
+        cq.combine_rows(a_row, ac_row);
+        model.parts.u_st.axpy_rows(i * d.p_fa, ac_row, q_next);
+    }
+    true
+}
+
 /// Errors unless `state` was made for `model` and `model` fits its capacities.
 fn check_state<S: Real, const P: usize, const W: usize, const H: usize>(
     model: &ModelRef<'_>,
@@ -343,7 +406,10 @@ fn update<S: Real>(
         }
     }
     //    C = C_ξ·B ∈ R^{p_ξo×p_fa}: C[r, j] = C_ξ[r, :]·Bᵀ[j, :]                     [R3]
-    mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
+    let integer = matches!(m.w_ex.storage, Storage::Q15 { .. });
+    if !(integer && fixed_mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)) {
+        mat_mul_bt(c_xi, b_t, c, d.p_xo, d.p_xa, d.p_fa)?;
+    }
     probe(Phase::ExtendedState);
 
     // 3. c = mat(W_ooᵀq)·φa ∈ R^{p_oo}: w = W_ooᵀq ∈ R^{p_oo·p_a} in one block of long rows
@@ -382,7 +448,9 @@ fn update<S: Real>(
     //    G = C_ooᵀC_oo + λI and C_ooᵀφo: G[i, j] = Σ_r C_oo[r, i]·C_oo[r, j] for j ≤ i, four
     //    j at a time with their sums in registers over every row r (in order, from 0: the
     //    bits of the textbook sums), then λ on the diagonal; the upper triangle mirrored.
-    gram_lower(c_oo, phi_o, n, g, v);
+    if !(integer && fixed_gram_lower(c_oo, phi_o, n, g, v)) {
+        gram_lower(c_oo, phi_o, n, g, v);
+    }
     for i in 0..n {
         g[i * n + i] += lambda;
         for j in 0..i {
@@ -403,10 +471,12 @@ fn update<S: Real>(
 
     // 6. q_{t+1} = U_stᵀ vec(A·C), one row of A·C at a time.
     zero(q_next);
-    for i in 0..d.p_fo {
-        zero(ac_row);
-        add_rows(&a_op[i * d.p_xo..(i + 1) * d.p_xo], c, d.p_fa, ac_row);
-        m.u_st.axpy_rows(i * d.p_fa, ac_row, q_next);
+    if !(integer && fixed_new_state(model, a_op, c, ac_row, q_next)) {
+        for i in 0..d.p_fo {
+            zero(ac_row);
+            add_rows(&a_op[i * d.p_xo..(i + 1) * d.p_xo], c, d.p_fa, ac_row);
+            m.u_st.axpy_rows(i * d.p_fa, ac_row, q_next);
+        }
     }
     probe(Phase::NewState);
 

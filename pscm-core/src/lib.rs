@@ -32,6 +32,8 @@ pub mod crc32;
 #[doc(hidden)]
 pub mod features;
 #[doc(hidden)]
+pub mod fixed;
+#[doc(hidden)]
 pub mod linalg;
 #[doc(hidden)]
 pub mod rng;

@@ -45,6 +45,24 @@ pub trait Real:
     fn abs(self) -> Self;
     /// Neither NaN nor ±infinity.
     fn is_finite(self) -> bool;
+    /// The exponent `e` of `x = m·2^e` with `½ ≤ |m| < 1` (so `|x| < 2^e`), 0 for ±0:
+    /// libm's `frexp`. The integer path ([`crate::fixed`]) scales a block by it.
+    fn exponent(self) -> i32;
+    /// `round(x·2^shift)` (halves away from zero), saturated to the `i32` range (NaN is 0):
+    /// a value's integer mantissa on the scale `2^−shift`.
+    fn to_mantissa(self, shift: i32) -> i32;
+    /// `m·2^exp`, rounded once (in the conversion of `m`, for |m| > 2^24 in f32).
+    fn from_mantissa(m: i32, exp: i32) -> Self;
+    /// Told by the integer path that it has summed `n` integer products (nothing in `f32` and
+    /// `f64`): the hook by which the trainer's operation counter sees work done outside `Self`.
+    #[inline(always)]
+    fn note_integer_products(n: usize) {
+        let _ = n;
+    }
+    /// Told by the integer path that it has computed one sine–cosine pair in integers (nothing
+    /// in `f32` and `f64`), for the same counter.
+    #[inline(always)]
+    fn note_integer_sin_cos() {}
 }
 
 impl Real for f64 {
@@ -86,6 +104,18 @@ impl Real for f64 {
     fn is_finite(self) -> bool {
         f64::is_finite(self)
     }
+    #[inline]
+    fn exponent(self) -> i32 {
+        libm::frexp(self).1
+    }
+    #[inline]
+    fn to_mantissa(self, shift: i32) -> i32 {
+        libm::round(libm::scalbn(self, shift)) as i32
+    }
+    #[inline]
+    fn from_mantissa(m: i32, exp: i32) -> Self {
+        libm::scalbn(m as f64, exp)
+    }
 }
 
 impl Real for f32 {
@@ -126,6 +156,54 @@ impl Real for f32 {
     #[inline]
     fn is_finite(self) -> bool {
         f32::is_finite(self)
+    }
+    /// From the exponent bits of a normal number (libm's `frexpf` for the rest): a few
+    /// integer instructions on a core without a float unit.
+    #[inline]
+    fn exponent(self) -> i32 {
+        let biased = ((self.to_bits() >> 23) & 0xff) as i32;
+        if biased == 0 || biased == 0xff {
+            libm::frexpf(self).1
+        } else {
+            biased - 126
+        }
+    }
+    /// From the bits: the 24-bit significand shifted into place and rounded half away from
+    /// zero in integers — exactly `roundf(scalbnf(x, shift))`, which it takes for subnormal
+    /// and non-finite `x` and for results of 2^31 and beyond.
+    #[inline]
+    fn to_mantissa(self, shift: i32) -> i32 {
+        let bits = self.to_bits();
+        let biased = ((bits >> 23) & 0xff) as i32;
+        // x·2^shift = significand·2^−k
+        let k = 150 - biased - shift;
+        if biased == 0 || biased == 0xff || k < 1 {
+            return libm::roundf(libm::scalbnf(self, shift)) as i32;
+        }
+        let significand = (bits & 0x7f_ffff) | 0x80_0000;
+        let magnitude = if k > 25 {
+            0
+        } else {
+            ((significand + (1 << (k - 1))) >> k) as i32
+        };
+        if bits >> 31 == 1 {
+            -magnitude
+        } else {
+            magnitude
+        }
+    }
+    /// `m` converted, then its exponent bits moved by `exp` when the result stays normal
+    /// (libm's `scalbnf` otherwise): exactly `scalbnf(m as f32, exp)`.
+    #[inline]
+    fn from_mantissa(m: i32, exp: i32) -> Self {
+        let x = m as f32;
+        let bits = x.to_bits();
+        let biased = ((bits >> 23) & 0xff) as i32;
+        let moved = biased + exp;
+        if x == 0.0 || !(1..0xff).contains(&moved) {
+            return libm::scalbnf(x, exp);
+        }
+        f32::from_bits((bits & !(0xff << 23)) | ((moved as u32) << 23))
     }
 }
 
@@ -233,6 +311,63 @@ mod tests {
         let big = 1e6f32;
         assert_eq!(sin_cos_f32(big), libm::sincosf(big));
         assert!(sin_cos_f32(f32::NAN).0.is_nan() && sin_cos_f32(f32::INFINITY).1.is_nan());
+    }
+
+    /// The f32 integer-path conversions from the bits are libm's `frexpf`, `roundf(scalbnf)`
+    /// and `scalbnf`, bit for bit, over every magnitude (subnormals, halves, the i32 range's
+    /// ends, non-finite values).
+    #[test]
+    fn the_f32_conversions_from_the_bits_are_libms() {
+        let mut xs = [0.0f32; 4096];
+        for (i, x) in xs.iter_mut().enumerate() {
+            let e = [1e-40, 1e-30, 1e-3, 1.0, 7.0, 3e4, 1e9, 3e38][i % 8];
+            *x = (standard_normal(4, 1, i as u64) * e) as f32;
+        }
+        let special = [
+            0.0f32,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            -2.5,
+            2.5,
+            32767.5,
+            -32766.5,
+            1e-45,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+            f32::NAN,
+            f32::INFINITY,
+            -f32::INFINITY,
+        ];
+        for &x in xs.iter().chain(&special) {
+            assert_eq!(Real::exponent(x), libm::frexpf(x).1, "{x:e}");
+            for shift in [-140, -20, -1, 0, 1, 7, 15, 22, 30, 60, 160] {
+                let want = libm::roundf(libm::scalbnf(x, shift)) as i32;
+                assert_eq!(x.to_mantissa(shift), want, "{x:e} << {shift}");
+            }
+        }
+        for m in [
+            0i32,
+            1,
+            -1,
+            3,
+            32767,
+            -32767,
+            1 << 24,
+            (1 << 24) + 1,
+            i32::MAX,
+            i32::MIN,
+        ] {
+            for exp in [-160, -149, -126, -30, -15, 0, 5, 100, 127, 200] {
+                let want = libm::scalbnf(m as f32, exp);
+                assert_eq!(
+                    f32::from_mantissa(m, exp).to_bits(),
+                    want.to_bits(),
+                    "{m} {exp}"
+                );
+            }
+        }
     }
 
     /// `sin_cos` is a speed-up only: bit for bit the separate `sin` and `cos`, over arguments

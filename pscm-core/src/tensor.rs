@@ -13,7 +13,7 @@
 //! [`Tensor::validate`] rejects such tensors at load.
 
 use crate::rng::standard_normal;
-use crate::{Error, Real};
+use crate::{Error, Real, fixed};
 
 /// Where a tensor's elements live and how they are encoded.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -24,6 +24,14 @@ pub enum Storage<'a> {
     F32(&'a [u8]),
     /// Little-endian `i16` bytes and one little-endian `f32` scale per row.
     I16 {
+        /// `rows·cols` values, 2 bytes each.
+        data: &'a [u8],
+        /// `rows` scales, 4 bytes each.
+        scales: &'a [u8],
+    },
+    /// The bytes of [`Storage::I16`], run by the integer path ([`crate::fixed`]): the block
+    /// kernels sum their products in integers; element reads and single rows are `i16`'s.
+    Q15 {
         /// `rows·cols` values, 2 bytes each.
         data: &'a [u8],
         /// `rows` scales, 4 bytes each.
@@ -102,9 +110,9 @@ impl<'a> Tensor<'a> {
         match self.storage {
             Storage::F64(d) => 8 * d.len(),
             Storage::F32(d) => d.len(),
-            Storage::I16 { data, scales } | Storage::I8 { data, scales } => {
-                data.len() + scales.len()
-            }
+            Storage::I16 { data, scales }
+            | Storage::Q15 { data, scales }
+            | Storage::I8 { data, scales } => data.len() + scales.len(),
             Storage::Normal { .. } => 0,
         }
     }
@@ -126,7 +134,7 @@ impl<'a> Tensor<'a> {
         match self.storage {
             Storage::F64(d) => check(d.len(), n),
             Storage::F32(d) => check(d.len(), n.saturating_mul(4)),
-            Storage::I16 { data, scales } => {
+            Storage::I16 { data, scales } | Storage::Q15 { data, scales } => {
                 check(data.len(), n.saturating_mul(2))?;
                 check(scales.len(), self.rows.saturating_mul(4))
             }
@@ -163,7 +171,9 @@ impl<'a> Tensor<'a> {
                 Some(i) => bad(i),
                 None => Ok(()),
             },
-            Storage::I16 { scales, .. } | Storage::I8 { scales, .. } => {
+            Storage::I16 { scales, .. }
+            | Storage::Q15 { scales, .. }
+            | Storage::I8 { scales, .. } => {
                 match (0..scales.len() / 4).position(|i| !f32_at(scales, i).is_finite()) {
                     // A scale multiplies a whole row: report the row's first element.
                     Some(r) => bad(r.saturating_mul(self.cols)),
@@ -193,7 +203,7 @@ impl<'a> Tensor<'a> {
         match self.storage {
             Storage::F64(d) => S::from_f64(d.get(i).copied().unwrap_or(0.0)),
             Storage::F32(d) => S::from_f32(f32_at(d, i)),
-            Storage::I16 { data, scales } => {
+            Storage::I16 { data, scales } | Storage::Q15 { data, scales } => {
                 let q = data
                     .get(i.saturating_mul(2)..i.saturating_mul(2).saturating_add(2))
                     .map(|b| i16::from_le_bytes([b[0], b[1]]))
@@ -217,7 +227,10 @@ impl<'a> Tensor<'a> {
     /// side by side as one long row; `None` for the integer kinds (their scales belong to the
     /// stored rows) or another size.
     pub fn reshaped(&self, rows: usize, cols: usize) -> Option<Tensor<'a>> {
-        let scaled = matches!(self.storage, Storage::I16 { .. } | Storage::I8 { .. });
+        let scaled = matches!(
+            self.storage,
+            Storage::I16 { .. } | Storage::Q15 { .. } | Storage::I8 { .. }
+        );
         (!scaled && rows.checked_mul(cols) == Some(self.len())).then_some(Tensor {
             storage: self.storage,
             rows,
@@ -269,6 +282,9 @@ impl<'a> Tensor<'a> {
         let (cols, stride) = (self.cols, stride.max(1));
         let width = cols.min(y.len());
         let y = &mut y[..width];
+        if let Storage::Q15 { data, scales } = self.storage {
+            return q15_axpy_rows(I16s { data, scales }, r0, stride, cols, a, y);
+        }
         dispatch!(self, e => {
             // The coefficients f_j = a_j·scale_j of up to ROWS rows at a time, folded once for
             // every block of columns.
@@ -326,6 +342,9 @@ impl<'a> Tensor<'a> {
         let cols = self.cols;
         let width = cols.min(x.len());
         out.iter_mut().for_each(|o| *o = S::ZERO);
+        if let Storage::Q15 { data, scales } = self.storage {
+            return q15_dot_rows(I16s { data, scales }, r0, cols, &x[..width], out);
+        }
         dispatch!(self, e => {
             column_blocks!(width, wide(&e), c0, N => dot_columns::<S, _, N>(e, r0, cols, c0, x, out));
             for (j, o) in out.iter_mut().enumerate() {
@@ -361,6 +380,129 @@ impl<'a> Tensor<'a> {
                 f(k, scaled_dot(x, e.span::<S>(at(k), at(k + 1)), scale));
             }
         })
+    }
+}
+
+/// [`Tensor::axpy_rows_from`] on a Q15 tensor ([`crate::fixed`]): each block of up to
+/// [`fixed::BLOCK`] rows has its coefficients `f_j = a_j·scale_j` quantised to one power of
+/// two, and `y[c] += 2^exp·Σ_j m_j·q[r_j, c]` summed in integers, a block of columns at a time.
+/// Out of line: one copy of the code however many call sites (flash on the device).
+#[inline(never)]
+fn q15_axpy_rows<S: Real>(
+    e: I16s<'_>,
+    r0: usize,
+    stride: usize,
+    cols: usize,
+    a: impl Iterator<Item = S>,
+    y: &mut [S],
+) {
+    let mut a = a;
+    let mut scales = e.scales_from::<S>(r0, stride);
+    let mut f = [S::ZERO; fixed::BLOCK];
+    let mut m = [0i32; fixed::BLOCK];
+    let mut rk = r0;
+    loop {
+        let mut n = 0;
+        for (fj, (aj, scale)) in f.iter_mut().zip((&mut a).zip(&mut scales)) {
+            *fj = fold(aj, scale);
+            n += 1;
+        }
+        if n == 0 {
+            break;
+        }
+        match fixed::quantise(&f[..n], &mut m) {
+            Some(exp) => {
+                let m = &m[..n];
+                let width = y.len();
+                let mut c0 = 0;
+                if WIDE {
+                    while c0 + 4 <= width {
+                        q15_axpy_columns::<S, 4>(e.data, rk, cols, stride, c0, m, exp, y);
+                        c0 += 4;
+                    }
+                }
+                while c0 < width {
+                    q15_axpy_columns::<S, 1>(e.data, rk, cols, stride, c0, m, exp, y);
+                    c0 += 1;
+                }
+            }
+            None => fixed::poison(y),
+        }
+        if n < fixed::BLOCK {
+            break;
+        }
+        rk = rk.saturating_add(n.saturating_mul(stride));
+    }
+}
+
+/// `y[c0 + i] += 2^exp·Σ_j m_j·q[r0 + j·stride, c0 + i]` for `i < N`: `N` `i64` sums over the
+/// block's rows (each product exact in 32 bits), one conversion each.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn q15_axpy_columns<S: Real, const N: usize>(
+    data: &[u8],
+    r0: usize,
+    cols: usize,
+    stride: usize,
+    c0: usize,
+    m: &[i32],
+    exp: i32,
+    y: &mut [S],
+) {
+    let Some(block) = y.get_mut(c0..c0 + N) else {
+        return;
+    };
+    let start = r0.saturating_mul(cols).saturating_add(c0).saturating_mul(2);
+    let step = stride.saturating_mul(cols).saturating_mul(2).max(1);
+    let rows = data.get(start..).unwrap_or(&[]).chunks(step);
+    let mut acc = [0i64; N];
+    for (&mj, row) in m.iter().zip(rows) {
+        let Some(b) = row.get(..2 * N) else {
+            break;
+        };
+        S::note_integer_products(N);
+        for (i, t) in acc.iter_mut().enumerate() {
+            let q = i16::from_le_bytes([b[2 * i], b[2 * i + 1]]) as i32;
+            *t += (mj * q) as i64;
+        }
+    }
+    for (yc, &t) in block.iter_mut().zip(&acc) {
+        *yc += fixed::block_sum::<S>(t, exp);
+    }
+}
+
+/// [`Tensor::dot_rows`] on a Q15 tensor ([`crate::fixed`]): `x` quantised a block of
+/// [`fixed::BLOCK`] elements at a time, each row's products with the block summed in integers,
+/// the blocks' sums added in order, then the row's scale. Out of line, as [`q15_axpy_rows`].
+#[inline(never)]
+fn q15_dot_rows<S: Real>(e: I16s<'_>, r0: usize, cols: usize, x: &[S], out: &mut [S]) {
+    let mut m = [0i32; fixed::BLOCK];
+    for (b, xb) in x.chunks(fixed::BLOCK).enumerate() {
+        let c0 = b * fixed::BLOCK;
+        let Some(exp) = fixed::quantise(xb, &mut m) else {
+            fixed::poison(out);
+            continue;
+        };
+        let m = &m[..xb.len()];
+        for (j, o) in out.iter_mut().enumerate() {
+            let start = r0.saturating_add(j).saturating_mul(cols).saturating_add(c0);
+            let bytes = e
+                .data
+                .get(start.saturating_mul(2)..)
+                .unwrap_or(&[])
+                .chunks_exact(2);
+            let mut acc = 0i64;
+            let mut n = 0;
+            for (&mc, w) in m.iter().zip(bytes) {
+                acc += (mc * i16::from_le_bytes([w[0], w[1]]) as i32) as i64;
+                n += 1;
+            }
+            S::note_integer_products(n);
+            *o += fixed::block_sum::<S>(acc, exp);
+        }
+    }
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = scaled(*o, e.scale::<S>(r0.saturating_add(j)));
     }
 }
 
@@ -530,7 +672,8 @@ macro_rules! dispatch {
                 let $e = F32s(d);
                 $body
             }
-            Storage::I16 { data, scales } => {
+            // A Q15 tensor's element reads are i16's; its block sums take `crate::fixed`.
+            Storage::I16 { data, scales } | Storage::Q15 { data, scales } => {
                 let $e = I16s { data, scales };
                 $body
             }
@@ -1158,6 +1301,104 @@ mod tests {
 
     /// More rows than one block of coefficients (`ROWS`): the blocks follow one another in row
     /// order, so the sums keep the bits of one row after another (f32 and i8, 70 rows of 11).
+    /// The integer path's block kernels over a Q15 tensor: the written-out arithmetic of
+    /// `crate::fixed` (coefficients with their row's scale folded in, quantised 32 rows at a
+    /// time, integer sums per column, each block's sum converted and added in order), through
+    /// every column block and remainder, past a block of rows, strided; and within 2^−13 of
+    /// the f64 products relative to the sum of the terms' magnitudes.
+    #[test]
+    fn q15_kernels_are_the_written_out_integer_arithmetic_and_close_to_f64() {
+        const R: usize = 70;
+        const C: usize = 11;
+        let w: [f64; R * C] = core::array::from_fn(|i| standard_normal(9, 3, i as u64));
+        let (mut data, mut scales) = ([0u8; 2 * R * C], [0u8; 4 * R]);
+        for r in 0..R {
+            let max = (0..C).map(|c| w[r * C + c].abs()).fold(0.0, f64::max);
+            let s = (max / 32767.0) as f32;
+            scales[4 * r..4 * r + 4].copy_from_slice(&s.to_le_bytes());
+            for c in 0..C {
+                let q = libm::round(w[r * C + c] / s as f64) as i16;
+                data[2 * (r * C + c)..2 * (r * C + c) + 2].copy_from_slice(&q.to_le_bytes());
+            }
+        }
+        let t = Tensor {
+            storage: Storage::Q15 {
+                data: &data,
+                scales: &scales,
+            },
+            rows: R,
+            cols: C,
+        };
+        let q = |r: usize, c: usize| {
+            i16::from_le_bytes([data[2 * (r * C + c)], data[2 * (r * C + c) + 1]])
+        };
+        let scale = |r: usize| {
+            f32::from_le_bytes([
+                scales[4 * r],
+                scales[4 * r + 1],
+                scales[4 * r + 2],
+                scales[4 * r + 3],
+            ])
+        };
+        let a: [f32; 40] = core::array::from_fn(|i| (standard_normal(2, 8, i as u64) * 3.0) as f32);
+        for (r0, stride, n) in [(0, 1, 40), (3, 1, 7), (1, 2, 33), (5, 1, 32)] {
+            let coeffs = &a[..n];
+            let mut y = [0.25f32; C];
+            t.axpy_rows_strided(r0, stride, coeffs, &mut y);
+            // Written out: blocks of 32 rows, each quantised and summed in integers.
+            let mut want = [0.25f32; C];
+            for (b, block) in coeffs.chunks(crate::fixed::BLOCK).enumerate() {
+                let rows: [usize; 32] = core::array::from_fn(|j| r0 + (32 * b + j) * stride);
+                let f: [f32; 32] = core::array::from_fn(|j| {
+                    if j < block.len() {
+                        block[j] * scale(rows[j])
+                    } else {
+                        0.0
+                    }
+                });
+                let mut m = [0i32; 32];
+                let exp = crate::fixed::quantise(&f[..block.len()], &mut m).unwrap();
+                for (c, wc) in want.iter_mut().enumerate() {
+                    let acc: i64 = (0..block.len())
+                        .map(|j| (m[j] * q(rows[j], c) as i32) as i64)
+                        .sum();
+                    *wc += crate::fixed::block_sum::<f32>(acc, exp);
+                }
+            }
+            assert_eq!(
+                y.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "axpy r0 {r0} stride {stride} n {n}"
+            );
+            // Close to the f64 sum of the stored weights.
+            for (c, &yc) in y.iter().enumerate() {
+                let terms = (0..n).map(|j| {
+                    coeffs[j] as f64 * q(r0 + j * stride, c) as f64 * scale(r0 + j * stride) as f64
+                });
+                let (exact, size) = terms.fold((0.25, 0.0), |(s, m), t| (s + t, m + t.abs()));
+                assert!(
+                    (yc as f64 - exact).abs() <= size * 2f64.powi(-13),
+                    "{c}: {yc} {exact}"
+                );
+            }
+        }
+        // dot_rows: each row's dot with x (one block of 11), times its scale.
+        let x: [f32; C] = core::array::from_fn(|i| (standard_normal(6, 1, i as u64) * 0.7) as f32);
+        let mut out = [0.0f32; 9];
+        t.dot_rows(4, &x, &mut out);
+        let mut m = [0i32; 32];
+        let exp = crate::fixed::quantise(&x, &mut m).unwrap();
+        for (j, &o) in out.iter().enumerate() {
+            let acc: i64 = (0..C).map(|c| (m[c] * q(4 + j, c) as i32) as i64).sum();
+            let want = crate::fixed::block_sum::<f32>(acc, exp) * scale(4 + j);
+            assert_eq!(o.to_bits(), want.to_bits(), "dot row {j}");
+        }
+        // A non-finite coefficient makes every output NaN (the filter's checks see it).
+        let mut y = [0.0f32; C];
+        t.axpy_rows(0, &[1.0, f32::INFINITY], &mut y);
+        assert!(y.iter().all(|v| v.is_nan()));
+    }
+
     #[test]
     fn axpy_rows_past_a_block_of_coefficients_keeps_the_row_order() {
         const R: usize = 70;

@@ -1,0 +1,488 @@
+//! The integer path's arithmetic (blob weight type `q15`, [`crate::blob::WeightType::Q15`]):
+//! the sums of products over a Q15 weight tensor run in integers.
+//!
+//! A Q15 tensor stores what an `i16` one stores — `W[r, c] = q[r, c]·scale_r`, `|q| ≤ 32767` —
+//! and the block kernels over it ([`crate::tensor::Tensor::axpy_rows`], `dot_rows`, the feature
+//! maps' projection) compute `Σ_j f_j·q[j, c]` without a float multiply or add per term:
+//!
+//! 1. a block of at most [`BLOCK`] float operands `f_j` (coefficients with their row's scale
+//!    folded in, or the elements of `x`) is quantised to mantissas with one shared power of
+//!    two ([`quantise`]): `e = exponent(max_j |f_j|)` (`|f_j| < 2^e`), `m_j = round(f_j·2^(15−e))`,
+//!    `|m_j| ≤ 32767`, so `f_j ≈ m_j·2^(e−15)` to half a unit of the block's largest;
+//! 2. `acc = Σ_j m_j·q[j, c]` in `i64`, each product exact in 32 bits (`|m_j·q| < 2^30`);
+//! 3. the block's sum is `(acc >> 5)·2^(e − 15 + 5)` ([`block_sum`]): at most 32 products
+//!    (`|acc| < 2^35`) shifted into 30 bits, converted once to the float type and scaled by a
+//!    power of two — one conversion per output and block, not one multiply-add per term.
+//!
+//! Every step is integer arithmetic or an exactly specified float operation (libm's `frexp`,
+//! `scalbn`, `round`; a conversion from `i32`), so host and device compute the same bits; the
+//! float paths' f32 rounding of every product and sum is gone, and what replaces it is the
+//! mantissa's 15 bits against the block's largest operand. On a core without a float unit
+//! (the Cortex-M0) a float multiply-add is two library calls of ~100 instructions each; here a
+//! term is a 16-bit load, a 32-bit multiply and a 64-bit add.
+
+use crate::Real;
+
+/// Operands a block takes: `32·(2^15 − 1)² < 2^35`, so [`BLOCK_SHIFT`] bits bring a block's
+/// sum into 30 bits.
+pub const BLOCK: usize = 32;
+
+/// The right shift of a block's `i64` sum before its conversion: `log2(BLOCK)`.
+pub const BLOCK_SHIFT: u32 = 5;
+
+/// Bits of a mantissa below its sign: `|m| < 2^15`.
+pub const MANTISSA_BITS: i32 = 15;
+
+/// The largest mantissa, `2^15 − 1` (a rounding to `2^15` is clamped to it).
+pub const MANTISSA_MAX: i32 = (1 << MANTISSA_BITS) - 1;
+
+/// Quantises `f` (at most [`BLOCK`] values) into `m[..f.len()]`: `f_j ≈ m_j·2^exp`, the
+/// returned `exp = exponent(max_j |f_j|) − 15`, `m_j = round(f_j·2^−exp)` clamped to
+/// ±[`MANTISSA_MAX`]. An all-zero block is all-zero mantissas with `exp = 0`. `None` when a
+/// value is not finite (the caller makes its outputs NaN, so the filter's finiteness checks
+/// see it).
+#[inline]
+pub fn quantise<S: Real>(f: &[S], m: &mut [i32]) -> Option<i32> {
+    let mut max = S::ZERO;
+    for &x in f {
+        if !x.is_finite() {
+            return None;
+        }
+        let a = x.abs();
+        if a > max {
+            max = a;
+        }
+    }
+    if max == S::ZERO {
+        m.iter_mut().take(f.len()).for_each(|mj| *mj = 0);
+        return Some(0);
+    }
+    let shift = MANTISSA_BITS - max.exponent();
+    for (mj, &x) in m.iter_mut().zip(f) {
+        *mj = x.to_mantissa(shift).clamp(-MANTISSA_MAX, MANTISSA_MAX);
+    }
+    Some(-shift)
+}
+
+/// A block's sum `acc·2^exp` as a float: `(acc >> 5)·2^(exp + 5)` (the shift floors; `acc`
+/// is at most [`BLOCK`] products of two mantissas, `|acc| < 2^35`).
+#[inline]
+pub fn block_sum<S: Real>(acc: i64, exp: i32) -> S {
+    S::from_mantissa((acc >> BLOCK_SHIFT) as i32, exp + BLOCK_SHIFT as i32)
+}
+
+/// Mantissas a quantised matrix of the filter keeps on the stack ([`Quantised`]): `p_ξa·p_fa`,
+/// `p_ξo·p_fa` and `p_o²` up to 512 (every model with p ≤ 22); a larger one takes the float
+/// products.
+pub const MATRIX_CAP: usize = 512;
+
+/// Stack bytes the integer path takes beyond the float path's during a step: one quantised
+/// operand ([`Quantised`], its mantissas and exponents) and its callers' blocks — measured
+/// +1,568 B on the nRF51 at p = 10 and +1,328 B on the stm32f405 at p = 20, rounded up.
+pub const EXTRA_STACK: usize = 2048;
+
+/// A matrix of floats as 16-bit mantissas with one exponent per row or per column, at most
+/// [`MATRIX_CAP`] elements and [`BLOCK`] rows or columns: the integer path's operand of a
+/// product of two activations (`C_ξ·B`, `A·C`, `C_ooᵀC_oo`), quantised once and used by every
+/// row of the other factor.
+pub struct Quantised {
+    m: [i16; MATRIX_CAP],
+    exps: [i32; BLOCK],
+    rows: usize,
+    cols: usize,
+}
+
+impl Quantised {
+    /// An empty matrix, to be filled in place ([`Quantised::fill_by_rows`],
+    /// [`Quantised::fill_by_columns`]): the value is a kilobyte, so it is never moved.
+    #[allow(clippy::new_without_default)]
+    pub const fn new() -> Self {
+        Quantised {
+            m: [0; MATRIX_CAP],
+            exps: [0; BLOCK],
+            rows: 0,
+            cols: 0,
+        }
+    }
+
+    /// `x` (`rows×cols`, row-major) quantised row by row ([`quantise`] on each row); false
+    /// (and an empty matrix) if it is too large (more than [`MATRIX_CAP`] elements, or more
+    /// than [`BLOCK`] rows or columns), shorter than its shape or not finite.
+    pub fn fill_by_rows<S: Real>(&mut self, x: &[S], rows: usize, cols: usize) -> bool {
+        let Some(x) = self.shape(x, rows, cols) else {
+            return false;
+        };
+        let mut m = [0i32; BLOCK];
+        for (r, row) in x.chunks_exact(cols.max(1)).enumerate() {
+            let Some(e) = quantise(row, &mut m) else {
+                self.rows = 0;
+                return false;
+            };
+            self.exps[r] = e;
+            for (t, &v) in self.m[r * cols..(r + 1) * cols].iter_mut().zip(&m) {
+                *t = v as i16;
+            }
+        }
+        true
+    }
+
+    /// `x` (`rows×cols`, row-major) quantised column by column (each column one block); false
+    /// as for [`Quantised::fill_by_rows`].
+    pub fn fill_by_columns<S: Real>(&mut self, x: &[S], rows: usize, cols: usize) -> bool {
+        let Some(x) = self.shape(x, rows, cols) else {
+            return false;
+        };
+        let mut column = [S::ZERO; BLOCK];
+        let mut m = [0i32; BLOCK];
+        for c in 0..cols {
+            for (t, row) in column.iter_mut().zip(x.chunks_exact(cols)) {
+                *t = row[c];
+            }
+            let Some(e) = quantise(&column[..rows], &mut m) else {
+                self.rows = 0;
+                return false;
+            };
+            self.exps[c] = e;
+            for (r, &v) in m[..rows].iter().enumerate() {
+                self.m[r * cols + c] = v as i16;
+            }
+        }
+        true
+    }
+
+    /// Sets the shape if it fits, and returns the `rows×cols` elements of `x`.
+    fn shape<'x, S>(&mut self, x: &'x [S], rows: usize, cols: usize) -> Option<&'x [S]> {
+        let n = rows.checked_mul(cols)?;
+        let fits = n <= MATRIX_CAP && rows <= BLOCK && cols <= BLOCK;
+        let x = x.get(..n).filter(|_| fits);
+        (self.rows, self.cols) = if x.is_some() { (rows, cols) } else { (0, 0) };
+        x
+    }
+
+    /// `out[j] = a·X[j, :]` for every row `j` of a row-quantised `X` whose rows are as long as
+    /// `a`: `a` one block, each dot summed in integers (`X` `rows×len(a)`, `out` `rows` long).
+    /// Non-finite `a` makes every output NaN.
+    pub fn dots_with_rows<S: Real>(&self, a: &[S], out: &mut [S]) {
+        let mut ma = [0i32; BLOCK];
+        let n = self.cols.min(a.len());
+        let Some(ea) = quantise(&a[..n], &mut ma) else {
+            out.iter_mut().for_each(|o| *o = S::ZERO);
+            return poison(out);
+        };
+        let rows = self.m[..self.rows * self.cols].chunks_exact(self.cols.max(1));
+        for ((o, row), &e) in out.iter_mut().zip(rows).zip(&self.exps) {
+            S::note_integer_products(n);
+            let mut acc = 0i64;
+            for (&x, &w) in ma[..n].iter().zip(row) {
+                acc += (x * w as i32) as i64;
+            }
+            *o = block_sum(acc, ea + e);
+        }
+    }
+
+    /// `out[c] = Σ_r a[r]·X[r, c]` for a column-quantised `X` (`len(a) = rows`): `a` one
+    /// block, each column's sum in integers. Non-finite `a` makes every output NaN.
+    pub fn combine_rows<S: Real>(&self, a: &[S], out: &mut [S]) {
+        let mut ma = [0i32; BLOCK];
+        let n = self.rows.min(a.len());
+        let Some(ea) = quantise(&a[..n], &mut ma) else {
+            out.iter_mut().for_each(|o| *o = S::ZERO);
+            return poison(out);
+        };
+        let cols = self.cols;
+        for (c, (o, &e)) in out.iter_mut().zip(&self.exps).take(cols).enumerate() {
+            S::note_integer_products(n);
+            let mut acc = 0i64;
+            for (r, &x) in ma[..n].iter().enumerate() {
+                acc += (x * self.m[r * cols + c] as i32) as i64;
+            }
+            *o = block_sum(acc, ea + e);
+        }
+    }
+
+    /// The lower triangle of `XᵀX` for a column-quantised `X` (`g[i·n + j]`, `j ≤ i`, `n` the
+    /// columns; the rest of `g` is left): each sum over the rows in integers.
+    pub fn gram_lower<S: Real>(&self, g: &mut [S]) {
+        let (rows, n) = (self.rows, self.cols);
+        for i in 0..n {
+            for j in 0..=i {
+                S::note_integer_products(rows);
+                let mut acc = 0i64;
+                for r in 0..rows {
+                    acc += (self.m[r * n + i] as i32 * self.m[r * n + j] as i32) as i64;
+                }
+                if let Some(gij) = g.get_mut(i * n + j) {
+                    *gij = block_sum(acc, self.exps[i] + self.exps[j]);
+                }
+            }
+        }
+    }
+}
+
+/// NaN, added to every output of a block whose operands were not finite.
+#[inline]
+pub(crate) fn poison<S: Real>(y: &mut [S]) {
+    let nan = S::from_f64(f64::NAN);
+    y.iter_mut().for_each(|v| *v += nan);
+}
+
+/// Bits of a phase: a turn is `2^24` ([`sin_cos_q15`]).
+pub const PHASE_BITS: u32 = 24;
+
+/// Entries of [`SIN_Q15`], a whole turn: `2^10`.
+const TABLE_BITS: u32 = 10;
+
+/// `round(32767·sin(2πi/1024))`, i = 0..1024 (test `the_table_is_the_rounded_sine`).
+#[rustfmt::skip]
+static SIN_Q15: [i16; 1 << TABLE_BITS] = [
+    0, 201, 402, 603, 804, 1005, 1206, 1407, 1608, 1809, 2009, 2210, 2410, 2611, 2811, 3012,
+    3212, 3412, 3612, 3811, 4011, 4210, 4410, 4609, 4808, 5007, 5205, 5404, 5602, 5800, 5998, 6195,
+    6393, 6590, 6786, 6983, 7179, 7375, 7571, 7767, 7962, 8157, 8351, 8545, 8739, 8933, 9126, 9319,
+    9512, 9704, 9896, 10087, 10278, 10469, 10659, 10849, 11039, 11228, 11417, 11605, 11793, 11980, 12167, 12353,
+    12539, 12725, 12910, 13094, 13279, 13462, 13645, 13828, 14010, 14191, 14372, 14553, 14732, 14912, 15090, 15269,
+    15446, 15623, 15800, 15976, 16151, 16325, 16499, 16673, 16846, 17018, 17189, 17360, 17530, 17700, 17869, 18037,
+    18204, 18371, 18537, 18703, 18868, 19032, 19195, 19357, 19519, 19680, 19841, 20000, 20159, 20317, 20475, 20631,
+    20787, 20942, 21096, 21250, 21403, 21554, 21705, 21856, 22005, 22154, 22301, 22448, 22594, 22739, 22884, 23027,
+    23170, 23311, 23452, 23592, 23731, 23870, 24007, 24143, 24279, 24413, 24547, 24680, 24811, 24942, 25072, 25201,
+    25329, 25456, 25582, 25708, 25832, 25955, 26077, 26198, 26319, 26438, 26556, 26674, 26790, 26905, 27019, 27133,
+    27245, 27356, 27466, 27575, 27683, 27790, 27896, 28001, 28105, 28208, 28310, 28411, 28510, 28609, 28706, 28803,
+    28898, 28992, 29085, 29177, 29268, 29358, 29447, 29534, 29621, 29706, 29791, 29874, 29956, 30037, 30117, 30195,
+    30273, 30349, 30424, 30498, 30571, 30643, 30714, 30783, 30852, 30919, 30985, 31050, 31113, 31176, 31237, 31297,
+    31356, 31414, 31470, 31526, 31580, 31633, 31685, 31736, 31785, 31833, 31880, 31926, 31971, 32014, 32057, 32098,
+    32137, 32176, 32213, 32250, 32285, 32318, 32351, 32382, 32412, 32441, 32469, 32495, 32521, 32545, 32567, 32589,
+    32609, 32628, 32646, 32663, 32678, 32692, 32705, 32717, 32728, 32737, 32745, 32752, 32757, 32761, 32765, 32766,
+    32767, 32766, 32765, 32761, 32757, 32752, 32745, 32737, 32728, 32717, 32705, 32692, 32678, 32663, 32646, 32628,
+    32609, 32589, 32567, 32545, 32521, 32495, 32469, 32441, 32412, 32382, 32351, 32318, 32285, 32250, 32213, 32176,
+    32137, 32098, 32057, 32014, 31971, 31926, 31880, 31833, 31785, 31736, 31685, 31633, 31580, 31526, 31470, 31414,
+    31356, 31297, 31237, 31176, 31113, 31050, 30985, 30919, 30852, 30783, 30714, 30643, 30571, 30498, 30424, 30349,
+    30273, 30195, 30117, 30037, 29956, 29874, 29791, 29706, 29621, 29534, 29447, 29358, 29268, 29177, 29085, 28992,
+    28898, 28803, 28706, 28609, 28510, 28411, 28310, 28208, 28105, 28001, 27896, 27790, 27683, 27575, 27466, 27356,
+    27245, 27133, 27019, 26905, 26790, 26674, 26556, 26438, 26319, 26198, 26077, 25955, 25832, 25708, 25582, 25456,
+    25329, 25201, 25072, 24942, 24811, 24680, 24547, 24413, 24279, 24143, 24007, 23870, 23731, 23592, 23452, 23311,
+    23170, 23027, 22884, 22739, 22594, 22448, 22301, 22154, 22005, 21856, 21705, 21554, 21403, 21250, 21096, 20942,
+    20787, 20631, 20475, 20317, 20159, 20000, 19841, 19680, 19519, 19357, 19195, 19032, 18868, 18703, 18537, 18371,
+    18204, 18037, 17869, 17700, 17530, 17360, 17189, 17018, 16846, 16673, 16499, 16325, 16151, 15976, 15800, 15623,
+    15446, 15269, 15090, 14912, 14732, 14553, 14372, 14191, 14010, 13828, 13645, 13462, 13279, 13094, 12910, 12725,
+    12539, 12353, 12167, 11980, 11793, 11605, 11417, 11228, 11039, 10849, 10659, 10469, 10278, 10087, 9896, 9704,
+    9512, 9319, 9126, 8933, 8739, 8545, 8351, 8157, 7962, 7767, 7571, 7375, 7179, 6983, 6786, 6590,
+    6393, 6195, 5998, 5800, 5602, 5404, 5205, 5007, 4808, 4609, 4410, 4210, 4011, 3811, 3612, 3412,
+    3212, 3012, 2811, 2611, 2410, 2210, 2009, 1809, 1608, 1407, 1206, 1005, 804, 603, 402, 201,
+    0, -201, -402, -603, -804, -1005, -1206, -1407, -1608, -1809, -2009, -2210, -2410, -2611, -2811, -3012,
+    -3212, -3412, -3612, -3811, -4011, -4210, -4410, -4609, -4808, -5007, -5205, -5404, -5602, -5800, -5998, -6195,
+    -6393, -6590, -6786, -6983, -7179, -7375, -7571, -7767, -7962, -8157, -8351, -8545, -8739, -8933, -9126, -9319,
+    -9512, -9704, -9896, -10087, -10278, -10469, -10659, -10849, -11039, -11228, -11417, -11605, -11793, -11980, -12167, -12353,
+    -12539, -12725, -12910, -13094, -13279, -13462, -13645, -13828, -14010, -14191, -14372, -14553, -14732, -14912, -15090, -15269,
+    -15446, -15623, -15800, -15976, -16151, -16325, -16499, -16673, -16846, -17018, -17189, -17360, -17530, -17700, -17869, -18037,
+    -18204, -18371, -18537, -18703, -18868, -19032, -19195, -19357, -19519, -19680, -19841, -20000, -20159, -20317, -20475, -20631,
+    -20787, -20942, -21096, -21250, -21403, -21554, -21705, -21856, -22005, -22154, -22301, -22448, -22594, -22739, -22884, -23027,
+    -23170, -23311, -23452, -23592, -23731, -23870, -24007, -24143, -24279, -24413, -24547, -24680, -24811, -24942, -25072, -25201,
+    -25329, -25456, -25582, -25708, -25832, -25955, -26077, -26198, -26319, -26438, -26556, -26674, -26790, -26905, -27019, -27133,
+    -27245, -27356, -27466, -27575, -27683, -27790, -27896, -28001, -28105, -28208, -28310, -28411, -28510, -28609, -28706, -28803,
+    -28898, -28992, -29085, -29177, -29268, -29358, -29447, -29534, -29621, -29706, -29791, -29874, -29956, -30037, -30117, -30195,
+    -30273, -30349, -30424, -30498, -30571, -30643, -30714, -30783, -30852, -30919, -30985, -31050, -31113, -31176, -31237, -31297,
+    -31356, -31414, -31470, -31526, -31580, -31633, -31685, -31736, -31785, -31833, -31880, -31926, -31971, -32014, -32057, -32098,
+    -32137, -32176, -32213, -32250, -32285, -32318, -32351, -32382, -32412, -32441, -32469, -32495, -32521, -32545, -32567, -32589,
+    -32609, -32628, -32646, -32663, -32678, -32692, -32705, -32717, -32728, -32737, -32745, -32752, -32757, -32761, -32765, -32766,
+    -32767, -32766, -32765, -32761, -32757, -32752, -32745, -32737, -32728, -32717, -32705, -32692, -32678, -32663, -32646, -32628,
+    -32609, -32589, -32567, -32545, -32521, -32495, -32469, -32441, -32412, -32382, -32351, -32318, -32285, -32250, -32213, -32176,
+    -32137, -32098, -32057, -32014, -31971, -31926, -31880, -31833, -31785, -31736, -31685, -31633, -31580, -31526, -31470, -31414,
+    -31356, -31297, -31237, -31176, -31113, -31050, -30985, -30919, -30852, -30783, -30714, -30643, -30571, -30498, -30424, -30349,
+    -30273, -30195, -30117, -30037, -29956, -29874, -29791, -29706, -29621, -29534, -29447, -29358, -29268, -29177, -29085, -28992,
+    -28898, -28803, -28706, -28609, -28510, -28411, -28310, -28208, -28105, -28001, -27896, -27790, -27683, -27575, -27466, -27356,
+    -27245, -27133, -27019, -26905, -26790, -26674, -26556, -26438, -26319, -26198, -26077, -25955, -25832, -25708, -25582, -25456,
+    -25329, -25201, -25072, -24942, -24811, -24680, -24547, -24413, -24279, -24143, -24007, -23870, -23731, -23592, -23452, -23311,
+    -23170, -23027, -22884, -22739, -22594, -22448, -22301, -22154, -22005, -21856, -21705, -21554, -21403, -21250, -21096, -20942,
+    -20787, -20631, -20475, -20317, -20159, -20000, -19841, -19680, -19519, -19357, -19195, -19032, -18868, -18703, -18537, -18371,
+    -18204, -18037, -17869, -17700, -17530, -17360, -17189, -17018, -16846, -16673, -16499, -16325, -16151, -15976, -15800, -15623,
+    -15446, -15269, -15090, -14912, -14732, -14553, -14372, -14191, -14010, -13828, -13645, -13462, -13279, -13094, -12910, -12725,
+    -12539, -12353, -12167, -11980, -11793, -11605, -11417, -11228, -11039, -10849, -10659, -10469, -10278, -10087, -9896, -9704,
+    -9512, -9319, -9126, -8933, -8739, -8545, -8351, -8157, -7962, -7767, -7571, -7375, -7179, -6983, -6786, -6590,
+    -6393, -6195, -5998, -5800, -5602, -5404, -5205, -5007, -4808, -4609, -4410, -4210, -4011, -3811, -3612, -3412,
+    -3212, -3012, -2811, -2611, -2410, -2210, -2009, -1809, -1608, -1407, -1206, -1005, -804, -603, -402, -201,
+];
+
+/// Largest |u| [`sin_cos_q15`] reduces in integers: `u·2^24/2π` stays below `2^31`.
+pub const SIN_COS_Q15_REDUCED_MAX: f32 = 512.0;
+
+/// `(sin u, cos u)` as Q15 integers (`32767·sin u` to within 1.1 units), for the integer
+/// path's feature maps: `u` to 21 fractional bits, the phase `⌊u·2^24/2π⌋` from it in integers
+/// modulo a turn (`2^24`), then the
+/// table `SIN_Q15` at its top 10 bits, interpolated linearly over the other 14 and rounded
+/// (the line's error at most `(2π/1024)²/8·32767 = 0.15` units, the table's and the
+/// interpolation's roundings half a unit each). `|u| > 512` takes the float pair, times 32767,
+/// rounded; a non-finite `u` is `None`.
+#[inline]
+pub fn sin_cos_q15<S: Real>(u: S) -> Option<(i32, i32)> {
+    if !u.is_finite() {
+        return None;
+    }
+    if u.abs() > S::from_f32(SIN_COS_Q15_REDUCED_MAX) {
+        let (s, c) = u.sin_cos();
+        let unit = S::from_f64(32767.0);
+        return Some(((s * unit).to_mantissa(0), (c * unit).to_mantissa(0)));
+    }
+    // u in units of 2^−21 (|u| ≤ 2^9: within 2^30), then the phase in units of 2^−24 turns,
+    // u·2^24/2π = U·(4/π), in integers: C = round(2^30·4/π), U·C < 2^61.
+    const C: i64 = 1_367_130_551;
+    S::note_integer_sin_cos();
+    let fixed_u = u.to_mantissa(21) as i64;
+    let phase = ((fixed_u * C) >> 30) as u32;
+    let at = |phase: u32| {
+        let phase = phase & ((1 << PHASE_BITS) - 1);
+        let frac_bits = PHASE_BITS - TABLE_BITS;
+        let i = (phase >> frac_bits) as usize;
+        let frac = (phase & ((1 << frac_bits) - 1)) as i32;
+        let y0 = SIN_Q15[i] as i32;
+        let y1 = SIN_Q15[(i + 1) & ((1 << TABLE_BITS) - 1)] as i32;
+        // y0 + (y1 − y0)·frac/2^14, rounded (|y1 − y0| ≤ 202, so the product fits 22 bits)
+        y0 + (((y1 - y0) * frac + (1 << (frac_bits - 1))) >> frac_bits)
+    };
+    Some((at(phase), at(phase.wrapping_add(1 << (PHASE_BITS - 2)))))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::standard_normal;
+
+    /// A block's mantissas reproduce every value to half a unit of `2^exp`, use the full
+    /// 15 bits for the largest, and the sum of a block is the exact integer sum, shifted.
+    #[test]
+    fn quantised_blocks_are_within_half_a_unit_and_sums_are_exact() {
+        for k in 0..2_000u64 {
+            let n = 1 + (k % BLOCK as u64) as usize;
+            let scale = [1e-30, 1e-6, 1.0, 3e4, 1e30][(k % 5) as usize];
+            let f: [f32; BLOCK] =
+                core::array::from_fn(|i| (standard_normal(3, k, i as u64) * scale) as f32);
+            let f = &f[..n];
+            let mut m = [0i32; BLOCK];
+            let exp = quantise(f, &mut m).unwrap();
+            let unit = libm::scalbn(1.0, exp);
+            let max = f.iter().fold(0.0f32, |a, x| a.max(x.abs()));
+            for (&x, &mj) in f.iter().zip(&m) {
+                assert!(mj.abs() <= MANTISSA_MAX);
+                let err = (x as f64 - mj as f64 * unit).abs();
+                assert!(err <= 0.5 * unit * (1.0 + 1e-12), "{x:e} {mj} {unit:e}");
+            }
+            let top = m[..n].iter().map(|x| x.abs()).max().unwrap();
+            assert!(
+                top >= 1 << 14,
+                "the largest uses the top bit: {top} of {max:e}"
+            );
+        }
+        // Zeros, and a value that is not finite.
+        let mut m = [7i32; 4];
+        assert_eq!(quantise(&[0.0f32; 4], &mut m), Some(0));
+        assert_eq!(m, [0; 4]);
+        assert_eq!(quantise(&[1.0f32, f32::NAN], &mut m), None);
+        assert_eq!(quantise(&[1.0f64, f64::INFINITY], &mut m), None);
+        // The sum: (acc >> 5)·2^(exp + 5), exactly when acc's low bits are zero.
+        assert_eq!(block_sum::<f32>(3 << 5, -3), 12.0);
+        assert_eq!(block_sum::<f64>(-(5 << 5), 2), -640.0);
+        assert_eq!(block_sum::<f32>(31, 0), 0.0);
+        assert_eq!(block_sum::<f32>(-1, 0), -32.0);
+        let most = BLOCK as i64 * (MANTISSA_MAX as i64).pow(2);
+        assert_eq!(block_sum::<f64>(most, 0), ((most >> 5) << 5) as f64);
+    }
+
+    /// The table is `round(32767·sin(2πi/1024))` by libm.
+    #[test]
+    fn the_table_is_the_rounded_sine() {
+        for (i, &v) in SIN_Q15.iter().enumerate() {
+            let x = 32767.0 * libm::sin(2.0 * core::f64::consts::PI * i as f64 / 1024.0);
+            assert_eq!(v as f64, libm::round(x), "entry {i}");
+        }
+    }
+
+    /// The Q15 pair is within 1.1 units of `32767·(sin u, cos u)` (the table's and the
+    /// interpolation's roundings, the line's 0.15) over every |u| it reduces itself, within a
+    /// unit beyond, and refuses what is not finite.
+    #[test]
+    fn the_q15_pair_is_within_a_unit_of_the_sine() {
+        let mut worst = 0.0f64;
+        for k in 0..200_000u64 {
+            let scale = [0.01, 1.0, 10.0, 100.0, 170.0][(k % 5) as usize];
+            let u = (standard_normal(21, 0, k) * scale) as f32;
+            let (s, c) = sin_cos_q15(u).unwrap();
+            let (s64, c64) = libm::sincos(u as f64);
+            worst = worst
+                .max((s as f64 - 32767.0 * s64).abs())
+                .max((c as f64 - 32767.0 * c64).abs());
+        }
+        assert!(worst <= 1.1, "worst {worst} units");
+        for u in [600.0f32, -1e4, 3e7] {
+            let (s, c) = sin_cos_q15(u).unwrap();
+            let (s64, c64) = libm::sincos(u as f64);
+            assert!((s as f64 - 32767.0 * s64).abs() <= 1.0, "{u}");
+            assert!((c as f64 - 32767.0 * c64).abs() <= 1.0, "{u}");
+        }
+        assert_eq!(sin_cos_q15(0.0f32), Some((0, 32767)));
+        assert_eq!(sin_cos_q15(f32::NAN), None);
+        assert_eq!(sin_cos_q15(f64::INFINITY), None);
+    }
+
+    /// The quantised matrices' products (`C_ξ·B`, `A·C`, `CᵀC`, `Cᵀf`) are within 2^−13 of the
+    /// f64 products relative to the sum of the terms' magnitudes; shapes past the capacity are
+    /// refused (the float products run instead).
+    #[test]
+    fn quantised_products_are_close_to_f64_and_the_capacity_holds() {
+        const N: usize = 12;
+        const K: usize = 9;
+        let x: [f32; N * K] = core::array::from_fn(|i| {
+            let e = [1e-3, 1.0, 30.0][i % 3];
+            (standard_normal(5, 5, i as u64) * e) as f32
+        });
+        let a: [f32; K] = core::array::from_fn(|i| standard_normal(5, 6, i as u64) as f32);
+        let b: [f32; N] = core::array::from_fn(|i| standard_normal(5, 7, i as u64) as f32);
+        let close = |got: f32, terms: &mut dyn Iterator<Item = f64>| {
+            let (exact, size) = terms.fold((0.0, 0.0), |(s, m), t| (s + t, m + t.abs()));
+            assert!(
+                (got as f64 - exact).abs() <= size * 2f64.powi(-13),
+                "{got} {exact}"
+            );
+        };
+        let mut q = Quantised::new();
+        assert!(q.fill_by_rows(&x, N, K));
+        let mut out = [0.0f32; N];
+        q.dots_with_rows(&a, &mut out);
+        for (j, &o) in out.iter().enumerate() {
+            close(o, &mut (0..K).map(|e| a[e] as f64 * x[j * K + e] as f64));
+        }
+        assert!(q.fill_by_columns(&x, N, K));
+        let mut out = [0.0f32; K];
+        q.combine_rows(&b, &mut out);
+        for (c, &o) in out.iter().enumerate() {
+            close(o, &mut (0..N).map(|r| b[r] as f64 * x[r * K + c] as f64));
+        }
+        let mut g = [0.0f32; K * K];
+        q.gram_lower(&mut g);
+        for i in 0..K {
+            for j in 0..=i {
+                close(
+                    g[i * K + j],
+                    &mut (0..N).map(|r| x[r * K + i] as f64 * x[r * K + j] as f64),
+                );
+            }
+        }
+        // Past the capacity, too long a block, too short a slice, a non-finite element.
+        let big = [0.5f32; MATRIX_CAP + 1];
+        assert!(!q.fill_by_rows(&big, 1, MATRIX_CAP + 1));
+        assert!(!q.fill_by_columns(&big, BLOCK + 1, 2));
+        assert!(!q.fill_by_rows(&x[..10], N, K));
+        let mut bad = x;
+        bad[7] = f32::NAN;
+        assert!(!q.fill_by_rows(&bad, N, K) && !q.fill_by_columns(&bad, N, K));
+    }
+
+    /// f32 and f64 quantise a value both represent to the same mantissas.
+    #[test]
+    fn both_precisions_quantise_alike() {
+        for k in 0..500u64 {
+            let f: [f32; 8] = core::array::from_fn(|i| standard_normal(9, k, i as u64) as f32);
+            let f64s = f.map(|x| x as f64);
+            let (mut a, mut b) = ([0i32; 8], [0i32; 8]);
+            assert_eq!(quantise(&f, &mut a), quantise(&f64s, &mut b));
+            assert_eq!(a, b);
+        }
+    }
+}
