@@ -35,6 +35,10 @@ pub struct Board {
     pub part: &'static str,
     /// The `budget` profile calibrated on it.
     pub profile: &'static str,
+    /// Flash the firmware's code takes on it besides the blob, with margin: measured 124.4 KB
+    /// (stm32f405), 107.1 KB (cortex-m7) and 110.3 KB (nrf51) since the integer path
+    /// (`docs/DEVICE.md`).
+    pub code_reserve: usize,
 }
 
 /// The boards (their memory maps are `cortex-m/boards/<name>.x`).
@@ -48,6 +52,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 128 * 1024,
         part: "STM32F405, Cortex-M4F (single-precision FPU) at 168 MHz",
         profile: "cortex-m4f",
+        code_reserve: 126 * 1024,
     },
     Board {
         name: "cortex-m7",
@@ -58,6 +63,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 4096 * 1024,
         part: "MPS2 AN500, Cortex-M7 (double-precision FPU) at 25 MHz",
         profile: "cortex-m7",
+        code_reserve: 110 * 1024,
     },
     Board {
         name: "nrf51",
@@ -68,6 +74,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 16 * 1024,
         part: "nRF51822, Cortex-M0 without FPU (soft float) at 16 MHz",
         profile: "cortex-m0plus",
+        code_reserve: 112 * 1024,
     },
 ];
 
@@ -90,26 +97,28 @@ pub fn board(name: &str) -> Result<Board> {
 /// 6.4–7.9 KB on every board for p = 5 and 10 (`docs/DEVICE.md`); the least of them.
 pub const STACK_BASE: usize = 6400;
 
-/// Flash the firmware's code takes besides the blob: measured up to ~92 KB (cortex-m7), ~106 KB
-/// (stm32f405) and ~93 KB (nrf51) since the column-block kernels (`docs/DEVICE.md`: the sweep
-/// gives the exact range), with margin.
-pub const CODE_RESERVE: usize = 108 * 1024;
+/// Stack the integer path adds to a step of a q15 model (`pscm_core::fixed::EXTRA_STACK`).
+pub const INTEGER_PATH_STACK: usize = pscm_core::fixed::EXTRA_STACK;
 
 /// RAM the firmware needs for `model` at least: the state and its scratch in f32 on the
-/// stack, plus [`STACK_BASE`]. (More is caught at run time: a stack that leaves RAM faults,
-/// and the firmware reports the fault.)
+/// stack, plus [`STACK_BASE`], plus [`INTEGER_PATH_STACK`] for a q15 model. (More is caught
+/// at run time: a stack that leaves RAM faults, and the firmware reports the fault.)
 pub fn ram_needed(model: &pscm_core::ModelRef<'_>) -> usize {
     let d = model.dims();
-    4 * (d.max_vector() + d.step_scratch()) + STACK_BASE
+    let integer = matches!(model.parts().w_ex.storage, pscm_core::Storage::Q15 { .. });
+    4 * (d.max_vector() + d.step_scratch())
+        + STACK_BASE
+        + if integer { INTEGER_PATH_STACK } else { 0 }
 }
 
 /// Refuses a blob that cannot fit the board, with both numbers, before anything is built.
 pub fn check_fits(board: &Board, blob_bytes: &[u8]) -> Result<()> {
     let model = blob::load(blob_bytes).context("the blob does not load")?;
-    let flash = blob_bytes.len() + CODE_RESERVE;
+    let reserve = board.code_reserve;
+    let flash = blob_bytes.len() + reserve;
     if flash > board.flash_bytes {
         bail!(
-            "the blob has {} bytes, with the firmware's code ({CODE_RESERVE} reserved) {flash}; the {} has {} bytes of flash: it does not fit (a smaller D, i8 weights or regenerated frequencies shrink it)",
+            "the blob has {} bytes, with the firmware's code ({reserve} reserved) {flash}; the {} has {} bytes of flash: it does not fit (a smaller D, i8 weights or regenerated frequencies shrink it)",
             blob_bytes.len(),
             board.name,
             board.flash_bytes
@@ -118,7 +127,7 @@ pub fn check_fits(board: &Board, blob_bytes: &[u8]) -> Result<()> {
     let ram = ram_needed(&model);
     if ram > board.ram_bytes {
         bail!(
-            "the model needs {ram} bytes of RAM (state and step scratch in f32 plus {STACK_BASE} of stack), the {} has {}: it does not fit (a smaller p or D does)",
+            "the model needs {ram} bytes of RAM (state and step scratch in f32 plus {STACK_BASE} of stack, and {INTEGER_PATH_STACK} for a q15 model's integer path), the {} has {}: it does not fit (a smaller p or D does)",
             board.name,
             board.ram_bytes
         );
@@ -561,8 +570,17 @@ pub fn run(tools: &Toolchain, board: &Board, elf: &Path, timeout: Duration) -> R
             .rev()
             .find(|l| l.starts_with("err"))
             .unwrap_or("");
+        // A stack that leaves RAM faults in the fault handler's own push: the core locks up.
+        let lockup = if err.contains("Lockup") {
+            format!(
+                "; the core locked up in a fault, as a stack that leaves the {}'s {} bytes of RAM does: the model does not fit its RAM (a smaller p or D does)",
+                board.name, board.ram_bytes
+            )
+        } else {
+            String::new()
+        };
         bail!(
-            "the firmware exited with {status} under QEMU {}{}{}",
+            "the firmware exited with {status} under QEMU {}{lockup}{}{}",
             board.machine,
             if last.is_empty() {
                 String::new()

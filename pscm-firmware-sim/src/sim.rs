@@ -28,6 +28,7 @@ pub fn tolerances(weights: blob::WeightType) -> (f64, f64) {
     match weights {
         blob::WeightType::F32 => (1e-3, 1e-4),
         blob::WeightType::I16 => (1e-2, 1e-2),
+        blob::WeightType::Q15 => (2e-2, 2e-2),
         blob::WeightType::I8 => (5e-2, 1e-1),
     }
 }

@@ -4,6 +4,7 @@
 use super::{outln, read};
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use pscm_firmware_sim::counted::OpCounts;
 use pscm_firmware_sim::profiles::{self, Profile};
 use pscm_firmware_sim::sim;
 use std::io::Write;
@@ -86,46 +87,22 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         budget.ram
     )?;
     outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>8}{:>14}",
         "per",
         "mul-add",
         "add",
         "div",
         "sqrt",
         "sin/cos",
-        "regen. freq"
+        "regen. freq",
+        "int mul-add",
+        "conv",
+        "int sin/cos"
     )?;
-    outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
-        "step",
-        s.mac(),
-        s.add,
-        s.div,
-        s.sqrt,
-        s.trig,
-        budget.normals_step
-    )?;
-    outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
-        "forecast",
-        f.mac(),
-        f.add,
-        f.div,
-        f.sqrt,
-        f.trig,
-        budget.normals_forecast
-    )?;
+    ops_row("step", s, budget.normals_step)?;
+    ops_row("forecast", f, budget.normals_forecast)?;
     if let Some(a) = &budget.act {
-        outln!(
-            "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}",
-            "act",
-            a.mac(),
-            a.add,
-            a.div,
-            a.sqrt,
-            a.trig,
-            0
-        )?;
+        ops_row("act", a, 0)?;
     }
     let act = if budget.act.is_some() {
         " and one act"
@@ -164,4 +141,21 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// One row of `budget`'s table of operations.
+fn ops_row(name: &str, o: &OpCounts, normals: u64) -> std::io::Result<()> {
+    outln!(
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>8}{:>14}",
+        name,
+        o.mac(),
+        o.add,
+        o.div,
+        o.sqrt,
+        o.trig,
+        normals,
+        o.imac,
+        o.conv,
+        o.itrig
+    )
 }

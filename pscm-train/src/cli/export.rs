@@ -23,6 +23,9 @@ pub enum WeightArg {
     I16,
     /// 8-bit integers, one f32 scale per row.
     I8,
+    /// i16's bytes, run by the integer path: the device sums the products over the weights
+    /// in integers (no float multiply-add per term; for cores without a float unit).
+    Q15,
 }
 
 impl WeightArg {
@@ -32,6 +35,7 @@ impl WeightArg {
             WeightArg::F32 => WeightType::F32,
             WeightArg::I16 => WeightType::I16,
             WeightArg::I8 => WeightType::I8,
+            WeightArg::Q15 => WeightType::Q15,
         }
     }
 }
@@ -43,7 +47,8 @@ pub struct ExportArgs {
     /// `policy.json` goes into the blob's policy section).
     #[arg(long)]
     model: PathBuf,
-    /// Weight storage: f32, or i16/i8 with a symmetric per-row scale.
+    /// Weight storage: f32, or i16/i8 with a symmetric per-row scale, or q15 (i16's bytes,
+    /// summed in integers on the device).
     #[arg(long, value_enum, default_value_t = WeightArg::F32)]
     weights: WeightArg,
     /// Leave the random frequencies out: the device regenerates them from the seed.

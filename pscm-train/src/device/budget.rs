@@ -28,7 +28,7 @@ pub struct Budget {
     pub normals_step: u64,
     /// Frequencies regenerated per forecast.
     pub normals_forecast: u64,
-    /// The blob's weight type, which prices its multiplications (`f32`, `i16`, `i8`).
+    /// The blob's weight type, which prices its multiplications (`f32`, `i16`, `q15`, `i8`).
     #[serde(serialize_with = "weight_name")]
     pub weights: WeightType,
 }
@@ -37,6 +37,7 @@ fn weight_name<S: serde::Serializer>(w: &WeightType, s: S) -> Result<S::Ok, S::E
     s.serialize_str(match w {
         WeightType::F32 => "f32",
         WeightType::I16 => "i16",
+        WeightType::Q15 => "q15",
         WeightType::I8 => "i8",
     })
 }

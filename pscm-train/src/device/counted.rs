@@ -24,6 +24,13 @@ pub struct OpCounts {
     pub trig: u64,
     /// Comparisons.
     pub cmp: u64,
+    /// Integer multiply-adds (the integer path's sums over q15 weights).
+    pub imac: u64,
+    /// Conversions between a float and an integer mantissa (the integer path's quantisation
+    /// of its operands, one per value, and of each block's sum back to float).
+    pub conv: u64,
+    /// Sine–cosine pairs computed in integers (the integer path's table and interpolation).
+    pub itrig: u64,
 }
 
 impl OpCounts {
@@ -41,12 +48,15 @@ impl OpCounts {
             sqrt: self.sqrt - before.sqrt,
             trig: self.trig - before.trig,
             cmp: self.cmp - before.cmp,
+            imac: self.imac - before.imac,
+            conv: self.conv - before.conv,
+            itrig: self.itrig - before.itrig,
         }
     }
 }
 
 thread_local! {
-    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0 }) };
+    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0, imac: 0, conv: 0, itrig: 0 }) };
 }
 
 /// Increments one counter (the operator impls call it, hence the module-level allow).
@@ -146,5 +156,23 @@ impl Real for Counted {
     }
     fn is_finite(self) -> bool {
         self.0.is_finite()
+    }
+    fn exponent(self) -> i32 {
+        bump(|c| c.conv += 1);
+        Real::exponent(self.0)
+    }
+    fn to_mantissa(self, shift: i32) -> i32 {
+        bump(|c| c.conv += 1);
+        self.0.to_mantissa(shift)
+    }
+    fn from_mantissa(m: i32, exp: i32) -> Self {
+        bump(|c| c.conv += 1);
+        Counted(f32::from_mantissa(m, exp))
+    }
+    fn note_integer_products(n: usize) {
+        bump(|c| c.imac += n as u64);
+    }
+    fn note_integer_sin_cos() {
+        bump(|c| c.itrig += 1);
     }
 }

@@ -1,5 +1,5 @@
-//! Export to the device blob (`pscm_core::blob`): weights as f32, or i16/i8 with a symmetric
-//! per-row scale (`scale_r = max_c |W[r, c]| / q_max`, `q = round(W/scale_r)`), frequencies
+//! Export to the device blob (`pscm_core::blob`): weights as f32, or i16/i8 (and q15, the
+//! bytes of i16 run by the device's integer path) with a symmetric per-row scale (`scale_r = max_c |W[r, c]| / q_max`, `q = round(W/scale_r)`), frequencies
 //! stored as f32 or regenerated on the device from the seed.
 
 use crate::control::agent::{AgentEnvironment, DevicePolicy};
@@ -51,7 +51,7 @@ fn quantise(w: &[f64], cols: usize, kind: WeightType) -> Quantised {
                 scales: Vec::new(),
             };
         }
-        WeightType::I16 => i16::MAX as f64,
+        WeightType::I16 | WeightType::Q15 => i16::MAX as f64,
         WeightType::I8 => i8::MAX as f64,
     };
     let mut data = Vec::with_capacity(w.len() * kind.bytes());
@@ -67,11 +67,32 @@ fn quantise(w: &[f64], cols: usize, kind: WeightType) -> Quantised {
         for &x in row {
             let q = (x / scale as f64).round().clamp(-q_max, q_max);
             match kind {
-                WeightType::I16 => data.extend_from_slice(&(q as i16).to_le_bytes()),
+                WeightType::I16 | WeightType::Q15 => {
+                    data.extend_from_slice(&(q as i16).to_le_bytes())
+                }
                 _ => data.push(q as i8 as u8),
             }
         }
     }
+    Quantised { data, scales }
+}
+
+/// Quantises a row-major matrix to i16 with one scale for every row (`max |W| / 32767`, each
+/// row's scale field holding it): a q15 feature map's projection.
+fn quantise_uniform(w: &[f64], cols: usize) -> Quantised {
+    let amax = w.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let scale = if amax > 0.0 {
+        (amax / i16::MAX as f64) as f32
+    } else {
+        1.0
+    };
+    let q_max = i16::MAX as f64;
+    let data = w
+        .iter()
+        .flat_map(|&x| ((x / scale as f64).round().clamp(-q_max, q_max) as i16).to_le_bytes())
+        .collect();
+    let rows = w.len() / cols.max(1);
+    let scales = (0..rows).flat_map(|_| scale.to_le_bytes()).collect();
     Quantised { data, scales }
 }
 
@@ -100,7 +121,12 @@ fn map_bytes(m: &FeatureMap, kind: WeightType, regenerate: bool) -> MapBytes {
         } else {
             f32_bytes(&m.freqs)
         },
-        proj: quantise(&m.proj, m.out_dim, kind),
+        proj: match kind {
+            // The integer path multiplies a projection's integers by Q15 sines and cosines
+            // directly: one scale for every row.
+            WeightType::Q15 => quantise_uniform(&m.proj, m.out_dim),
+            _ => quantise(&m.proj, m.out_dim, kind),
+        },
     }
 }
 
@@ -327,7 +353,7 @@ pub struct Footprint {
     /// Stack the core adds during a step or forecast (standardised input and one P-vector;
     /// a recursive linear path's rollout adds its regressor, the regressor in its form,
     /// one-step output and history range, five input-bound vectors, beside the map's
-    /// standardised input).
+    /// standardised input; a q15 model's integer path adds `pscm_core::fixed::EXTRA_STACK`).
     pub stack: usize,
 }
 
@@ -357,6 +383,7 @@ impl Footprint {
             Some(_) => 5,
             None => 0,
         };
+        let integer = matches!(model.parts().w_ex.storage, pscm_core::Storage::Q15 { .. });
         Footprint {
             flash: blob_len,
             state: 4 * d.p,
@@ -364,7 +391,12 @@ impl Footprint {
             state_struct: 4
                 * (p_cap + d.step_scratch() + pscm_core::linear::model_history_len(model))
                 + std::mem::size_of::<usize>(),
-            stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT * (1 + rollout) + p_cap),
+            stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT * (1 + rollout) + p_cap)
+                + if integer {
+                    pscm_core::fixed::EXTRA_STACK
+                } else {
+                    0
+                },
         }
     }
 }

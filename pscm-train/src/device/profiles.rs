@@ -17,7 +17,12 @@
 //! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
 //! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
 //! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
-//! forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
+//! forecast. The integer path (q15 blobs; fitted 2026-12-22 over 24 runs of
+//! `WEIGHTS=q15 scripts/qemu-sweep`, the other costs held) adds an integer multiply-add with its
+//! loads (`imac`: 8.1 / 7.6 / 28.2 instructions on the M4F / M7 / M0), a conversion between a
+//! float and a mantissa (`conv`: 68.2 / 70.8 / 83.7, with the block's search for its largest
+//! value) and an integer sine–cosine pair (`itrig`: 139.0 / 154.3 / 249.4), within −10…+10 %
+//! of every step and forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
 //! Xtensa LX7 has a single-precision FPU with pipelined add/mul/madd but no divide or square
@@ -51,6 +56,18 @@ pub struct Profile {
     /// Cycles per multiplication in a model of i8 weights; `mul` when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mul_i8: Option<f64>,
+    /// Cycles per integer multiply-add of the integer path (a q15 model's sums over its
+    /// weights, with their loads); `mul` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imac: Option<f64>,
+    /// Cycles per conversion between a float and an integer mantissa (the integer path's
+    /// quantisation and its block sums' conversion back); `mul` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conv: Option<f64>,
+    /// Cycles per sine–cosine pair of the integer path (its table and interpolation);
+    /// `trig` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub itrig: Option<f64>,
     /// Cycles per division.
     pub div: f64,
     /// Cycles per square root.
@@ -71,6 +88,7 @@ fn profile(
     ram_kib: usize,
     ops: [f64; 7],
     quantised_mul: Option<[f64; 2]>,
+    integer: Option<[f64; 3]>,
 ) -> Profile {
     let [add, mul, div, sqrt, trig, cmp, normal] = ops;
     Profile {
@@ -83,6 +101,9 @@ fn profile(
         mul,
         mul_i16: quantised_mul.map(|m| m[0]),
         mul_i8: quantised_mul.map(|m| m[1]),
+        imac: integer.map(|c| c[0]),
+        conv: integer.map(|c| c[1]),
+        itrig: integer.map(|c| c[2]),
         div,
         sqrt,
         trig,
@@ -102,6 +123,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
+            Some([8.1, 68.2, 139.0]),
         ),
         profile(
             "cortex-m7",
@@ -111,6 +133,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
+            Some([7.6, 70.8, 154.3]),
         ),
         profile(
             "cortex-m0plus",
@@ -120,6 +143,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
+            Some([28.2, 83.7, 249.4]),
         ),
         profile(
             "esp32-s3",
@@ -128,6 +152,7 @@ pub fn builtin() -> Vec<Profile> {
             8192,
             512,
             [1.0, 3.0, 30.0, 30.0, 100.0, 2.0, 2000.0],
+            None,
             None,
         ),
     ]
@@ -145,6 +170,9 @@ impl Profile {
             WeightType::F32 => self.mul,
             WeightType::I16 => self.mul_i16.unwrap_or(self.mul),
             WeightType::I8 => self.mul_i8.unwrap_or(self.mul),
+            // The integer path's float multiplications are f32 ones (its sums over the
+            // weights are `imac`).
+            WeightType::Q15 => self.mul,
         }
     }
 
@@ -157,6 +185,9 @@ impl Profile {
             + ops.sqrt as f64 * self.sqrt
             + ops.trig as f64 * self.trig
             + ops.cmp as f64 * self.cmp
+            + ops.imac as f64 * self.imac.unwrap_or(self.mul)
+            + ops.conv as f64 * self.conv.unwrap_or(self.mul)
+            + ops.itrig as f64 * self.itrig.unwrap_or(self.trig)
             + normals as f64 * self.normal
     }
 
@@ -180,7 +211,7 @@ mod tests {
             div: 1,
             sqrt: 1,
             trig: 2,
-            cmp: 0,
+            ..OpCounts::default()
         };
         // 100·1 + 100·5.5 + 215 + 215 + 2·73.2 = 1226.4 cycles at 168 MHz
         let f32 = WeightType::F32;
@@ -190,6 +221,16 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
+        // The integer path's operations: 10 integer multiply-adds at 8.1, 2 conversions at
+        // 68.2, one integer sine–cosine pair at 139.0; q15's float multiplications are f32's.
+        let int = OpCounts {
+            imac: 10,
+            conv: 2,
+            itrig: 1,
+            ..ops
+        };
+        let q15 = 1226.4 + 81.0 + 136.4 + 139.0;
+        assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
     }
@@ -202,9 +243,22 @@ mod tests {
         assert!(old.get("mul_i16").is_none(), "{old}");
         old["mul"] = 4.0.into();
         let p: Profile = serde_json::from_value(old).unwrap();
-        for w in [WeightType::F32, WeightType::I16, WeightType::I8] {
+        for w in [
+            WeightType::F32,
+            WeightType::I16,
+            WeightType::Q15,
+            WeightType::I8,
+        ] {
             assert_eq!(p.mul_of(w), 4.0);
         }
+        // Without the integer path's costs its operations are priced as their float kin.
+        let ops = OpCounts {
+            imac: 1,
+            conv: 1,
+            itrig: 1,
+            ..OpCounts::default()
+        };
+        assert_eq!(p.cycles(&ops, 0, WeightType::Q15), 4.0 + 4.0 + p.trig);
         let m7 = find("cortex-m7").unwrap();
         let back: Profile = serde_json::from_str(&serde_json::to_string(&m7).unwrap()).unwrap();
         assert_eq!(back, m7);
