@@ -68,15 +68,19 @@ fn fixture() -> &'static Fixture {
                 .unwrap();
         let data = dir.path().join("d.csv");
         std::fs::write(&data, ds.to_csv()).unwrap();
-        let mut blobs: Vec<(WeightType, PathBuf)> =
-            [WeightType::F32, WeightType::I16, WeightType::I8]
-                .into_iter()
-                .map(|w| {
-                    let p = dir.path().join(format!("m-{w:?}.pscm"));
-                    std::fs::write(&p, to_blob(&model, w, false).unwrap()).unwrap();
-                    (w, p)
-                })
-                .collect();
+        let mut blobs: Vec<(WeightType, PathBuf)> = [
+            WeightType::F32,
+            WeightType::I16,
+            WeightType::Q15,
+            WeightType::I8,
+        ]
+        .into_iter()
+        .map(|w| {
+            let p = dir.path().join(format!("m-{w:?}.pscm"));
+            std::fs::write(&p, to_blob(&model, w, false).unwrap()).unwrap();
+            (w, p)
+        })
+        .collect();
         // The same model with a linear path of 3 lags (format 4; its history in the state).
         let linear_cfg = Config {
             linear: Some(pscm_train::fit::config::LinearConfig {

@@ -128,6 +128,7 @@ fn export_load_gives_the_same_parameters() {
         (WeightType::F32, false),
         (WeightType::F32, true),
         (WeightType::I16, false),
+        (WeightType::Q15, true),
         (WeightType::I8, true),
     ] {
         let bytes = blob_of(kind, regenerate);
@@ -149,7 +150,7 @@ fn export_load_gives_the_same_parameters() {
                 let amax = row.iter().fold(0.0f64, |a, x| a.max(x.abs()));
                 let tol = match kind {
                     WeightType::F32 => 0.0,
-                    WeightType::I16 => amax / 32767.0 * 0.5 + amax * 1e-7,
+                    WeightType::I16 | WeightType::Q15 => amax / 32767.0 * 0.5 + amax * 1e-7,
                     WeightType::I8 => amax / 127.0 * 0.5 + amax * 1e-7,
                 };
                 for (c, &x) in row.iter().enumerate() {
@@ -198,7 +199,7 @@ fn export_load_gives_the_same_parameters() {
 
 #[test]
 fn every_truncation_and_every_bit_flip_is_refused() {
-    for kind in [WeightType::F32, WeightType::I8] {
+    for kind in [WeightType::F32, WeightType::Q15, WeightType::I8] {
         let good = blob_of(kind, false);
         exercise(&good).unwrap();
         for len in 0..good.len() {
@@ -218,7 +219,12 @@ fn every_truncation_and_every_bit_flip_is_refused() {
 
 #[test]
 fn an_agent_blob_round_trips_and_every_bit_flip_of_it_is_refused() {
-    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+    for kind in [
+        WeightType::F32,
+        WeightType::I16,
+        WeightType::Q15,
+        WeightType::I8,
+    ] {
         let b = agent_blob(kind);
         let m = blob::load(&b).unwrap();
         assert_eq!(blob::parse_header(&b).unwrap().version, 3);
@@ -373,7 +379,12 @@ fn non_finite_parameters_and_zero_dimensions_are_refused_by_name() {
 /// never `Ok` with a non-finite value.
 #[test]
 fn a_forecast_is_finite_or_an_error() {
-    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+    for kind in [
+        WeightType::F32,
+        WeightType::I16,
+        WeightType::Q15,
+        WeightType::I8,
+    ] {
         let b = blob_of(kind, false);
         let m = blob::load(&b).unwrap();
         let s: DevState = State::initial(&m).unwrap();
@@ -484,10 +495,11 @@ proptest! {
     }
 
     /// Past the CRC: corrupt payload bytes with a valid checksum reach the decoder and the
-    /// shape checks; whatever loads must also step and forecast without panicking.
+    /// shape checks; whatever loads must also step and forecast without panicking (an i8
+    /// blob, or a q15 one, whose scales and weights then reach the integer path).
     #[test]
-    fn corrupt_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8)) {
-        let mut b = blob_of(WeightType::I8, false);
+    fn corrupt_payloads_with_valid_crc_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8), q15 in any::<bool>()) {
+        let mut b = blob_of(if q15 { WeightType::Q15 } else { WeightType::I8 }, false);
         let n = b.len();
         for (at, v) in edits {
             let i = blob::HEADER_LEN + at.index(n - blob::HEADER_LEN - blob::TRAILER_LEN);
@@ -579,7 +591,12 @@ fn a_linear_path_exports_in_f32_as_format_4_and_forecasts_as_the_reference() {
         (3 * (d.d_o + d.d_a) + d.k * d.d_a + 1) * d.k * d.d_o
     );
     let reference = m.as_core().unwrap();
-    for kind in [WeightType::F32, WeightType::I16, WeightType::I8] {
+    for kind in [
+        WeightType::F32,
+        WeightType::I16,
+        WeightType::Q15,
+        WeightType::I8,
+    ] {
         let bytes = to_blob(m, kind, false).unwrap();
         assert_eq!(blob::parse_header(&bytes).unwrap().version, 4);
         let dev = blob::load(&bytes).unwrap();

@@ -9,10 +9,16 @@ use pscm_train::fit::config::Config;
 use pscm_train::fit::two_stage;
 
 /// The named tolerances of the firmware conformance check, per weight type: relative MSE
-/// change (0.1 % f32, 1 % i16; i8 is measured, bounded at 5 % as a regression guard) and mean
-/// relative state error.
-fn tolerances() -> [(WeightType, f64, f64); 3] {
-    [WeightType::F32, WeightType::I16, WeightType::I8].map(|k| {
+/// change (0.1 % f32, 1 % i16, 2 % q15 — the integer path; i8 is measured, bounded at 5 % as
+/// a regression guard) and mean relative state error.
+fn tolerances() -> [(WeightType, f64, f64); 4] {
+    [
+        WeightType::F32,
+        WeightType::I16,
+        WeightType::Q15,
+        WeightType::I8,
+    ]
+    .map(|k| {
         let (mse, state) = pscm_firmware_sim::sim::tolerances(k);
         (k, mse, state)
     })

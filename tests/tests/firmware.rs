@@ -1,4 +1,4 @@
-//! Train → export (f32, i16, i8) → simulated firmware → compare with the f64 reference, on
+//! Train → export (f32, i16, q15, i8) → simulated firmware → compare with the f64 reference, on
 //! generated data and on the paper's synth and swimmer splits; the firmware's fault policy;
 //! the operation counter.
 
@@ -14,7 +14,12 @@ use pscm_train::fit::config::Config;
 use pscm_train::fit::model::Model;
 use pscm_train::fit::two_stage;
 
-const KINDS: [WeightType; 3] = [WeightType::F32, WeightType::I16, WeightType::I8];
+const KINDS: [WeightType; 4] = [
+    WeightType::F32,
+    WeightType::I16,
+    WeightType::Q15,
+    WeightType::I8,
+];
 
 fn small() -> (Dataset, Model) {
     small_model(false)

@@ -1,6 +1,7 @@
 //! The smoke firmware's embedded agent (a PSCM with its policy, format 2), input sequence and
 //! expected outputs (`pscm-firmware-sim/smoke/*.bin`; the blob is `pscm-core/golden/agent.pscm`,
-//! which pscm-core's crate example runs too) agree with the host core:
+//! which pscm-core's crate example runs too; `agent_q15.pscm` the same agent on the integer
+//! path, with `expected_q15.bin`) agree with the host core:
 //! the firmware, built `no_std`, must reproduce them bit for bit — every state, every action
 //! and the final forecast. Run with `PSCM_REGENERATE_SMOKE=1` to
 //! rewrite the files after a deliberate format or arithmetic change.
@@ -19,6 +20,8 @@ use std::path::Path;
 const DIR: &str = "../pscm-firmware-sim/smoke";
 /// The smoke firmware's blob, in pscm-core so that its crate example runs it.
 const BLOB: &str = "../pscm-core/golden/agent.pscm";
+/// The same agent in q15, the integer path's golden vector.
+const BLOB_Q15: &str = "../pscm-core/golden/agent_q15.pscm";
 
 /// After each step: q, then the policy's action from q and `[o_t, o_{t−1}]` (both the
 /// first observation before the first step); at the end the forecast.
@@ -88,7 +91,37 @@ fn smoke_firmware_vectors_match_the_host_core() {
         std::fs::write(BLOB, &blob_bytes).unwrap();
         std::fs::write(dir.join("sequence.bin"), &sequence).unwrap();
         std::fs::write(dir.join("expected.bin"), outputs(&blob_bytes, &sequence)).unwrap();
+        let q15 = to_agent_blob(&model, &policy, None, WeightType::Q15, true).unwrap();
+        std::fs::write(BLOB_Q15, &q15).unwrap();
+        std::fs::write(dir.join("expected_q15.bin"), outputs(&q15, &sequence)).unwrap();
     }
+    // The integer path: its own pinned outputs, close to the i16 agent's (the same integers).
+    let q15 = std::fs::read(BLOB_Q15).unwrap();
+    let sequence = std::fs::read(dir.join("sequence.bin")).unwrap();
+    let expected_q15 = std::fs::read(dir.join("expected_q15.bin")).unwrap();
+    assert_eq!(outputs(&q15, &sequence), expected_q15);
+    let header = blob::parse_header(&q15).unwrap();
+    assert_eq!(
+        (header.weights, header.regenerated),
+        (WeightType::Q15, true)
+    );
+    let floats = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let i16_outputs = floats(&std::fs::read(dir.join("expected.bin")).unwrap());
+    let q15_outputs = floats(&expected_q15);
+    assert_eq!(i16_outputs.len(), q15_outputs.len());
+    let worst = i16_outputs
+        .iter()
+        .zip(&q15_outputs)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst > 0.0 && worst < 0.05,
+        "q15 against i16 outputs: {worst}"
+    );
     let blob_bytes = std::fs::read(BLOB).unwrap();
     let sequence = std::fs::read(dir.join("sequence.bin")).unwrap();
     let expected = std::fs::read(dir.join("expected.bin")).unwrap();

@@ -1,5 +1,6 @@
 //! Smoke firmware: `#![no_std]`, `#![no_main]`, its own panic handler, no heap. Embeds an
-//! agent's blob (a PSCM and its policy), filters an embedded (action, observation) sequence
+//! agent's blob (a PSCM and its policy), in i16 and in q15 (the integer path), filters an
+//! embedded (action, observation) sequence
 //! with the f32 device path, acts after every step, then forecasts; every state, every action
 //! and the forecast must equal, bit for bit, what the host computed with the same core
 //! (`expected.bin`). Prints a CRC-32 of its outputs and exits 0 on a match.
@@ -13,10 +14,14 @@
 use pscm_core::{State, act, blob, crc32::crc32, forecast, step};
 
 static BLOB: &[u8] = include_bytes!("../../../pscm-core/golden/agent.pscm");
+/// The same agent with q15 weights: the integer path.
+static BLOB_Q15: &[u8] = include_bytes!("../../../pscm-core/golden/agent_q15.pscm");
 /// (a_t, o_t) pairs, f32 LE.
 static SEQUENCE: &[u8] = include_bytes!("../sequence.bin");
 /// q and the action after every step, then the final forecast, f32 LE.
 static EXPECTED: &[u8] = include_bytes!("../expected.bin");
+/// The same for the q15 agent.
+static EXPECTED_Q15: &[u8] = include_bytes!("../expected_q15.bin");
 
 // The host C library stands in for the board support package (UART and reset).
 #[link(name = "c")]
@@ -62,9 +67,16 @@ fn f32_at(b: &[u8], i: usize) -> f32 {
     f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]])
 }
 
-/// Runs the model; returns (outputs match, CRC-32 of the outputs).
+/// Runs both agents; returns (every output matches, CRC-32 of the outputs, both agents').
 fn run() -> Result<(bool, u32), pscm_core::Error> {
-    let model = blob::load(BLOB)?;
+    let (a, crc_a) = run_one(BLOB, EXPECTED)?;
+    let (b, crc_b) = run_one(BLOB_Q15, EXPECTED_Q15)?;
+    Ok((a && b, crc_a ^ crc_b.rotate_left(1)))
+}
+
+/// Runs one agent; returns (its outputs match `expected`, CRC-32 of the outputs).
+fn run_one(blob_bytes: &[u8], expected: &[u8]) -> Result<(bool, u32), pscm_core::Error> {
+    let model = blob::load(blob_bytes)?;
     let d = model.dims();
     let mut state: State<f32, 16, 1024> = State::initial(&model)?;
     let mut out = [0u8; 4096];
@@ -91,7 +103,7 @@ fn run() -> Result<(bool, u32), pscm_core::Error> {
         out[n..n + 4].copy_from_slice(&x.to_le_bytes());
         n += 4;
     }
-    Ok((&out[..n] == EXPECTED, crc32(&out[..n])))
+    Ok((&out[..n] == expected, crc32(&out[..n])))
 }
 
 /// The C runtime's entry point on the host.
