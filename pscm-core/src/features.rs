@@ -246,6 +246,29 @@ mod tests {
         core::array::from_fn(|i| standard_normal(3, stream, i as u64))
     }
 
+    /// A map of `N_FREQ` f32 frequencies over `D_IN` inputs with the projection `proj`.
+    fn test_map<'a>(
+        offset: &'a [f64; D_IN],
+        inv_scale: &'a [f64; D_IN],
+        freq_bytes: &'a [u8],
+        proj: Storage<'a>,
+    ) -> FeatureMapRef<'a> {
+        FeatureMapRef {
+            offset: Tensor::vector(offset),
+            inv_scale: Tensor::vector(inv_scale),
+            freqs: Tensor {
+                storage: Storage::F32(freq_bytes),
+                rows: N_FREQ,
+                cols: D_IN,
+            },
+            proj: Tensor {
+                storage: proj,
+                rows: 2 * N_FREQ,
+                cols: P,
+            },
+        }
+    }
+
     /// The monomorphic loop of each storage pair a blob holds (f32 frequencies; f32, i16 or
     /// i8 projection) has the bits of the generic row kernels, in f32.
     #[test]
@@ -286,20 +309,7 @@ mod tests {
             },
         ];
         for storage in projections {
-            let map = FeatureMapRef {
-                offset: Tensor::vector(&offset),
-                inv_scale: Tensor::vector(&inv_scale),
-                freqs: Tensor {
-                    storage: Storage::F32(&freq_bytes),
-                    rows: N_FREQ,
-                    cols: D_IN,
-                },
-                proj: Tensor {
-                    storage,
-                    rows: 2 * N_FREQ,
-                    cols: P,
-                },
-            };
+            let map = test_map(&offset, &inv_scale, &freq_bytes, storage);
             for k in 0..100u64 {
                 let x: [f32; D_IN] =
                     core::array::from_fn(|i| (3.0 * standard_normal(5, k, i as u64)) as f32);
@@ -338,20 +348,7 @@ mod tests {
         for r in 0..2 * N_FREQ {
             scales[4 * r..4 * r + 4].copy_from_slice(&s16.to_le_bytes());
         }
-        let map = |storage| FeatureMapRef {
-            offset: Tensor::vector(&offset),
-            inv_scale: Tensor::vector(&inv_scale),
-            freqs: Tensor {
-                storage: Storage::F32(&freq_bytes),
-                rows: N_FREQ,
-                cols: D_IN,
-            },
-            proj: Tensor {
-                storage,
-                rows: 2 * N_FREQ,
-                cols: P,
-            },
-        };
+        let map = |storage| test_map(&offset, &inv_scale, &freq_bytes, storage);
         let integer = map(Storage::Q15 {
             data: &data,
             scales: &scales,
