@@ -164,9 +164,12 @@ impl FeatureMapRef<'_> {
                         S::note_integer_products(2 * outs.len());
                         let (mc, ms) = (pair[0], pair[1]);
                         let qs = cr.chunks_exact(2).zip(sr.chunks_exact(2));
+                        // The cosine's and the sine's products summed in 32 bits (each
+                        // at most (2^15 − 1)·2^15), then one 64-bit addition.
                         for (t, (wc, ws)) in acc.iter_mut().zip(qs) {
-                            *t += (mc * i16::from_le_bytes([wc[0], wc[1]]) as i32) as i64;
-                            *t += (ms * i16::from_le_bytes([ws[0], ws[1]]) as i32) as i64;
+                            let pc = mc * i16::from_le_bytes([wc[0], wc[1]]) as i32;
+                            let ps = ms * i16::from_le_bytes([ws[0], ws[1]]) as i32;
+                            *t += (pc + ps) as i64;
                         }
                     }
                     for (o, &t) in outs.iter_mut().zip(&acc) {

@@ -71,6 +71,12 @@ pub fn block_sum<S: Real>(acc: i64, exp: i32) -> S {
     S::from_mantissa((acc >> BLOCK_SHIFT) as i32, exp + BLOCK_SHIFT as i32)
 }
 
+/// `Σ_k x_k·w_k` in integers (each product exact in 32 bits, the sum in 64).
+#[inline(always)]
+fn dot(x: &[i32], w: &[i16]) -> i64 {
+    x.iter().zip(w).map(|(&x, &w)| (x * w as i32) as i64).sum()
+}
+
 /// Mantissas a quantised matrix of the filter keeps on the stack ([`Quantised`]): `p_ξa·p_fa`,
 /// `p_ξo·p_fa` and `p_o²` up to 512 (every model with p ≤ 22); a larger one takes the float
 /// products.
@@ -126,8 +132,10 @@ impl Quantised {
         true
     }
 
-    /// `x` (`rows×cols`, row-major) quantised column by column (each column one block); false
-    /// as for [`Quantised::fill_by_rows`].
+    /// `x` (`rows×cols`, row-major) quantised column by column (each column one block), and
+    /// kept column-major (a column's mantissas contiguous, for the column sums of
+    /// [`Quantised::combine_rows`] and [`Quantised::gram_lower`]); false as for
+    /// [`Quantised::fill_by_rows`].
     pub fn fill_by_columns<S: Real>(&mut self, x: &[S], rows: usize, cols: usize) -> bool {
         let Some(x) = self.shape(x, rows, cols) else {
             return false;
@@ -143,8 +151,8 @@ impl Quantised {
                 return false;
             };
             self.exps[c] = e;
-            for (r, &v) in m[..rows].iter().enumerate() {
-                self.m[r * cols + c] = v as i16;
+            for (t, &v) in self.m[c * rows..(c + 1) * rows].iter_mut().zip(&m) {
+                *t = v as i16;
             }
         }
         true
@@ -172,11 +180,7 @@ impl Quantised {
         let rows = self.m[..self.rows * self.cols].chunks_exact(self.cols.max(1));
         for ((o, row), &e) in out.iter_mut().zip(rows).zip(&self.exps) {
             S::note_integer_products(n);
-            let mut acc = 0i64;
-            for (&x, &w) in ma[..n].iter().zip(row) {
-                acc += (x * w as i32) as i64;
-            }
-            *o = block_sum(acc, ea + e);
+            *o = block_sum(dot(&ma[..n], row), ea + e);
         }
     }
 
@@ -189,14 +193,10 @@ impl Quantised {
             out.iter_mut().for_each(|o| *o = S::ZERO);
             return poison(out);
         };
-        let cols = self.cols;
-        for (c, (o, &e)) in out.iter_mut().zip(&self.exps).take(cols).enumerate() {
+        let columns = self.m[..self.rows * self.cols].chunks_exact(self.rows.max(1));
+        for ((o, &e), column) in out.iter_mut().zip(&self.exps).zip(columns) {
             S::note_integer_products(n);
-            let mut acc = 0i64;
-            for (r, &x) in ma[..n].iter().enumerate() {
-                acc += (x * self.m[r * cols + c] as i32) as i64;
-            }
-            *o = block_sum(acc, ea + e);
+            *o = block_sum(dot(&ma[..n], column), ea + e);
         }
     }
 
@@ -204,16 +204,16 @@ impl Quantised {
     /// columns; the rest of `g` is left): each sum over the rows in integers.
     pub fn gram_lower<S: Real>(&self, g: &mut [S]) {
         let (rows, n) = (self.rows, self.cols);
+        let column = |c: usize| &self.m[c * rows..(c + 1) * rows];
+        let mut ci = [0i32; BLOCK];
         for i in 0..n {
-            for j in 0..=i {
+            ci.iter_mut()
+                .zip(column(i))
+                .for_each(|(t, &v)| *t = v as i32);
+            let gi = g.get_mut(i * n..).unwrap_or(&mut []);
+            for (j, gij) in gi.iter_mut().take(i + 1).enumerate() {
                 S::note_integer_products(rows);
-                let mut acc = 0i64;
-                for r in 0..rows {
-                    acc += (self.m[r * n + i] as i32 * self.m[r * n + j] as i32) as i64;
-                }
-                if let Some(gij) = g.get_mut(i * n + j) {
-                    *gij = block_sum(acc, self.exps[i] + self.exps[j]);
-                }
+                *gij = block_sum(dot(&ci[..rows], column(j)), self.exps[i] + self.exps[j]);
             }
         }
     }

@@ -413,17 +413,19 @@ fn q15_axpy_rows<S: Real>(
         match fixed::quantise(&f[..n], &mut m) {
             Some(exp) => {
                 let m = &m[..n];
-                let width = y.len();
-                let mut c0 = 0;
                 if WIDE {
+                    let width = y.len();
+                    let mut c0 = 0;
                     while c0 + 4 <= width {
                         q15_axpy_columns::<S, 4>(e.data, rk, cols, stride, c0, m, exp, y);
                         c0 += 4;
                     }
-                }
-                while c0 < width {
-                    q15_axpy_columns::<S, 1>(e.data, rk, cols, stride, c0, m, exp, y);
-                    c0 += 1;
+                    while c0 < width {
+                        q15_axpy_columns::<S, 1>(e.data, rk, cols, stride, c0, m, exp, y);
+                        c0 += 1;
+                    }
+                } else {
+                    q15_axpy_by_rows(e.data, rk, cols, stride, m, exp, y);
                 }
             }
             None => fixed::poison(y),
@@ -470,6 +472,57 @@ fn q15_axpy_columns<S: Real, const N: usize>(
         *yc += fixed::block_sum::<S>(t, exp);
     }
 }
+
+/// `y[c] += 2^exp·Σ_j m_j·q[r0 + j·stride, c]`: the rows taken in turn, each row's products
+/// added to [`Q15_COLUMNS`] `i64` sums of columns (each product exact in 32 bits; integer sums
+/// are exact, so the order is free and the bits are those of any other), one conversion a sum.
+/// A row read contiguously costs no per-column setup, which a core without registers to spare
+/// (the M0: eight) pays for column blocks.
+#[inline(always)]
+fn q15_axpy_by_rows<S: Real>(
+    data: &[u8],
+    r0: usize,
+    cols: usize,
+    stride: usize,
+    m: &[i32],
+    exp: i32,
+    y: &mut [S],
+) {
+    let step = stride.saturating_mul(cols).saturating_mul(2).max(1);
+    for (k, yk) in y.chunks_mut(Q15_COLUMNS).enumerate() {
+        let c0 = k * Q15_COLUMNS;
+        let start = r0.saturating_mul(cols).saturating_add(c0).saturating_mul(2);
+        let rows = data.get(start..).unwrap_or(&[]).chunks(step);
+        let mut acc = [0i64; Q15_COLUMNS];
+        let acc = &mut acc[..yk.len()];
+        let width = 2 * acc.len();
+        let mut rows = m.iter().zip(rows.map_while(|row| row.get(..width)));
+        // Two rows at a time: |m_j·q| ≤ (2^15 − 1)², so two products' sum fits an i32 and
+        // one 64-bit addition serves both.
+        while let Some((&m0, b0)) = rows.next() {
+            let Some((&m1, b1)) = rows.next() else {
+                S::note_integer_products(acc.len());
+                for (t, q) in acc.iter_mut().zip(b0.chunks_exact(2)) {
+                    *t += (m0 * i16::from_le_bytes([q[0], q[1]]) as i32) as i64;
+                }
+                break;
+            };
+            S::note_integer_products(2 * acc.len());
+            let pairs = b0.chunks_exact(2).zip(b1.chunks_exact(2));
+            for (t, (q0, q1)) in acc.iter_mut().zip(pairs) {
+                let p0 = m0 * i16::from_le_bytes([q0[0], q0[1]]) as i32;
+                let p1 = m1 * i16::from_le_bytes([q1[0], q1[1]]) as i32;
+                *t += (p0 + p1) as i64;
+            }
+        }
+        for (yc, &t) in yk.iter_mut().zip(acc.iter()) {
+            *yc += fixed::block_sum::<S>(t, exp);
+        }
+    }
+}
+
+/// Columns [`q15_axpy_by_rows`] sums at a time (`8·Q15_COLUMNS` bytes of stack).
+const Q15_COLUMNS: usize = 32;
 
 /// [`Tensor::dot_rows`] on a Q15 tensor ([`crate::fixed`]): `x` quantised a block of
 /// [`fixed::BLOCK`] elements at a time, each row's products with the block summed in integers,
@@ -1296,6 +1349,42 @@ mod tests {
                 reference_dot(&t, 0, 1, &x).to_bits(),
                 "dot_row {storage:?}"
             );
+        }
+    }
+
+    /// The integer axpy by rows (the M0's) and by column blocks (the other targets') give
+    /// the same bits: integer sums are exact in any order.
+    #[test]
+    fn the_integer_axpy_by_rows_has_the_bits_of_the_column_blocks() {
+        const R: usize = 40;
+        const C: usize = 70;
+        let data: [u8; 2 * R * C] = core::array::from_fn(|i| {
+            let q = (standard_normal(4, 1, (i / 2) as u64) * 9000.0) as i16;
+            q.to_le_bytes()[i % 2]
+        });
+        let f: [f32; 32] = core::array::from_fn(|j| (standard_normal(4, 2, j as u64)) as f32);
+        let mut m = [0i32; 32];
+        let exp = crate::fixed::quantise(&f, &mut m).unwrap();
+        for (r0, stride, n, width) in [(0, 1, 32, C), (2, 1, 7, C), (1, 2, 19, 33), (0, 1, 32, 5)] {
+            let (mut by_rows, mut by_cols) = ([0.5f32; C], [0.5f32; C]);
+            let m = &m[..n];
+            q15_axpy_by_rows(&data, r0, C, stride, m, exp, &mut by_rows[..width]);
+            let y = &mut by_cols[..width];
+            let mut c0 = 0;
+            while c0 + 4 <= width {
+                q15_axpy_columns::<f32, 4>(&data, r0, C, stride, c0, m, exp, y);
+                c0 += 4;
+            }
+            while c0 < width {
+                q15_axpy_columns::<f32, 1>(&data, r0, C, stride, c0, m, exp, y);
+                c0 += 1;
+            }
+            assert_eq!(
+                by_rows.map(f32::to_bits),
+                by_cols.map(f32::to_bits),
+                "r0 {r0} stride {stride} n {n} width {width}"
+            );
+            assert_ne!(by_rows[width - 1], 0.5);
         }
     }
 
