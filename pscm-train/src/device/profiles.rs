@@ -19,9 +19,9 @@
 //! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
 //! forecast. The integer path (q15 blobs; fitted 2026-12-22 over 24 runs of
 //! `WEIGHTS=q15 scripts/qemu-sweep`, the other costs held) adds an integer multiply-add with its
-//! loads (`imac`: 8.1 / 7.6 / 28.2 instructions on the M4F / M7 / M0), a conversion between a
-//! float and a mantissa (`conv`: 68.2 / 70.8 / 83.7, with the block's search for its largest
-//! value) and an integer sine–cosine pair (`itrig`: 139.0 / 154.3 / 249.4), within −10…+10 %
+//! loads (`imac`: 7.6 / 6.6 / 19.7 instructions on the M4F / M7 / M0), a conversion between a
+//! float and a mantissa (`conv`: 68.8 / 75.6 / 76.0, with the block's search for its largest
+//! value) and an integer sine–cosine pair (`itrig`: 129.7 / 142.0 / 321.1), within −11…+11 %
 //! of every step and forecast. The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
@@ -123,7 +123,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
-            Some([8.1, 68.2, 139.0]),
+            Some([7.6, 68.8, 129.7]),
         ),
         profile(
             "cortex-m7",
@@ -133,7 +133,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
-            Some([7.6, 70.8, 154.3]),
+            Some([6.6, 75.6, 142.0]),
         ),
         profile(
             "cortex-m0plus",
@@ -143,7 +143,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
-            Some([28.2, 83.7, 249.4]),
+            Some([19.7, 76.0, 321.1]),
         ),
         profile(
             "esp32-s3",
@@ -221,15 +221,15 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
-        // The integer path's operations: 10 integer multiply-adds at 8.1, 2 conversions at
-        // 68.2, one integer sine–cosine pair at 139.0; q15's float multiplications are f32's.
+        // The integer path's operations: 10 integer multiply-adds at 7.6, 2 conversions at
+        // 68.8, one integer sine–cosine pair at 129.7; q15's float multiplications are f32's.
         let int = OpCounts {
             imac: 10,
             conv: 2,
             itrig: 1,
             ..ops
         };
-        let q15 = 1226.4 + 81.0 + 136.4 + 139.0;
+        let q15 = 1226.4 + 76.0 + 137.6 + 129.7;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
