@@ -43,21 +43,16 @@ pub const MANTISSA_MAX: i32 = (1 << MANTISSA_BITS) - 1;
 /// see it).
 #[inline]
 pub fn quantise<S: Real>(f: &[S], m: &mut [i32]) -> Option<i32> {
-    let mut max = S::ZERO;
-    for &x in f {
-        if !x.is_finite() {
-            return None;
-        }
-        let a = x.abs();
-        if a > max {
-            max = a;
-        }
+    // exponent(max |f_j|) = max exponent(f_j): the exponent grows with the magnitude.
+    let key = f.iter().map(|x| x.block_key()).max().unwrap_or(i32::MIN);
+    if key == i32::MAX {
+        return None;
     }
-    if max == S::ZERO {
+    if key == i32::MIN {
         m.iter_mut().take(f.len()).for_each(|mj| *mj = 0);
         return Some(0);
     }
-    let shift = MANTISSA_BITS - max.exponent();
+    let shift = MANTISSA_BITS - key;
     for (mj, &x) in m.iter_mut().zip(f) {
         *mj = x.to_mantissa(shift).clamp(-MANTISSA_MAX, MANTISSA_MAX);
     }

@@ -48,6 +48,20 @@ pub trait Real:
     /// The exponent `e` of `x = m·2^e` with `½ ≤ |m| < 1` (so `|x| < 2^e`), 0 for ±0:
     /// libm's `frexp`. The integer path ([`crate::fixed`]) scales a block by it.
     fn exponent(self) -> i32;
+    /// The key by which the integer path finds a block's scale: `i32::MAX` for a non-finite
+    /// value, `i32::MIN` for ±0, else [`Real::exponent`]. The exponent grows with `|x|`, so
+    /// the largest key of a block is the exponent of its largest magnitude (or says that a
+    /// value is not finite, or that all are zero) with no float comparison.
+    #[inline]
+    fn block_key(self) -> i32 {
+        if !self.is_finite() {
+            i32::MAX
+        } else if self == Self::ZERO {
+            i32::MIN
+        } else {
+            self.exponent()
+        }
+    }
     /// `round(x·2^shift)` (halves away from zero), saturated to the `i32` range (NaN is 0):
     /// a value's integer mantissa on the scale `2^−shift`.
     fn to_mantissa(self, shift: i32) -> i32;
@@ -163,6 +177,21 @@ impl Real for f32 {
     fn exponent(self) -> i32 {
         let biased = ((self.to_bits() >> 23) & 0xff) as i32;
         if biased == 0 || biased == 0xff {
+            libm::frexpf(self).1
+        } else {
+            biased - 126
+        }
+    }
+    /// From the bits: the exponent field, in integers (`frexpf` for a subnormal).
+    #[inline]
+    fn block_key(self) -> i32 {
+        let bits = self.to_bits() & 0x7fff_ffff;
+        let biased = (bits >> 23) as i32;
+        if biased == 0xff {
+            i32::MAX
+        } else if bits == 0 {
+            i32::MIN
+        } else if biased == 0 {
             libm::frexpf(self).1
         } else {
             biased - 126
@@ -342,6 +371,16 @@ mod tests {
         ];
         for &x in xs.iter().chain(&special) {
             assert_eq!(Real::exponent(x), libm::frexpf(x).1, "{x:e}");
+            // The block key from the bits is the generic one (f64's, on the widened value).
+            let generic = if !x.is_finite() {
+                i32::MAX
+            } else if x == 0.0 {
+                i32::MIN
+            } else {
+                libm::frexpf(x).1
+            };
+            assert_eq!(x.block_key(), generic, "{x:e}");
+            assert_eq!((x as f64).block_key(), generic, "{x:e}");
             for shift in [-140, -20, -1, 0, 1, 7, 15, 22, 30, 60, 160] {
                 let want = libm::roundf(libm::scalbnf(x, shift)) as i32;
                 assert_eq!(x.to_mantissa(shift), want, "{x:e} << {shift}");

@@ -161,6 +161,10 @@ impl Real for Counted {
         bump(|c| c.conv += 1);
         Real::exponent(self.0)
     }
+    fn block_key(self) -> i32 {
+        // Integer work on the bits (a few instructions), not a conversion: uncounted.
+        Real::block_key(self.0)
+    }
     fn to_mantissa(self, shift: i32) -> i32 {
         bump(|c| c.conv += 1);
         self.0.to_mantissa(shift)
