@@ -88,6 +88,20 @@ impl WeightType {
     }
 }
 
+/// The smallest input dimension `d` whose feature map a q15 blob stores with integer
+/// frequencies ([`integer_frequencies`]). Below it `ωᵀs` is one float multiplication, which
+/// costs less than the integer dot's quantisation, conversion and row scale.
+pub const Q15_FREQS_MIN_INPUT: usize = 2;
+
+/// Whether a feature map of input dimension `d` stores its frequencies as i16 with one f32
+/// scale per row, the integer path's operand (BLOB.md "q15: the integer path"): in a q15 blob
+/// whose frequencies are stored (not regenerated), for the filter's three maps of
+/// `d ≥` [`Q15_FREQS_MIN_INPUT`]; the bytes `D×d` i16, then `D` f32 scales. Every other map
+/// stores `D×d` f32.
+pub const fn integer_frequencies(weights: WeightType, regenerated: bool, d: usize) -> bool {
+    matches!(weights, WeightType::Q15) && !regenerated && d >= Q15_FREQS_MIN_INPUT
+}
+
 /// The fixed header of a blob.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Header {
@@ -151,7 +165,8 @@ mod wire {
         /// Standardisation inverse scale, f32 LE (`d`).
         #[serde(borrow)]
         pub inv_scale: &'a [u8],
-        /// Frequencies `D×d`, f32 LE; empty when regenerated.
+        /// Frequencies `D×d`, f32 LE; empty when regenerated; in a q15 blob's maps of
+        /// `d ≥ 2`, `D×d` i16 LE then `D` f32 row scales ([`super::integer_frequencies`]).
         #[serde(borrow)]
         pub freqs: &'a [u8],
         /// Projection `2D×p`.
@@ -485,42 +500,51 @@ pub(crate) fn model_from_payload<'a>(
         rows: n,
         cols: 1,
     };
-    let map = |m: &MapWire<'a>, d: usize, out: usize| -> Result<FeatureMapRef<'a>, Error> {
-        let nf = m.num_freqs as usize;
-        if nf > MAX_DIM as usize {
-            return Err(Error::Capacity {
-                what: "num_freqs",
-                needed: nf,
-                available: MAX_DIM as usize,
-            });
-        }
-        let freqs = if header.regenerated {
-            if !m.freqs.is_empty() {
-                return Err(Error::Dimension {
-                    tensor: "freqs",
-                    expected: 0,
-                    found: m.freqs.len(),
+    // `filter`: one of the filter's three maps (not the recursive linear path's, whose
+    // frequencies stay f32 as its weights do).
+    let map =
+        |m: &MapWire<'a>, d: usize, out: usize, filter: bool| -> Result<FeatureMapRef<'a>, Error> {
+            let nf = m.num_freqs as usize;
+            if nf > MAX_DIM as usize {
+                return Err(Error::Capacity {
+                    what: "num_freqs",
+                    needed: nf,
+                    available: MAX_DIM as usize,
                 });
             }
-            Storage::Normal {
-                seed: p.seed,
-                stream: m.stream,
-                sigma: m.sigma,
-            }
-        } else {
-            Storage::F32(m.freqs)
+            let freqs = if header.regenerated {
+                if !m.freqs.is_empty() {
+                    return Err(Error::Dimension {
+                        tensor: "freqs",
+                        expected: 0,
+                        found: m.freqs.len(),
+                    });
+                }
+                Storage::Normal {
+                    seed: p.seed,
+                    stream: m.stream,
+                    sigma: m.sigma,
+                }
+            } else if filter && integer_frequencies(header.weights, false, d) {
+                // D×d i16, then D f32 scales (their lengths checked with the map's shape).
+                let (data, scales) = m
+                    .freqs
+                    .split_at(m.freqs.len().min(nf.saturating_mul(d).saturating_mul(2)));
+                Storage::Q15 { data, scales }
+            } else {
+                Storage::F32(m.freqs)
+            };
+            Ok(FeatureMapRef {
+                offset: vector(m.offset, d),
+                inv_scale: vector(m.inv_scale, d),
+                freqs: Tensor {
+                    storage: freqs,
+                    rows: nf,
+                    cols: d,
+                },
+                proj: weight(&m.proj, 2 * nf, out)?,
+            })
         };
-        Ok(FeatureMapRef {
-            offset: vector(m.offset, d),
-            inv_scale: vector(m.inv_scale, d),
-            freqs: Tensor {
-                storage: freqs,
-                rows: nf,
-                cols: d,
-            },
-            proj: weight(&m.proj, 2 * nf, out)?,
-        })
-    };
     let policy = match policy {
         None => None,
         Some(pw) => {
@@ -556,9 +580,9 @@ pub(crate) fn model_from_payload<'a>(
         lambda: p.lambda,
         state_norm_clamp: p.state_norm_clamp,
         increments: header.increments,
-        obs_map: map(&p.obs_map, d_o, p_o)?,
-        act_map: map(&p.act_map, d_a, p_a)?,
-        fut_act_map: map(&p.fut_act_map, k.saturating_mul(d_a), p_fa)?,
+        obs_map: map(&p.obs_map, d_o, p_o, true)?,
+        act_map: map(&p.act_map, d_a, p_a, true)?,
+        fut_act_map: map(&p.fut_act_map, k.saturating_mul(d_a), p_fa, true)?,
         w_ex: weight(&w[0], pp, p_xo.saturating_mul(p_xa))?,
         w_oo: weight(&w[1], pp, p_oo.saturating_mul(p_a))?,
         u_xa: weight(&w[2], p_a.saturating_mul(p_fa), p_xa)?,
@@ -591,7 +615,7 @@ pub(crate) fn model_from_payload<'a>(
                                 found: r.proj.scales.len(),
                             });
                         }
-                        let mut m = map(r, n, d_o)?;
+                        let mut m = map(r, n, d_o, false)?;
                         m.proj.storage = Storage::F32(r.proj.data);
                         (n.saturating_add(1), d_o, Some(m))
                     }

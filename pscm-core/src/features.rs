@@ -131,10 +131,14 @@ impl FeatureMapRef<'_> {
         let mut j0 = 0;
         while j0 < n_freq {
             let n = FREQS.min(n_freq - j0);
+            // u_j = ω_jᵀ s for the block's frequencies (with integer frequencies, s quantised
+            // once and each dot summed in integers; f32 ones have the bits of row by row),
+            // then each pair in Q15.
+            let mut u = [S::ZERO; FREQS];
+            self.freqs.dot_rows(j0, s, &mut u[..n]);
             let mut finite = true;
-            for (i, pair) in m.chunks_exact_mut(2).take(n).enumerate() {
-                // u_j = ω_jᵀ s, and its pair in Q15
-                match fixed::sin_cos_q15(self.freqs.dot_row(j0 + i, 0, s)) {
+            for (pair, &uj) in m.chunks_exact_mut(2).zip(&u[..n]) {
+                match fixed::sin_cos_q15(uj) {
                     Some((sin, cos)) => (pair[0], pair[1]) = (cos, sin),
                     None => finite = false,
                 }

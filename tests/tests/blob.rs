@@ -129,6 +129,7 @@ fn export_load_gives_the_same_parameters() {
         (WeightType::F32, true),
         (WeightType::I16, false),
         (WeightType::Q15, true),
+        (WeightType::Q15, false),
         (WeightType::I8, true),
     ] {
         let bytes = blob_of(kind, regenerate);
@@ -164,14 +165,33 @@ fn export_load_gives_the_same_parameters() {
                 }
             }
         }
+        let mut integer_maps = 0;
         for (map, host) in [
             (&p.obs_map, &m.obs_map),
             (&p.act_map, &m.act_map),
             (&p.fut_act_map, &m.fut_act_map),
         ] {
+            // A q15 blob's maps of d ≥ 2 store i16 frequencies with one scale per row.
+            let d = host.input_dim();
+            let integer = blob::integer_frequencies(kind, regenerate, d);
+            assert_eq!(integer, kind == WeightType::Q15 && !regenerate && d >= 2);
+            integer_maps += integer as usize;
+            if !regenerate {
+                let bytes = if integer {
+                    2 * host.freqs.len() + 4 * host.num_freqs
+                } else {
+                    4 * host.freqs.len()
+                };
+                assert_eq!(map.freqs.stored_bytes(), bytes, "d = {d}");
+            }
             for (i, &f) in host.freqs.iter().enumerate() {
                 let got = map.freqs.get::<f64>(i);
-                if regenerate {
+                if integer {
+                    let row = &host.freqs[i / d * d..(i / d + 1) * d];
+                    let amax = row.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+                    let tol = amax / 32767.0 * 0.5 + amax * 1e-7;
+                    assert!((got - f).abs() <= tol, "ω {got} vs {f} (tol {tol})");
+                } else if regenerate {
                     assert_eq!(
                         got.to_bits(),
                         f.to_bits(),
@@ -182,6 +202,11 @@ fn export_load_gives_the_same_parameters() {
                 }
             }
         }
+        let future_map = usize::from(kind == WeightType::Q15 && !regenerate);
+        assert_eq!(
+            integer_maps, future_map,
+            "the future actions' map (k·d_a ≥ 2)"
+        );
         assert_eq!(p.q0.get::<f64>(0), m.q0[0] as f32 as f64);
         assert_eq!(p.lambda, m.config.lambda_filter);
     }

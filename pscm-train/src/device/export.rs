@@ -112,12 +112,18 @@ struct MapBytes {
     proj: Quantised,
 }
 
-fn map_bytes(m: &FeatureMap, kind: WeightType, regenerate: bool) -> MapBytes {
+/// The bytes of map `m`; `filter` for the filter's three maps (the recursive linear path's map
+/// keeps f32 frequencies).
+fn map_bytes(m: &FeatureMap, kind: WeightType, regenerate: bool, filter: bool) -> MapBytes {
     MapBytes {
         offset: f32_bytes(&m.offset),
         inv_scale: f32_bytes(&m.inv_scale),
         freqs: if regenerate {
             Vec::new()
+        } else if filter && blob::integer_frequencies(kind, false, m.input_dim()) {
+            // The integer path's ωᵀs: i16 rows with their scales, the scales after the rows.
+            let q = quantise(&m.freqs, m.input_dim(), WeightType::Q15);
+            [q.data, q.scales].concat()
         } else {
             f32_bytes(&m.freqs)
         },
@@ -223,7 +229,7 @@ fn encode_blob(
     }
     let maps: Vec<MapBytes> = [&model.obs_map, &model.act_map, &model.fut_act_map]
         .iter()
-        .map(|m| map_bytes(m, kind, regenerate))
+        .map(|m| map_bytes(m, kind, regenerate, true))
         .collect();
     let weights = [
         quantise(&model.w_ex, d.p_xo * d.p_xa, kind),
@@ -310,7 +316,7 @@ fn encode_blob(
         .linear
         .as_ref()
         .and_then(|l| l.recursive.as_ref())
-        .map(|m| (m, map_bytes(m, WeightType::F32, regenerate)));
+        .map(|m| (m, map_bytes(m, WeightType::F32, regenerate, false)));
     let linear_wire = linear_bytes.as_ref().map(|(lags, w)| LinearWire {
         lags: *lags,
         w,
