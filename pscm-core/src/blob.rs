@@ -22,7 +22,7 @@
 //! [`crate::Tensor`] kernels read in place.
 
 use crate::crc32::crc32;
-use crate::linear::{LinearRef, StepForm};
+use crate::linear::{self, LinearRef, StepForm};
 use crate::model::ModelParts;
 use crate::policy::{InputLayout, PolicyRef};
 use crate::tensor::Storage;
@@ -33,7 +33,13 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: [u8; 4] = *b"PSCM";
 /// The newest format version this build reads and writes (it reads every one from 1): the
 /// sections of format 3 followed by the linear path's, for a model with one.
-pub const FORMAT_VERSION: u16 = 6;
+pub const FORMAT_VERSION: u16 = 7;
+/// Format of a blob whose recursive linear path has a control-affine step (format 7: bit 1 of
+/// the step byte set; format 6 is the step byte of the plain step).
+pub const AFFINE_VERSION: u16 = 7;
+/// Format of a blob whose recursive linear path sees the history's differences with the plain
+/// step (the step byte after the map, 1).
+pub const STEP_FORM_VERSION: u16 = 6;
 /// Format of a blob whose recursive linear path sees the history's levels (format 6 adds the
 /// form's code after the map).
 pub const RECURSIVE_VERSION: u16 = 5;
@@ -240,9 +246,13 @@ mod wire {
         #[serde(skip)]
         pub recursive: Option<MapWire<'a>>,
         /// How the recursive form sees the history (format 6: a `u8` code after the map's
-        /// section; format 5 is [`StepForm::Levels`]).
+        /// section, bit 0; format 5 is [`StepForm::Levels`]).
         #[serde(skip)]
         pub form: StepForm,
+        /// Whether the recursive form's step is control-affine (format 6: bit 1 of the code;
+        /// format 5 is not).
+        #[serde(skip)]
+        pub affine: bool,
     }
 
     /// The environment an agent was trained on (format 3, after the policy section), so that a
@@ -392,21 +402,23 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     } else {
         (None, rest)
     };
-    let (form, rest): (StepForm, &[u8]) = if header.version >= FORMAT_VERSION {
+    let ((form, affine), rest): ((StepForm, bool), &[u8]) = if header.version >= STEP_FORM_VERSION {
         let (code, rest): (u8, &[u8]) =
             postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?;
-        (StepForm::from_code(code).ok_or(Error::Payload)?, rest)
+        (StepForm::from_step_code(code).ok_or(Error::Payload)?, rest)
     } else {
-        (StepForm::Levels, rest)
+        ((StepForm::Levels, false), rest)
     };
     // Nothing may follow; an environment needs a policy; format 4 exists for a linear path,
-    // format 5 for a recursive one and format 6 for a recursive one of another form.
+    // format 5 for a recursive one and format 6 for a recursive one of another form or step.
     let bad_version = (header.version == LINEAR_VERSION && linear.is_none())
         || (header.version >= RECURSIVE_VERSION && (linear.is_none() || recursive.is_none()))
-        || (header.version == FORMAT_VERSION && form == StepForm::Levels);
+        || (header.version == STEP_FORM_VERSION && (form == StepForm::Levels || affine))
+        || (header.version == AFFINE_VERSION && !affine);
     if let Some(l) = linear.as_mut() {
         l.recursive = recursive;
         l.form = form;
+        l.affine = affine;
     }
     if !rest.is_empty() || (environment.is_some() && policy.is_none()) || bad_version {
         return Err(Error::Payload);
@@ -615,7 +627,8 @@ pub(crate) fn model_from_payload<'a>(
                                 found: r.proj.scales.len(),
                             });
                         }
-                        let mut m = map(r, n, d_o, false)?;
+                        let outputs = linear::step_map_outputs(d_o, d_a, lags, l.affine);
+                        let mut m = map(r, n, outputs, false)?;
                         m.proj.storage = Storage::F32(r.proj.data);
                         (n.saturating_add(1), d_o, Some(m))
                     }
@@ -629,6 +642,7 @@ pub(crate) fn model_from_payload<'a>(
                     },
                     recursive,
                     form: l.form,
+                    affine: l.affine,
                 })
             }
         },
@@ -679,7 +693,8 @@ pub fn encode(
         e.validate(payload.dims[0] as usize)?;
     }
     let version = match (policy, environment, linear) {
-        (_, _, Some(l)) if l.recursive.is_some() && l.form != StepForm::Levels => FORMAT_VERSION,
+        (_, _, Some(l)) if l.recursive.is_some() && l.affine => AFFINE_VERSION,
+        (_, _, Some(l)) if l.recursive.is_some() && l.form != StepForm::Levels => STEP_FORM_VERSION,
         (_, _, Some(l)) if l.recursive.is_some() => RECURSIVE_VERSION,
         (_, _, Some(_)) => LINEAR_VERSION,
         (None, _, None) => MODEL_ONLY_VERSION,
@@ -708,8 +723,8 @@ pub fn encode(
             .map_err(|_| full())?
             .len();
     }
-    if version >= FORMAT_VERSION {
-        let code = linear.map_or(0, |l| l.form.code());
+    if version >= STEP_FORM_VERSION {
+        let code = linear.map_or(0, |l| l.form.step_code(l.affine));
         n += postcard::to_slice(&code, &mut body[n..])
             .map_err(|_| full())?
             .len();
@@ -846,13 +861,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 7] {
+        for v in [0, 8] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 6
+                    supported: 7
                 })
             );
         }
@@ -1075,6 +1090,7 @@ mod tests {
             w: &w,
             recursive: None,
             form: StepForm::Levels,
+            affine: false,
         };
         let mut out = [0u8; 512];
         let n = encode(
@@ -1124,6 +1140,7 @@ mod tests {
                 w: &short,
                 recursive: None,
                 form: StepForm::Levels,
+                affine: false,
             }),
             WeightType::F32,
             false,
@@ -1144,6 +1161,7 @@ mod tests {
             w: &[],
             recursive: None,
             form: StepForm::Levels,
+            affine: false,
         };
         let k = encode(
             &tiny_payload(),
@@ -1238,6 +1256,7 @@ mod tests {
             w: &w1,
             recursive: Some(map),
             form: StepForm::Levels,
+            affine: false,
         };
         let mut out = [0u8; 600];
         let n = encode(
@@ -1336,7 +1355,9 @@ mod tests {
 
     /// The differences form is format 6: format 5's bytes and one code byte (1) after the
     /// map. Format 6 with the levels' code (which format 5 holds) or an unknown code is
-    /// refused; at L = 1 there is no difference to take, so the forecast is format 5's.
+    /// refused; at L = 1 there is no difference to take, so the forecast is format 5's. A
+    /// control-affine step is format 7 (bit 1 of the byte; its map's projection `2D ×
+    /// (1 + L·d_a)·d_o`); either format with the other's byte is refused.
     #[test]
     fn golden_differences_bytes_are_format_6_with_the_form_after_the_map() {
         let bytes = RecursiveBytes::new();
@@ -1347,6 +1368,7 @@ mod tests {
             w: &w1,
             recursive: Some(map),
             form: StepForm::Levels,
+            affine: false,
         };
         let differences = LinearWire {
             form: StepForm::Differences,
@@ -1391,11 +1413,51 @@ mod tests {
         let body = &six[12..n6 - TRAILER_LEN];
         let mut edited = [0u8; 600];
         edited[..body.len()].copy_from_slice(body);
-        for code in [0u8, 2, 255] {
+        for code in [0u8, 4, 255] {
             edited[body.len() - 1] = code;
             let (b, r) = rewrap(6, &edited[..body.len()]);
             assert_eq!(load(&b[..r]).err(), Some(Error::Payload), "code {code}");
         }
+        // The control-affine bit is format 7's: in format 6 it is `Payload`; in format 7 on a
+        // map of the plain step's width, its dimensions are refused.
+        edited[body.len() - 1] = 2;
+        let (b, r) = rewrap(6, &edited[..body.len()]);
+        assert_eq!(load(&b[..r]).err(), Some(Error::Payload));
+        let (b, r) = rewrap(7, &edited[..body.len()]);
+        assert!(matches!(load(&b[..r]), Err(Error::Dimension { .. })));
+        // A control-affine step (L = 1: U_0 and U_1 of a_t side by side, 2 × 2): code 2 | form.
+        let proj2: [u8; 16] = {
+            let mut p = [0u8; 16];
+            for (c, v) in p.chunks_exact_mut(4).zip([0.5f32, -0.25, 0.125, 0.75]) {
+                c.copy_from_slice(&v.to_le_bytes());
+            }
+            p
+        };
+        let affine = LinearWire {
+            recursive: Some(MapWire {
+                proj: WeightWire {
+                    data: &proj2,
+                    scales: &[],
+                },
+                ..map
+            }),
+            affine: true,
+            ..differences
+        };
+        let mut out = [0u8; 600];
+        let na = enc(&affine, &mut out);
+        assert_eq!(u16_at(&out, 4), 7);
+        assert_eq!(out[na - TRAILER_LEN - 1], 3, "differences | affine");
+        // Format 7 without the affine bit is `Payload`.
+        let body = &out[12..na - TRAILER_LEN];
+        let mut plain = [0u8; 600];
+        plain[..body.len()].copy_from_slice(body);
+        plain[body.len() - 1] = 1;
+        let (b, r) = rewrap(7, &plain[..body.len()]);
+        assert_eq!(load(&b[..r]).err(), Some(Error::Payload));
+        let ma = load(&out[..na]).unwrap();
+        let l = ma.parts().linear.unwrap();
+        assert!(l.affine && l.form == StepForm::Differences);
         // Format 6 without the code byte, and format 5 with it, are refused too.
         let (b, r) = rewrap(6, &body[..body.len() - 1]);
         assert_eq!(load(&b[..r]).err(), Some(Error::Payload));

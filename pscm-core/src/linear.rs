@@ -25,6 +25,19 @@
 //! recursive form learns one step, in `L·(d_o+d_a) + d_a` dimensions, and lets the rollout
 //! compound it.
 //!
+//! **Control-affine** (`affine`): the step is affine in the actions it sees, with
+//! coefficients that are functions of the observations alone,
+//!
+//! `Δz_j = W_1ᵀ[x_j ; 1] + U_0ᵀ z_r(x_j) + Σ_i w_i·U_iᵀ z_r(x_j)`,
+//!
+//! `w_i` the regressor's actions ([`affine_inputs`]: every pair's but the oldest, and the
+//! step's), `z_r` a map that does not read them (their inverse scales 0). A mechanical system
+//! is affine in its forces (`M(q)q̈ = τ(a) + h(q, q̇)`), and a step of that shape carries to
+//! action sequences the training data did not hold, where a map of the actions jointly
+//! extrapolates. The map's projection holds `[U_0, U_1, …, U_m]` side by side (`2D ×
+//! (1+m)·d_o`, the map's output `y = [U_0, …]ᵀ z_r`), and `Δz_c = y_c + Σ_i w_i·y_{(1+i)·d_o + c}`
+//! plus `W_1`'s part.
+//!
 //! `z` standardises each coordinate as the feature maps do,
 //! `z(o) = (o − offset_o)·inv_scale_o` and `z(a) = (a − offset_a)·inv_scale_a` (the offsets
 //! and inverse scales of `φ_o` and `φ_a`). Before the first step the history holds zeros (the
@@ -77,6 +90,20 @@ impl StepForm {
         }
     }
 
+    /// The `u8` a blob stores for this form with `affine` (format 6: bit 0 the form, bit 1
+    /// the control-affine step).
+    pub const fn step_code(self, affine: bool) -> u8 {
+        self.code() | ((affine as u8) << 1)
+    }
+
+    /// The form and the control-affine flag of a blob's step code, if it is one.
+    pub const fn from_step_code(code: u8) -> Option<(StepForm, bool)> {
+        match StepForm::from_code(code & 1) {
+            Some(form) if code & !3 == 0 => Some((form, code & 2 != 0)),
+            _ => None,
+        }
+    }
+
     /// Rewrites the regressor `x` (the pairs layout of `r_j`, `L` pairs of `d_o + d_a` then
     /// the step's action) into this form, in place: for `Differences`,
     /// `x[p·(d_o+d_a) + c] ← x[(p+1)·(d_o+d_a) + c] − x[p·(d_o+d_a) + c]` for p = 0..L−2
@@ -116,6 +143,28 @@ pub struct LinearRef<'a> {
     pub recursive: Option<FeatureMapRef<'a>>,
     /// How the recursive form sees the history (the direct form ignores it).
     pub form: StepForm,
+    /// Whether the recursive form's step is control-affine (module doc; the direct form
+    /// ignores it).
+    pub affine: bool,
+}
+
+/// Indices in the one-step regressor `r` of the actions a control-affine step multiplies its
+/// map by: the action slot of every pair but the oldest (`a_{t+j−L}` acted before the oldest
+/// observation was seen), then the step's action `a_{t+j}`; `L·d_a` of them.
+pub fn affine_inputs(d_o: usize, d_a: usize, lags: usize) -> impl Iterator<Item = usize> {
+    let pair = d_o + d_a;
+    (1..lags)
+        .flat_map(move |p| (0..d_a).map(move |i| p * pair + d_o + i))
+        .chain((0..d_a).map(move |i| lags * pair + i))
+}
+
+/// Outputs of a recursive path's map: `d_o`, or `(1 + L·d_a)·d_o` for a control-affine step.
+pub const fn step_map_outputs(d_o: usize, d_a: usize, lags: usize, affine: bool) -> usize {
+    if affine {
+        d_o.saturating_mul(lags.saturating_mul(d_a).saturating_add(1))
+    } else {
+        d_o
+    }
 }
 
 /// The standardisations a linear path reads its inputs in and writes its forecast in: the
@@ -189,7 +238,15 @@ impl LinearRef<'_> {
             ),
             Some(map) => {
                 let n = Self::step_regressor_dim(d, self.lags);
-                map.validate("recursive path map", n, d.d_o)?;
+                let outputs = step_map_outputs(d.d_o, d.d_a, self.lags, self.affine);
+                if outputs > MAX_FEATURE_INPUT {
+                    return Err(Error::Capacity {
+                        what: "control-affine step outputs ((1 + L·d_a)·d_o)",
+                        needed: outputs,
+                        available: MAX_FEATURE_INPUT,
+                    });
+                }
+                map.validate("recursive path map", n, outputs)?;
                 self.w.check_shape("w_lin", n.saturating_add(1), d.d_o)
             }
         }
@@ -201,7 +258,8 @@ impl LinearRef<'_> {
     ///
     /// Cost, direct: `(L·(d_o+d_a) + k·d_a + 1)·k·d_o` multiply-adds. Recursive, per step
     /// of the horizon: the map's (`2n + D·n + 2D·d_o`, `D` cos/sin pairs, n =
-    /// `L·(d_o+d_a) + d_a`) and `(n + 1)·d_o` for `W_1`.
+    /// `L·(d_o+d_a) + d_a`) and `(n + 1)·d_o` for `W_1`; control-affine, `2D·(1+m)·d_o` for
+    /// the map's projection and `m·d_o` more (m = `L·d_a`).
     pub fn add_forecast<S: Real>(
         &self,
         d: &Dims,
@@ -266,6 +324,10 @@ impl LinearRef<'_> {
         let mut x = [S::ZERO; MAX_FEATURE_INPUT];
         let mut g = [S::ZERO; MAX_FEATURE_INPUT];
         let g = &mut g[..d_o];
+        // A control-affine step's map output [y_0 ; y_1 ; …] (validate() bounds its length).
+        let mut y = [S::ZERO; MAX_FEATURE_INPUT];
+        let lags = n_hist / pair;
+        let outputs = step_map_outputs(d_o, d_a, lags, self.affine).min(MAX_FEATURE_INPUT);
         let newest = n_hist - pair;
         // The range the history may take: the training range, widened to the observations
         // the history holds (a trajectory that has left the range keeps its dynamics; one
@@ -306,7 +368,21 @@ impl LinearRef<'_> {
                     &x[..n]
                 }
             };
-            map.apply(input, g);
+            if self.affine {
+                // Δz_c = y_c + Σ_i w_i·y_{(1+i)·d_o + c}, y = [U_0, U_1, …]ᵀ z_r(x)
+                let y = &mut y[..outputs];
+                map.apply(input, y);
+                g.copy_from_slice(&y[..d_o]);
+                let terms = y[d_o..].chunks_exact(d_o);
+                for (idx, y_i) in affine_inputs(d_o, d_a, lags).zip(terms) {
+                    let w = input[idx];
+                    for (gc, &yc) in g.iter_mut().zip(y_i) {
+                        *gc += w * yc;
+                    }
+                }
+            } else {
+                map.apply(input, g);
+            }
             for (row, &v) in input.iter().enumerate() {
                 self.w.axpy_row(row, v, g);
             }
@@ -402,15 +478,36 @@ mod tests {
     /// the history: checked against the equation written out in f64 for `d_o = 1, d_a = 1,
     /// L = 2, k = 4`, one frequency, with a clamp that binds (the forecast at the training
     /// range, the history at the training range widened to the history's observations), in
-    /// both forms (`Differences`: the oldest observation's slot holds `z(o_{t−1}) − z(o_{t−2})`).
+    /// both forms (`Differences`: the oldest observation's slot holds `z(o_{t−1}) − z(o_{t−2})`),
+    /// plain and control-affine (`Δz` adds `z(a_{t−1})·U_1ᵀz_r + z(a_t)·U_2ᵀz_r`).
     #[test]
     fn the_recursive_form_rolls_its_one_step_equation_out() {
         for form in [StepForm::Levels, StepForm::Differences] {
-            rolls_out(form);
+            for affine in [false, true] {
+                rolls_out(form, affine);
+            }
         }
     }
 
-    fn rolls_out(form: StepForm) {
+    /// The blob's step code: bit 0 the form, bit 1 the control-affine step, nothing else.
+    #[test]
+    fn step_codes_round_trip_and_unknown_bits_are_refused() {
+        for form in [StepForm::Levels, StepForm::Differences] {
+            for affine in [false, true] {
+                let code = form.step_code(affine);
+                assert_eq!(StepForm::from_step_code(code), Some((form, affine)));
+            }
+        }
+        assert_eq!(StepForm::Differences.step_code(true), 3);
+        assert!((4..=255).all(|c| StepForm::from_step_code(c).is_none()));
+        assert!(affine_inputs(1, 1, 2).eq([3, 4]));
+        assert!(affine_inputs(5, 2, 2).eq([12, 13, 14, 15]));
+        assert!(affine_inputs(2, 1, 1).eq([3]));
+        assert_eq!(step_map_outputs(5, 2, 2, true), 25);
+        assert_eq!(step_map_outputs(5, 2, 2, false), 5);
+    }
+
+    fn rolls_out(form: StepForm, affine: bool) {
         let d = Dims {
             d_o: 1,
             d_a: 1,
@@ -427,19 +524,26 @@ mod tests {
         // r = [z(o_{t−2}), z(a_{t−2}), z(o_{t−1}), z(a_{t−1}), z(a_t)]
         let (off_r, inv_r) = ([0.1, -0.2, 0.0, 0.3, 0.05], [1.0, 2.0, 0.5, 1.5, 1.0]);
         let freqs = [0.7, -0.4, 1.1, 0.2, -0.9];
-        let u_r = [0.3, -0.6];
+        // Rows cos, sin; columns U_0 (and, control-affine, U_1 of a_{t−1}, U_2 of a_t).
+        let u_r = [0.3, 0.2, -0.1, -0.6, 0.15, 0.05];
+        let u_plain = [0.3, -0.6];
         let w1 = [0.05, -0.1, 0.9, 0.2, 0.4, 0.01];
         let map = FeatureMapRef {
             offset: Tensor::vector(&off_r),
             inv_scale: Tensor::vector(&inv_r),
             freqs: Tensor::f64(&freqs, 1, 5),
-            proj: Tensor::f64(&u_r, 2, 1),
+            proj: if affine {
+                Tensor::f64(&u_r, 2, 3)
+            } else {
+                Tensor::f64(&u_plain, 2, 1)
+            },
         };
         let lin = LinearRef {
             lags: 2,
             w: Tensor::f64(&w1, 6, 1),
             recursive: Some(map),
             form,
+            affine,
         };
         lin.validate(&d).unwrap();
         let (o_off, o_inv, a_off, a_inv) = ([0.2], [2.0], [-0.1], [4.0]);
@@ -471,10 +575,16 @@ mod tests {
             let u: f64 = (0..5)
                 .map(|i| (r[i] - off_r[i]) * inv_r[i] * freqs[i])
                 .sum();
-            let dz = u.cos() * u_r[0]
-                + u.sin() * u_r[1]
-                + (0..5).map(|i| w1[i] * r[i]).sum::<f64>()
-                + w1[5];
+            let (c0, s0) = if affine {
+                (
+                    u_r[0] + r[3] * u_r[1] + r[4] * u_r[2],
+                    u_r[3] + r[3] * u_r[4] + r[4] * u_r[5],
+                )
+            } else {
+                (u_plain[0], u_plain[1])
+            };
+            let dz =
+                u.cos() * c0 + u.sin() * s0 + (0..5).map(|i| w1[i] * r[i]).sum::<f64>() + w1[5];
             let level = (h[2] + dz) / o_inv[0] + o_off[0];
             let o = level.clamp(lo[0], hi[0]);
             clamped += usize::from(o != level);
@@ -491,9 +601,21 @@ mod tests {
             h = [h[2], h[3], (fed - o_off[0]) * o_inv[0], za];
         }
         assert!(clamped > 0, "the clamp binds somewhere in this rollout");
+        // A control-affine map whose projection has the plain step's width is refused.
+        if affine {
+            let narrow = LinearRef {
+                recursive: Some(FeatureMapRef {
+                    proj: Tensor::f64(&u_plain, 2, 1),
+                    ..map
+                }),
+                ..lin
+            };
+            assert!(narrow.validate(&d).is_err());
+        }
         // The direct form of the same lags needs another W_lin: refused, naming it.
         let direct = LinearRef {
             recursive: None,
+            affine: false,
             ..lin
         };
         assert!(matches!(

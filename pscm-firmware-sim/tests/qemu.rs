@@ -106,10 +106,11 @@ fn fixture() -> &'static Fixture {
                 lambda: 1e-3,
                 recursive: Some(pscm_train::fit::config::RecursiveConfig {
                     form: Some(pscm_core::linear::StepForm::Differences),
+                    affine: Some(false),
                     ..pscm_train::fit::config::RecursiveConfig::new(16)
                 }),
             }),
-            ..cfg
+            ..cfg.clone()
         };
         let recursive = pscm_train::fit::two_stage::fit(
             &ds.select("0-3").unwrap(),
@@ -122,6 +123,28 @@ fn fixture() -> &'static Fixture {
         let p = dir.path().join("m-recursive-F32.pscm");
         let bytes = to_blob(&recursive, WeightType::F32, true).unwrap();
         assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 6);
+        std::fs::write(&p, bytes).unwrap();
+        blobs.push((WeightType::F32, p));
+        // Its step control-affine (format 7: the map's projection (1 + L·d_a)-fold, the
+        // actions' terms after the map in every rollout step).
+        let affine_cfg = Config {
+            linear: Some(pscm_train::fit::config::LinearConfig {
+                lags: 2,
+                lambda: 1e-3,
+                recursive: Some(pscm_train::fit::config::RecursiveConfig {
+                    form: Some(pscm_core::linear::StepForm::Differences),
+                    affine: Some(true),
+                    ..pscm_train::fit::config::RecursiveConfig::new(16)
+                }),
+            }),
+            ..cfg
+        };
+        let affine =
+            pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &affine_cfg, &|_| {})
+                .unwrap();
+        let p = dir.path().join("m-affine-F32.pscm");
+        let bytes = to_blob(&affine, WeightType::F32, true).unwrap();
+        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 7);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::F32, p));
         let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("../pscm-core/golden/agent.pscm");

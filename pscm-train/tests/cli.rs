@@ -932,6 +932,11 @@ fn train_defaults_to_the_pscm_preset_and_the_paper_is_one_flag_away() {
             &["--increments", "--recursive", "100"][..],
             "drop --increments",
         ),
+        (
+            &["--recursive", "8000", "--recursive-block", "5000"][..],
+            "linear.recursive.block",
+        ),
+        (&["--recursive", "40000"][..], "must be in 1..=32768"),
     ] {
         let o = run(&[
             &["train"],

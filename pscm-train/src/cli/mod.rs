@@ -257,6 +257,12 @@ pub struct HyperArgs {
     /// with `--preset pscm`), and 0 with `--increments` or `--linear 0`.
     #[arg(long, value_name = "D")]
     pub recursive: Option<usize>,
+    /// Random features per ridge block of the recursive form: its D features are fitted as
+    /// ⌈D/B⌉ ridge regressions of nearly equal blocks whose one-step predictions are
+    /// averaged (one map of D features on the device; a block's solve holds (2B + n + 1)²
+    /// numbers in memory). At most 4096. Default: 2000.
+    #[arg(long, value_name = "B")]
+    pub recursive_block: Option<usize>,
     /// Ridge λ of the recursive form's one-step regression (unit-variance targets).
     /// Default: chosen from 1e-7…1e-1 by the rollout's error on the validation trajectories
     /// (without any, on the last fifth of the training trajectories).
@@ -278,6 +284,13 @@ pub struct HyperArgs {
     /// Default: chosen on validation as the λ is.
     #[arg(long, value_name = "FORM")]
     pub recursive_form: Option<StepFormArg>,
+    /// Whether the recursive form's step is control-affine: affine in the actions it sees,
+    /// with coefficients that are random-feature functions of the observations alone (a
+    /// mechanical system is affine in its forces; such a step carries to action sequences
+    /// the training data did not hold). The map's projection grows (1 + L·d_a)-fold.
+    /// Default: chosen on validation as the form is.
+    #[arg(long, value_name = "BOOL", action = clap::ArgAction::Set)]
+    pub recursive_affine: Option<bool>,
     /// Epochs of the recursive form's refinement through its rollout: U_r and W_1 moved from
     /// the ridge's one-step solution by the gradient of the k-step forecast error (each step
     /// fed the forecasts before it), stopped on the validation trajectories (without any, on
@@ -378,10 +391,12 @@ impl HyperArgs {
                 lambda: self.linear_lambda,
                 recursive: (recursive > 0).then_some(RecursiveConfig {
                     features: recursive,
+                    block: self.recursive_block,
                     lambda: self.recursive_lambda,
                     noise: self.recursive_noise,
                     bandwidth: self.recursive_bandwidth,
                     form: self.recursive_form.map(StepFormArg::form),
+                    affine: self.recursive_affine,
                     refine: self
                         .recursive_refine
                         .unwrap_or(preset.recursive_refine_epochs()),

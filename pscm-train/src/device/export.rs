@@ -322,6 +322,7 @@ fn encode_blob(
         w,
         recursive: recursive.as_ref().map(|(m, b)| map_wire(m, b)),
         form: model.linear.as_ref().map_or(StepForm::Levels, |l| l.form),
+        affine: model.linear.as_ref().is_some_and(|l| l.affine),
     });
     let bound = bound
         + linear_bytes.as_ref().map_or(0, |(_, w)| w.len() + 16)
@@ -378,15 +379,15 @@ impl Footprint {
     pub fn of(blob_len: usize, model: &ModelRef<'_>) -> Footprint {
         let d = model.dims();
         let p_cap = d.max_vector();
-        // [S; MAX_FEATURE_INPUT] ×5 in `LinearRef::add_forecast`'s rollout (r, its form x,
-        // the step's output and the history's range).
+        // [S; MAX_FEATURE_INPUT] ×6 in `LinearRef::add_forecast`'s rollout (r, its form x,
+        // the step's output, a control-affine map's output and the history's range).
         let rollout = match model
             .parts()
             .linear
             .as_ref()
             .and_then(|l| l.recursive.as_ref())
         {
-            Some(_) => 5,
+            Some(_) => 6,
             None => 0,
         };
         let integer = matches!(model.parts().w_ex.storage, pscm_core::Storage::Q15 { .. });

@@ -164,8 +164,16 @@ pub struct LinearConfig {
     pub recursive: Option<RecursiveConfig>,
 }
 
-/// Most random features of the recursive path: its ridge holds (2D + n + 1)² f64 in memory.
-pub const MAX_RECURSIVE_FEATURES: usize = 4096;
+/// Most random features of the recursive path (its map's frequencies and `U_r`, `2D × d_o`).
+pub const MAX_RECURSIVE_FEATURES: usize = 32768;
+
+/// Most random features of one ridge block of the recursive path: a block's solve holds
+/// `(2B + n + 1)²` f64 in memory (0.5 GB at 4096).
+pub const MAX_RECURSIVE_BLOCK: usize = 4096;
+
+/// Random features per ridge block of the recursive path when none is given
+/// ([`crate::fit::recursive`], "Blocks").
+pub const DEFAULT_RECURSIVE_BLOCK: usize = 2000;
 
 /// Settings of the linear path's recursive form.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -173,6 +181,11 @@ pub const MAX_RECURSIVE_FEATURES: usize = 4096;
 pub struct RecursiveConfig {
     /// Random Fourier features D of the one-step regressor (≥ 1).
     pub features: usize,
+    /// Features per ridge block B: the D features are fitted in ⌈D/B⌉ ridge regressions of
+    /// nearly equal blocks whose predictions are averaged ([`crate::fit::recursive`],
+    /// "Blocks"); `None`: [`DEFAULT_RECURSIVE_BLOCK`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub block: Option<usize>,
     /// Ridge λ of the one-step regression (unit-variance targets); `None` chooses it from
     /// [`crate::fit::recursive::LAMBDAS`] on the validation trajectories (or held-out
     /// training ones).
@@ -189,6 +202,10 @@ pub struct RecursiveConfig {
     /// chooses it from [`crate::fit::recursive::FORMS`] as λ is chosen.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub form: Option<pscm_core::linear::StepForm>,
+    /// Whether the step is control-affine ([`pscm_core::linear`]); `None` chooses it on the
+    /// validation rollouts as the form is chosen.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub affine: Option<bool>,
     /// Epochs of the refinement through the rollout
     /// ([`crate::fit::recursive::rollout::refine`]; 0, omitted from `config.json`: none).
     #[serde(default, skip_serializing_if = "is_zero")]
@@ -204,10 +221,12 @@ impl RecursiveConfig {
     pub fn new(features: usize) -> Self {
         RecursiveConfig {
             features,
+            block: None,
             lambda: None,
             noise: None,
             bandwidth: None,
             form: None,
+            affine: None,
             refine: 0,
         }
     }
@@ -417,7 +436,14 @@ impl Config {
                     return fail(
                         "linear.recursive.features",
                         r.features.to_string(),
-                        "must be in 1..=4096 (the one-step ridge solves a (2D + n + 1)² system in memory: 0.5 GB at 4096)",
+                        "must be in 1..=32768",
+                    );
+                }
+                if r.block.is_some_and(|b| b == 0 || b > MAX_RECURSIVE_BLOCK) {
+                    return fail(
+                        "linear.recursive.block",
+                        r.block.map_or(String::new(), |b| b.to_string()),
+                        "must be in 1..=4096 (a block's ridge solves a (2B + n + 1)² system in memory: 0.5 GB at 4096)",
                     );
                 }
                 if r.lambda.is_some_and(|x| !(x > 0.0 && x.is_finite())) {

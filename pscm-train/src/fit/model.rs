@@ -119,6 +119,10 @@ pub struct LinearPath {
     /// chosen).
     #[serde(default, skip_serializing_if = "is_levels")]
     pub form: StepForm,
+    /// Whether the recursive form's step is control-affine ([`pscm_core::linear`]; false when
+    /// omitted, as before it could be chosen).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub affine: bool,
     /// The ridge λ the recursive form was fitted with (chosen or given).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recursive_lambda: Option<f64>,
@@ -197,7 +201,7 @@ impl Model {
             obs_max: Tensor::vector(&self.obs_max),
             linear: self.linear.as_ref().map(|l| {
                 let cols = if l.recursive.is_some() {
-                    d.d_o
+                    d.d_o // W_1: the map carries a control-affine step's wider output
                 } else {
                     d.k * d.d_o
                 };
@@ -206,6 +210,7 @@ impl Model {
                     w: matrix(&l.w, l.w.len() / cols.max(1)),
                     recursive: l.recursive.as_ref().map(FeatureMap::as_core),
                     form: l.form,
+                    affine: l.affine,
                 }
             }),
             policy: None,

@@ -2,7 +2,7 @@
 //! state projection → stage 2 → horizon predictor. Consistent, with no local optima.
 
 use crate::data::{Trajectory, observation_range};
-use crate::fit::config::{Config, ConfigError};
+use crate::fit::config::{Config, ConfigError, DEFAULT_RECURSIVE_BLOCK};
 use crate::fit::features::{FeatureConfig, FeatureMap};
 use crate::fit::linear::{self, Shape as LinearShape, Standardise};
 use crate::fit::model::{DimsRecord, LinearPath, MODEL_FORMAT, Model};
@@ -302,6 +302,7 @@ pub fn fit_validated(
                     let path = LinearPath {
                         lags: lin.lags,
                         form: StepForm::Levels,
+                        affine: false,
                         w: row_major(&w_lin),
                         recursive: None,
                         recursive_lambda: None,
@@ -322,16 +323,26 @@ pub fn fit_validated(
                             expected: "too many for the recursive form: its one-step map takes L·(d_o + d_a) + d_a inputs, at most 128 (the core's feature-map bound); lower --linear or use --recursive 0",
                         }));
                     }
+                    let outputs = pscm_core::linear::step_map_outputs(d_o, d_a, lin.lags, true);
+                    if rc.affine == Some(true) && outputs > pscm_core::features::MAX_FEATURE_INPUT {
+                        return Err(LearnError::Config(ConfigError {
+                            field: "linear.recursive.affine",
+                            value: "true".into(),
+                            expected: "a control-affine step of at most 128 outputs: (1 + L·d_a)·d_o is above it; lower --linear or use --recursive-affine false",
+                        }));
+                    }
                     let setup = recursive::Setup {
                         d_o,
                         d_a,
                         k,
                         lags: lin.lags,
                         features: rc.features,
+                        block: rc.block.unwrap_or(DEFAULT_RECURSIVE_BLOCK),
                         lambda: rc.lambda,
                         noise: rc.noise,
                         bandwidth_scale: rc.bandwidth,
                         form: rc.form,
+                        affine: rc.affine,
                         seed: cfg.seed,
                         bandwidth_percentile: cfg.bandwidth_percentile,
                         bandwidth_rows: cfg.bandwidth_rows,
@@ -355,6 +366,7 @@ pub fn fit_validated(
                     let path = LinearPath {
                         lags: lin.lags,
                         form: fitted.form,
+                        affine: fitted.affine,
                         w: fitted.w.clone(),
                         recursive: Some(fitted.map.clone()),
                         recursive_lambda: Some(fitted.lambda),
@@ -591,8 +603,41 @@ mod recursive_tests {
         let blob =
             crate::device::export::to_blob(&recursive, pscm_core::blob::WeightType::F32, true)
                 .unwrap();
-        assert_eq!(pscm_core::blob::parse_header(&blob).unwrap().version, 5);
+        // Format 5 for the levels' plain step, 6 for the differences', 7 for a control-affine
+        // step.
+        let version = match (lin.affine, lin.form) {
+            (true, _) => 7,
+            (false, StepForm::Levels) => 5,
+            (false, StepForm::Differences) => 6,
+        };
+        assert_eq!(
+            pscm_core::blob::parse_header(&blob).unwrap().version,
+            version
+        );
         device_agrees(&protocol, blob, test, &r);
+        // Each step given, exported and run by the core alike.
+        for affine in [false, true] {
+            let given = fit(
+                train,
+                1,
+                1,
+                &path(Some(RecursiveConfig {
+                    affine: Some(affine),
+                    ..RecursiveConfig::new(50)
+                })),
+                &|_| {},
+            )
+            .unwrap();
+            assert_eq!(given.linear.as_ref().unwrap().affine, affine);
+            let protocol = Protocol::for_model(&given);
+            let mse = protocol.mse(&given, test).unwrap();
+            let blob =
+                crate::device::export::to_blob(&given, pscm_core::blob::WeightType::F32, true)
+                    .unwrap();
+            let loaded = pscm_core::blob::load(&blob).unwrap();
+            assert_eq!(loaded.parts().linear.unwrap().affine, affine);
+            device_agrees(&protocol, blob, test, &mse);
+        }
 
         // Refined through its rollout (stopped on validation): recorded, no worse on the
         // stopping trajectories, exported in the same format and run by the core alike.

@@ -250,10 +250,12 @@ impl Space {
                 recursive: (self.recursive[rec] > 0 && !self.increments[inc]).then(|| {
                     RecursiveConfig {
                         features: self.recursive[rec],
+                        block: None,
                         lambda: None,
                         noise: None,
                         bandwidth: None,
                         form: None,
+                        affine: None,
                         refine: self.recursive_refine[rec_refine],
                     }
                 }),

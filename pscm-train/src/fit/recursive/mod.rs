@@ -26,6 +26,25 @@
 //! any (the fit then uses every training trajectory), else on the last fifth of the training
 //! trajectories, and the fit redone on them all.
 //!
+//! **Control-affine** (`affine`, [`pscm_core::linear`]): the map reads the observations
+//! alone (its inverse scales 0 on the actions) and the design row holds each of its features
+//! `φ_j` times `[1, w_1, …, w_m]`, the regressor's actions ([`pscm_core::linear::affine_inputs`]),
+//! interleaved (`f[j·(1+m) + i] = w_i·φ_j`), so that the solve's rows of `φ_j` are row `j` of
+//! the map's projection `[U_0, U_1, …, U_m]` as the core stores it; `W_1` still reads every
+//! input but the oldest action. On the swimmer (numpy, D = 1000, λ 0.1, seeds 0–2, unrefined,
+//! without the PSCM's residual) it took the test's h = 10 from 1.0–1.2 to 0.70–0.72 and the
+//! validation's mean over horizons from 0.16 to 0.13.
+//!
+//! **Blocks** (`block` B): the D features are split into ⌈D/B⌉ nearly equal blocks of
+//! consecutive frequencies, each fitted by its own ridge regression `[U_b ; W_b]` on its
+//! block's features and the linear part, and the path is their average weighted by the
+//! blocks' sizes `D_b/D`: one map of D features whose `U_r` rows are the blocks'
+//! `U_b·√(D_b/D)` (a block's features are scaled by `D_b^{−1/2}`, the map's by `D^{−1/2}`)
+//! and `W_1 = Σ_b (D_b/D)·W_b`. The device runs it as any map of D features. An average of
+//! ridges on independent draws of frequencies is a lower-variance estimate than one ridge
+//! on the draw they make together and costs `N·(2D)²/⌈D/B⌉` to build in the primal form
+//! instead of `N·(2D)²`, its memory `(2B)²` instead of `(2D)²`.
+//!
 //! **Refined through the rollout** (`refine` epochs, [`rollout`]): the ridge minimises the
 //! one-step error; the forecast feeds its own steps back, and [`rollout::refine`] then moves
 //! `U_r` and `W_1` by the gradient of the k-step rollout's error, stopped on the trajectories
@@ -71,6 +90,8 @@ pub struct Setup<'a> {
     pub lags: usize,
     /// Random features D (0: the one-step predictor is linear).
     pub features: usize,
+    /// Features per ridge block B (≥ 1; "Blocks" above).
+    pub block: usize,
     /// λ, or `None` to choose it from [`LAMBDAS`].
     pub lambda: Option<f64>,
     /// σ of the history noise, or `None` to choose it from [`NOISES`].
@@ -79,6 +100,8 @@ pub struct Setup<'a> {
     pub bandwidth_scale: Option<f64>,
     /// How the step sees the history, or `None` to choose it from [`FORMS`].
     pub form: Option<StepForm>,
+    /// Whether the step is control-affine, or `None` to choose it as the form.
+    pub affine: Option<bool>,
     /// Seed of the frequencies.
     pub seed: u64,
     /// Percentile of the pairwise distances the bandwidth is (50: the median heuristic).
@@ -112,8 +135,47 @@ pub struct Fitted {
     pub bandwidth_scale: f64,
     /// The form used.
     pub form: StepForm,
+    /// Whether the step is control-affine.
+    pub affine: bool,
     /// What the refinement through the rollout did (`None`: not run).
     pub refined: Option<rollout::Refined>,
+}
+
+/// How a design row of the one-step regression is laid out: the regressor's shape and whether
+/// the step is control-affine (module doc).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Layout {
+    pub d_o: usize,
+    pub d_a: usize,
+    pub lags: usize,
+    pub affine: bool,
+}
+
+impl Layout {
+    /// The layout of a fitted path of `s`.
+    pub fn of(s: &Setup<'_>, affine: bool) -> Layout {
+        Layout {
+            d_o: s.d_o,
+            d_a: s.d_a,
+            lags: s.lags,
+            affine,
+        }
+    }
+
+    /// Multipliers `m` of a control-affine step (`L·d_a`; 0 otherwise).
+    pub fn terms(&self) -> usize {
+        if self.affine { self.lags * self.d_a } else { 0 }
+    }
+
+    /// Columns of a design row of `nf` features: `2·nf·(1+m) + n + 1`.
+    pub fn width(&self, nf: usize) -> usize {
+        2 * nf * (1 + self.terms()) + self.lags * (self.d_o + self.d_a) + self.d_a + 1
+    }
+
+    /// The regressor's columns `W_1` leaves out: the oldest pair's action.
+    pub fn unread(&self) -> std::ops::Range<usize> {
+        self.d_o..self.d_o + self.d_a
+    }
 }
 
 /// The one-step rows of `trajs`: `(trajectory, t)` for every `t ≥ L`.
@@ -193,7 +255,7 @@ impl<'s> Design<'s> {
     /// The map of the regressors in `form`: their standardisation (the oldest action left
     /// out, inverse scale 0), the bandwidth (`scale` times the median heuristic's) and the
     /// frequencies.
-    fn map(&self, form: StepForm, scale: f64) -> FeatureMap {
+    fn map(&self, form: StepForm, affine: bool, scale: f64) -> FeatureMap {
         let (s, n) = (self.s, self.r.ncols());
         let mut x = Mat::<f64>::zeros(self.r.nrows(), n);
         let mut row = vec![0.0; n];
@@ -211,6 +273,14 @@ impl<'s> Design<'s> {
             offset[c] = 0.0;
             inv_scale[c] = 0.0;
         }
+        // A control-affine step's map reads the observations alone.
+        if affine {
+            for c in pscm_core::linear::affine_inputs(s.d_o, s.d_a, s.lags) {
+                offset[c] = 0.0;
+                inv_scale[c] = 0.0;
+            }
+        }
+        let out_dim = pscm_core::linear::step_map_outputs(s.d_o, s.d_a, s.lags, affine);
         let standardised =
             Mat::<f64>::from_fn(x.nrows(), n, |i, j| (x[(i, j)] - offset[j]) * inv_scale[j]);
         let sigma = if s.features > 0 {
@@ -231,7 +301,7 @@ impl<'s> Design<'s> {
             num_freqs: s.features,
             offset,
             inv_scale,
-            out_dim: s.d_o,
+            out_dim,
             proj: Vec::new(),
             freqs: frequencies(s.seed, STREAM, n, s.features, sigma),
             trained_freqs: None,
@@ -240,9 +310,9 @@ impl<'s> Design<'s> {
         }
     }
 
-    /// Columns of the solve: `2D + n + 1`.
-    fn width(&self) -> usize {
-        2 * self.s.features + self.r.ncols() + 1
+    /// The layout of a design of this setup with or without the control-affine step.
+    fn layout(&self, affine: bool) -> Layout {
+        Layout::of(self.s, affine)
     }
 
     /// Row `i`'s regressor (in `form`) and target, its history observations moved by `σ·ε_i`
@@ -276,10 +346,12 @@ impl<'s> Design<'s> {
         &self,
         map: &FeatureMap,
         form: StepForm,
+        affine: bool,
         range: std::ops::Range<usize>,
         sigma: f64,
     ) -> RidgeSystem {
-        let (width, d_o, n) = (self.width(), self.s.d_o, self.r.ncols());
+        let layout = self.layout(affine);
+        let (width, d_o, n) = (layout.width(map.num_freqs), self.s.d_o, self.r.ncols());
         let copies = if sigma > 0.0 { 2 } else { 1 };
         let len = range.len();
         let row_of = |j: usize, r: &mut [f64], y: &mut [f64]| {
@@ -290,7 +362,7 @@ impl<'s> Design<'s> {
             let mut r = vec![0.0; n];
             let mut y = vec![0.0; d_o];
             row_of(j, &mut r, &mut y);
-            features(map, &r, out);
+            features(map, layout, &r, out);
         });
         let t = Rows::from_fn(d_o, copies * len, |j, out| {
             let mut r = vec![0.0; n];
@@ -299,12 +371,70 @@ impl<'s> Design<'s> {
         RidgeSystem::build(&x, &t)
     }
 
+    /// The solutions of every block of `map` ("Blocks"), for each of `lambdas`: one ridge
+    /// system per block over the rows `range` (σ > 0: with their noisy copies), solved for
+    /// every λ before the next block's is built, then combined into one solution of `map`'s
+    /// width (`2D + n + 1`) per λ.
+    #[allow(clippy::too_many_arguments)]
+    fn solve_blocks(
+        &self,
+        map: &FeatureMap,
+        form: StepForm,
+        affine: bool,
+        range: std::ops::Range<usize>,
+        sigma: f64,
+        lambdas: &[f64],
+    ) -> Result<Vec<Mat<f64>>, LinalgError> {
+        let (nf, n, d_o) = (map.num_freqs, self.r.ncols(), self.s.d_o);
+        let layout = self.layout(affine);
+        let per = 1 + layout.terms();
+        let mut combined = vec![Mat::<f64>::zeros(layout.width(nf), d_o); lambdas.len()];
+        for b in blocks(nf, self.s.block) {
+            let nb = b.len();
+            let sub = FeatureMap {
+                num_freqs: nb,
+                freqs: map.freqs[b.start * n..b.end * n].to_vec(),
+                ..map.clone()
+            };
+            let system = self.system(&sub, form, affine, range.clone(), sigma);
+            // A block's features are D_b^{-1/2}·(cos, sin), the map's D^{-1/2}·(cos, sin):
+            // U_r's rows are U_b·√(D_b/D); the linear part is the size-weighted mean.
+            let share = nb as f64 / nf.max(1) as f64;
+            let root = share.sqrt();
+            // Feature jj of the block (cos then sin) is feature `at(jj)` of the map.
+            let at = |jj: usize| {
+                if jj < nb {
+                    b.start + jj
+                } else {
+                    nf + b.start + (jj - nb)
+                }
+            };
+            for (out, &lambda) in combined.iter_mut().zip(lambdas) {
+                let theta = system.solve(lambda, "recursive path")?;
+                for c in 0..d_o {
+                    for jj in 0..2 * nb {
+                        for i in 0..per {
+                            out[(at(jj) * per + i, c)] = theta[(jj * per + i, c)] * root;
+                        }
+                    }
+                    for j in 0..=n {
+                        out[(2 * nf * per + j, c)] += theta[(2 * nb * per + j, c)] * share;
+                    }
+                }
+            }
+        }
+        Ok(combined)
+    }
+
     /// The path of the solution `theta` (weights scaled back to `Δz`'s units; the oldest
     /// action's row of `W_1` exactly 0).
     fn assemble(&self, theta: &Mat<f64>, map: &FeatureMap, c: Choice) -> Fitted {
         let (nf, n, d_o) = (map.num_freqs, self.r.ncols(), self.s.d_o);
+        // The design's rows j·(1+m) + i of φ_j are the projection's row j, column block i
+        // ([U_0, U_1, …], `2D × (1+m)·d_o` row-major): the same flat order.
+        let rows = 2 * nf * (1 + self.layout(c.affine).terms());
         let mut map = map.clone();
-        map.proj = (0..2 * nf)
+        map.proj = (0..rows)
             .flat_map(|j| (0..d_o).map(move |c| (j, c)))
             .map(|(j, c)| theta[(j, c)] * self.y_scale[c])
             .collect();
@@ -314,7 +444,7 @@ impl<'s> Design<'s> {
                 if (d_o..self.pair).contains(&j) {
                     0.0
                 } else {
-                    theta[(2 * nf + j, c)] * self.y_scale[c]
+                    theta[(rows + j, c)] * self.y_scale[c]
                 }
             })
             .collect();
@@ -325,6 +455,7 @@ impl<'s> Design<'s> {
             noise: c.noise,
             bandwidth_scale: c.bandwidth_scale,
             form: c.form,
+            affine: c.affine,
             refined: None,
         }
     }
@@ -334,6 +465,7 @@ impl<'s> Design<'s> {
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Choice {
     form: StepForm,
+    affine: bool,
     lambda: f64,
     noise: f64,
     bandwidth_scale: f64,
@@ -347,7 +479,7 @@ pub fn fit(
     val: &[&Trajectory],
 ) -> Result<Fitted, LinalgError> {
     let design = Design::build(s, trajs);
-    let open = s.lambda.is_none() || s.noise.is_none() || s.form.is_none();
+    let open = s.lambda.is_none() || s.noise.is_none() || s.form.is_none() || s.affine.is_none();
     // Where the choice is scored: the validation trajectories, or the held-out fifth.
     let held_from = if open && val.is_empty() && trajs.len() >= 2 {
         trajs.len() - trajs.len().div_ceil(5)
@@ -367,6 +499,7 @@ pub fn fit(
             .any(|t| t.len(s.d_o) >= s.lags.max(crate::fit::config::BURN_IN) + s.k);
     let given = Choice {
         form: s.form.unwrap_or(StepForm::Differences),
+        affine: s.affine.unwrap_or(false),
         lambda: s.lambda.unwrap_or(1e-3),
         noise: s.noise.unwrap_or(0.0),
         bandwidth_scale: s.bandwidth_scale.unwrap_or(1.0),
@@ -375,33 +508,47 @@ pub fn fit(
         // (error, choice) of the best so far; each form and σ costs one ridge system.
         let mut best = (f64::INFINITY, given);
         let score = |best: &mut (f64, Choice),
-                     form: StepForm,
+                     (form, affine): (StepForm, bool),
                      sigma: f64,
                      lambdas: &[f64]|
          -> Result<(), LinalgError> {
-            let map = design.map(form, given.bandwidth_scale);
-            let system = design.system(&map, form, 0..split, sigma);
-            for &lambda in lambdas {
-                let theta = system.solve(lambda, "recursive path")?;
+            let map = design.map(form, affine, given.bandwidth_scale);
+            let thetas = design.solve_blocks(&map, form, affine, 0..split, sigma, lambdas)?;
+            for (theta, &lambda) in thetas.iter().zip(lambdas) {
                 let c = Choice {
                     form,
+                    affine,
                     lambda,
                     noise: sigma,
                     ..given
                 };
-                let err = rollout_error(s, &design.assemble(&theta, &map, c), scored_on, fit_on);
+                let err = rollout_error(s, &design.assemble(theta, &map, c), scored_on, fit_on);
                 if err < best.0 {
                     *best = (err, c);
                 }
             }
             Ok(())
         };
-        // The form and λ without noise (or at the given σ), then σ in the chosen form, at
-        // the chosen λ and a tenth of it.
+        // The form, the step and λ without noise (or at the given σ), then σ in the chosen
+        // form and step, at the chosen λ and a tenth of it.
         let lambdas: Vec<f64> = s.lambda.map_or(LAMBDAS.to_vec(), |l| vec![l]);
         let forms: Vec<StepForm> = s.form.map_or(FORMS.to_vec(), |f| vec![f]);
+        // A control-affine step whose map output exceeds the core's bound is not a candidate
+        // (given explicitly, `two_stage` refuses it before the fit).
+        let affine_fits = pscm_core::linear::step_map_outputs(s.d_o, s.d_a, s.lags, true)
+            <= pscm_core::features::MAX_FEATURE_INPUT;
+        let steps: Vec<bool> = s.affine.map_or(
+            if affine_fits {
+                vec![false, true]
+            } else {
+                vec![false]
+            },
+            |a| vec![a],
+        );
         for &form in &forms {
-            score(&mut best, form, given.noise, &lambdas)?;
+            for &affine in &steps {
+                score(&mut best, (form, affine), given.noise, &lambdas)?;
+            }
         }
         if s.noise.is_none() {
             let at = best.1;
@@ -410,18 +557,23 @@ pub fn fit(
                 None => vec![at.lambda, at.lambda / 10.0],
             };
             for &sigma in NOISES.iter().filter(|&&x| x > 0.0) {
-                score(&mut best, at.form, sigma, &lambdas)?;
+                score(&mut best, (at.form, at.affine), sigma, &lambdas)?;
             }
         }
         best.1
     } else {
         given
     };
-    let map = design.map(chosen.form, chosen.bandwidth_scale);
-    let theta = design
-        .system(&map, chosen.form, 0..design.rows.len(), chosen.noise)
-        .solve(chosen.lambda, "recursive path")?;
-    let mut fitted = design.assemble(&theta, &map, chosen);
+    let map = design.map(chosen.form, chosen.affine, chosen.bandwidth_scale);
+    let theta = design.solve_blocks(
+        &map,
+        chosen.form,
+        chosen.affine,
+        0..design.rows.len(),
+        chosen.noise,
+        &[chosen.lambda],
+    )?;
+    let mut fitted = design.assemble(&theta[0], &map, chosen);
     if s.refine > 0 {
         // Stopped on the validation trajectories, or on the last fifth of the training ones
         // (refined then on the rest); the clamp is the model's, the range of all of `trajs`.
@@ -438,11 +590,22 @@ pub fn fit(
     Ok(fitted)
 }
 
+/// The blocks of `features` frequencies at most `block` each ("Blocks"): ⌈D/B⌉ ranges of
+/// nearly equal length (`b·D/m .. (b+1)·D/m`), covering `0..D` in order; one empty range for
+/// D = 0 (the linear step alone).
+fn blocks(features: usize, block: usize) -> Vec<std::ops::Range<usize>> {
+    let m = features.div_ceil(block.max(1)).max(1);
+    (0..m)
+        .map(|b| b * features / m..(b + 1) * features / m)
+        .collect()
+}
+
 /// Row of the solve's design for the regressor `r`:
 /// `[D^{−1/2}cos(Ωs) ; D^{−1/2}sin(Ωs) ; r' ; 1]`, the terms the core's rollout computes (`s`
-/// the map's standardised `r`; `r'` is `r` with the columns the map leaves out, inverse
-/// scale 0, at 0).
-fn features(map: &FeatureMap, r: &[f64], out: &mut [f64]) {
+/// the map's standardised `r`; `r'` is `r` with the oldest action, which `W_1` does not read,
+/// at 0). Control-affine (`layout.affine`): each feature `φ_j` of the first part becomes
+/// `[φ_j, w_1·φ_j, …, w_m·φ_j]` (the regressor's actions, module doc).
+pub(crate) fn features(map: &FeatureMap, layout: Layout, r: &[f64], out: &mut [f64]) {
     let (nf, n) = (map.num_freqs, r.len());
     let s: Vec<f64> = (0..n)
         .map(|c| (r[c] - map.offset[c]) * map.inv_scale[c])
@@ -451,12 +614,31 @@ fn features(map: &FeatureMap, r: &[f64], out: &mut [f64]) {
     let u: Vec<f64> = (0..nf)
         .map(|j| (0..n).map(|c| s[c] * map.freqs[j * n + c]).sum())
         .collect();
-    let (cos, rest) = out.split_at_mut(nf);
-    crate::fit::trig::scaled_sin_cos(&u, scale, &mut rest[..nf], cos);
-    for c in 0..n {
-        out[2 * nf + c] = if map.inv_scale[c] == 0.0 { 0.0 } else { r[c] };
+    let per = 1 + layout.terms();
+    let lin = 2 * nf * per;
+    if per == 1 {
+        let (cos, rest) = out.split_at_mut(nf);
+        crate::fit::trig::scaled_sin_cos(&u, scale, &mut rest[..nf], cos);
+    } else {
+        let mut phi = vec![0.0; 2 * nf];
+        let (cos, sin) = phi.split_at_mut(nf);
+        crate::fit::trig::scaled_sin_cos(&u, scale, sin, cos);
+        let w: Vec<f64> = pscm_core::linear::affine_inputs(layout.d_o, layout.d_a, layout.lags)
+            .map(|c| r[c])
+            .collect();
+        for (j, &f) in phi.iter().enumerate() {
+            let row = &mut out[j * per..(j + 1) * per];
+            row[0] = f;
+            for (o, &wi) in row[1..].iter_mut().zip(&w) {
+                *o = wi * f;
+            }
+        }
     }
-    out[2 * nf + n] = 1.0;
+    let unread = layout.unread();
+    for c in 0..n {
+        out[lin + c] = if unread.contains(&c) { 0.0 } else { r[c] };
+    }
+    out[lin + n] = 1.0;
 }
 
 /// Mean and inverse standard deviation of each column (inverse scale 1 for a constant one).
@@ -486,11 +668,15 @@ fn std_dev(x: &[f64]) -> f64 {
 
 /// The core's view of a fitted path and the units it forecasts in, for `dims`.
 pub fn linear_ref<'a>(f: &'a Fitted, lags: usize) -> LinearRef<'a> {
+    // W_1 has a row per input and the constant; its columns are d_o (a control-affine
+    // map's output is wider).
+    let rows = f.map.input_dim() + 1;
     LinearRef {
         lags,
-        w: Tensor::f64(&f.w, f.w.len() / f.map.out_dim.max(1), f.map.out_dim),
+        w: Tensor::f64(&f.w, rows, f.w.len() / rows),
         recursive: Some(f.map.as_core()),
         form: f.form,
+        affine: f.affine,
     }
 }
 
@@ -608,6 +794,148 @@ mod tests {
         }
     }
 
+    /// The standardisation and units of the tests' one-dimensional synth data.
+    struct TestUnits {
+        obs: FeatureMap,
+        act: FeatureMap,
+        mean: [f64; 1],
+        scale: [f64; 1],
+    }
+
+    impl TestUnits {
+        fn new() -> Self {
+            TestUnits {
+                obs: z_map(vec![0.1], vec![1.7]),
+                act: z_map(vec![0.0], vec![3.0]),
+                mean: [0.05],
+                scale: [0.6],
+            }
+        }
+
+        /// A path of 12 features in blocks of `block`, the rest as given.
+        fn setup(
+            &self,
+            k: usize,
+            lags: usize,
+            block: usize,
+            lambda: Option<f64>,
+            noise: Option<f64>,
+            (form, affine): (Option<StepForm>, Option<bool>),
+        ) -> Setup<'_> {
+            Setup {
+                d_o: 1,
+                d_a: 1,
+                k,
+                lags,
+                features: 12,
+                block,
+                lambda,
+                noise,
+                bandwidth_scale: None,
+                form,
+                affine,
+                seed: 4,
+                bandwidth_percentile: 50.0,
+                bandwidth_rows: 500,
+                refine: 0,
+                z: Standardise {
+                    obs: &self.obs,
+                    act: &self.act,
+                },
+                obs_mean: &self.mean,
+                obs_scale: &self.scale,
+            }
+        }
+    }
+
+    /// Blocks cover the features in order, nearly equal, none above the block size.
+    #[test]
+    fn blocks_split_the_features_nearly_equally() {
+        assert_eq!(blocks(2000, 2000), vec![0..2000]);
+        assert_eq!(
+            blocks(8000, 2000),
+            [0..2000, 2000..4000, 4000..6000, 6000..8000]
+        );
+        assert_eq!(blocks(4096, 2000), [0..1365, 1365..2730, 2730..4096]);
+        assert_eq!(blocks(12, 5), [0..4, 4..8, 8..12]);
+        assert_eq!(blocks(0, 2000), vec![0..0]);
+        for (d, b) in [(1, 1), (7, 3), (2001, 2000), (9999, 4096)] {
+            let r = blocks(d, b);
+            assert_eq!((r[0].start, r[r.len() - 1].end), (0, d));
+            assert!(r.windows(2).all(|w| w[0].end == w[1].start));
+            assert!(r.iter().all(|x| x.len() <= b && x.len() + 1 >= d / r.len()));
+        }
+    }
+
+    /// A blocked fit predicts the average of its blocks' own ridge regressions weighted by
+    /// their sizes: each block's features at its own `D_b^{−1/2}` scale, solved alone, and
+    /// the combined map at `D^{−1/2}` agree on every training row.
+    #[test]
+    fn a_blocked_fit_is_the_size_weighted_mean_of_its_blocks_ridges() {
+        let ds = generate(&SynthConfig {
+            trajectories: 3,
+            steps: 50,
+            ..SynthConfig::default()
+        });
+        let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let u = TestUnits::new();
+        let (lambda, form) = (1e-3, StepForm::Differences);
+        for affine in [false, true] {
+            let s = u.setup(1, 2, 5, Some(lambda), Some(0.0), (Some(form), Some(affine)));
+            let design = Design::build(&s, &trajs);
+            let layout = design.layout(affine);
+            let map = design.map(form, affine, 1.0);
+            let rows = 0..design.rows.len();
+            let theta = design
+                .solve_blocks(&map, form, affine, rows.clone(), 0.0, &[lambda])
+                .unwrap();
+            let choice = Choice {
+                form,
+                affine,
+                lambda,
+                noise: 0.0,
+                bandwidth_scale: 1.0,
+            };
+            let f = design.assemble(&theta[0], &map, choice);
+            let n = design.r.ncols();
+            let (mut x, mut y) = (vec![0.0; n], [0.0]);
+            let predict = |m: &FeatureMap, theta: &[f64], x: &[f64]| -> f64 {
+                let mut feat = vec![0.0; layout.width(m.num_freqs)];
+                features(m, layout, x, &mut feat);
+                feat.iter().zip(theta).map(|(a, b)| a * b).sum()
+            };
+            let combined: Vec<f64> = f.map.proj.iter().chain(&f.w).copied().collect();
+            let parts: Vec<(f64, FeatureMap, Vec<f64>)> = blocks(12, 5)
+                .into_iter()
+                .map(|b| {
+                    let sub = FeatureMap {
+                        num_freqs: b.len(),
+                        freqs: map.freqs[b.start * n..b.end * n].to_vec(),
+                        ..map.clone()
+                    };
+                    let t = design
+                        .system(&sub, form, affine, rows.clone(), 0.0)
+                        .solve(lambda, "block")
+                        .unwrap();
+                    let t = (0..t.nrows())
+                        .map(|i| t[(i, 0)] * design.y_scale[0])
+                        .collect();
+                    (b.len() as f64 / 12.0, sub, t)
+                })
+                .collect();
+            assert_eq!(parts.len(), 3);
+            for row in rows {
+                design.row(row, 0.0, form, &mut x, &mut y);
+                let want: f64 = parts.iter().map(|(w, m, t)| w * predict(m, t, &x)).sum();
+                let got = predict(&f.map, &combined, &x);
+                assert!(
+                    (got - want).abs() < 1e-10 * (1.0 + want.abs()),
+                    "affine {affine} row {row}: combined {got}, blocks' mean {want}"
+                );
+            }
+        }
+    }
+
     /// What the ridge fits is what the core rolls out: for each form, with and without the
     /// history noise, the design's one-step prediction `[U_r ; W_1]ᵀ[z_r(x) ; x ; 1]` of every
     /// training row equals the core's forecast at k = 1 from that row's history, the oldest
@@ -620,34 +948,17 @@ mod tests {
             ..SynthConfig::default()
         });
         let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
-        let (obs, act) = (z_map(vec![0.1], vec![1.7]), z_map(vec![0.0], vec![3.0]));
-        let (mean, scale) = ([0.05], [0.6]);
-        let setup = |k, lags, lambda, noise, form| Setup {
-            d_o: 1,
-            d_a: 1,
-            k,
-            lags,
-            features: 12,
-            lambda,
-            noise,
-            bandwidth_scale: None,
-            form,
-            seed: 4,
-            bandwidth_percentile: 50.0,
-            bandwidth_rows: 500,
-            refine: 0,
-            z: Standardise {
-                obs: &obs,
-                act: &act,
-            },
-            obs_mean: &mean,
-            obs_scale: &scale,
-        };
-        for form in FORMS {
+        let u = TestUnits::new();
+        let kinds = FORMS
+            .into_iter()
+            .flat_map(|f| [(f, 12, false), (f, 5, false), (f, 12, true), (f, 5, true)]);
+        for (form, block, affine) in kinds {
             for noise in [0.0, 0.01] {
-                let s = setup(1, 3, Some(1e-4), Some(noise), Some(form));
+                let step = (Some(form), Some(affine));
+                let s = u.setup(1, 3, block, Some(1e-4), Some(noise), step);
                 let f = fit(&s, &trajs[..3], &[]).unwrap();
                 assert_eq!((f.form, f.noise, f.lambda), (form, noise, 1e-4));
+                assert_eq!(f.affine, affine);
                 // W_1's row of a_{t−L} (index d_o = 1) and the map's inverse scale there.
                 assert_eq!((f.w[1], f.map.inv_scale[1]), (0.0, 0.0));
                 let design = Design::build(&s, &trajs[..3]);
@@ -657,28 +968,33 @@ mod tests {
                 let units = units(&s, &lo, &hi);
                 let lin = linear_ref(&f, s.lags);
                 let n = design.r.ncols();
+                let layout = design.layout(affine);
+                let width = layout.width(f.map.num_freqs);
                 let (mut x, mut y, mut feat, mut out) =
-                    (vec![0.0; n], [0.0], vec![0.0; design.width()], [0.0]);
+                    (vec![0.0; n], [0.0], vec![0.0; width], [0.0]);
+                // The projection's flat order is the design's (d_o = 1).
+                let rows = f.map.proj.len();
+                assert_eq!(rows + n + 1, width);
                 for (row, &(i, t)) in design.rows.iter().enumerate() {
                     design.row(row, 0.0, form, &mut x, &mut y);
-                    features(&f.map, &x, &mut feat);
-                    let nf = f.map.num_freqs;
-                    let dz: f64 = (0..2 * nf).map(|j| feat[j] * f.map.proj[j]).sum::<f64>()
-                        + (0..=n).map(|j| feat[2 * nf + j] * f.w[j]).sum::<f64>();
+                    features(&f.map, layout, &x, &mut feat);
+                    let dz: f64 = (0..rows).map(|j| feat[j] * f.map.proj[j]).sum::<f64>()
+                        + (0..=n).map(|j| feat[rows + j] * f.w[j]).sum::<f64>();
                     let last = trajs[i].obs[t - 1];
-                    let level = (obs.inv_scale[0] * (last - obs.offset[0]) + dz) / obs.inv_scale[0]
-                        + obs.offset[0];
+                    let level = (u.obs.inv_scale[0] * (last - u.obs.offset[0]) + dz)
+                        / u.obs.inv_scale[0]
+                        + u.obs.offset[0];
                     window_forecast(&s, &lin, &units, trajs[i], t, &mut out);
-                    let core = out[0] * scale[0] + mean[0];
+                    let core = out[0] * u.scale[0] + u.mean[0];
                     assert!(
                         (core - level).abs() < 1e-9 * (1.0 + level.abs()),
-                        "{form:?} σ {noise} row {row}: core {core}, design {level}"
+                        "{form:?} affine {affine} σ {noise} row {row}: core {core}, design {level}"
                     );
                 }
             }
         }
         // Chosen on validation: from the grids.
-        let s = setup(5, 2, None, None, None);
+        let s = u.setup(5, 2, 12, None, None, (None, None));
         let f = fit(&s, &trajs[..3], &trajs[3..]).unwrap();
         assert!(NOISES.contains(&f.noise), "{}", f.noise);
         assert!(

@@ -19,6 +19,8 @@
 //! the inverse scale of z(o)), `Δz̄_c = ℓ̄_c·s_c`, `θ̄ += f_j Δz̄ᵀ`, `f̄ = θΔz̄`,
 //! `x̄ = f̄_lin + diag(inv_r)·Ωᵀū`, `ū_i = −f_{D+i}·f̄_i + f_i·f̄_{D+i}` (f_i = D^{−1/2}cos u_i,
 //! f_{D+i} = D^{−1/2}sin u_i), and `x̄` back through the form's rewrite onto the history.
+//! A control-affine step's row holds `w_l·φ_i` for each multiplier (the regressor's actions,
+//! data that θ does not move): `φ̄_i = Σ_l w_l·f̄_{i(1+m)+l}` (w_0 = 1) takes `f̄_i`'s place.
 //! The frequencies stay the seed's (so `export --regenerate-features` holds), and the blob's
 //! format is unchanged: the device runs the refined θ as it ran the ridge's.
 //!
@@ -28,7 +30,7 @@
 //! gradient is a sum over pieces of [`PIECE`] windows taken in order, so the same seed gives
 //! the same bits on any number of threads.
 
-use super::{Fitted, Setup, features};
+use super::{Fitted, Layout, Setup, features};
 use crate::data::Trajectory;
 use crate::fit::config::BURN_IN;
 use crate::fit::linear::{Shape, regressors};
@@ -95,6 +97,8 @@ struct Rollout<'a> {
 struct Tape {
     /// The design row `f_j = [z_r(x_j) ; x_j' ; 1]` of each step (`k × width`).
     feat: Vec<f64>,
+    /// The regressor `x_j` in the path's form of each step (`k × n`).
+    xs: Vec<f64>,
     /// `2(ô − o)` where `ô` is unclamped, else 0 (`k × d_o`).
     out_adj: Vec<f64>,
     /// Whether the history took the level unclamped (`k × d_o`).
@@ -116,8 +120,12 @@ impl Rollout<'_> {
         self.n_hist() + self.s.d_a
     }
 
+    fn layout(&self) -> Layout {
+        Layout::of(self.s, self.f.affine)
+    }
+
     fn width(&self) -> usize {
-        2 * self.f.map.num_freqs + self.n() + 1
+        self.layout().width(self.f.map.num_freqs)
     }
 
     /// `θ = [U_r ; W_1]` of the path, row-major `width × d_o`.
@@ -164,6 +172,7 @@ impl Rollout<'_> {
         regressors(shape, s.z, traj, t, &mut tape.r);
         tape.x.resize(n, 0.0);
         tape.feat.resize(k * width, 0.0);
+        tape.xs.resize(k * n, 0.0);
         tape.out_adj.resize(k * d_o, 0.0);
         tape.fed_free.resize(k * d_o, false);
         // The history's range: the training range widened to the history's observations.
@@ -186,7 +195,8 @@ impl Rollout<'_> {
             tape.x.copy_from_slice(&tape.r[..n]);
             self.f.form.rewrite(d_o, d_a, lags, &mut tape.x);
             let feat = &mut tape.feat[j * width..(j + 1) * width];
-            features(&self.f.map, &tape.x, feat);
+            features(&self.f.map, self.layout(), &tape.x, feat);
+            tape.xs[j * n..(j + 1) * n].copy_from_slice(&tape.x);
             for (c, g) in g.iter_mut().enumerate() {
                 // Δz_c = Σ_i f_i θ_{i,c}
                 let dz: f64 = (0..width).map(|i| feat[i] * theta[i * d_o + c]).sum();
@@ -218,6 +228,11 @@ impl Rollout<'_> {
         let newest = n_hist - pair;
         let nf = self.f.map.num_freqs;
         let (freqs, inv_r) = (&self.f.map.freqs, &self.f.map.inv_scale);
+        let layout = self.layout();
+        let per = 1 + layout.terms();
+        let (lin, unread) = (2 * nf * per, layout.unread());
+        let inputs: Vec<usize> = pscm_core::linear::affine_inputs(s.d_o, s.d_a, s.lags).collect();
+        let mut phi_adj = vec![0.0; 2 * nf];
         tape.ar.clear();
         tape.ar.resize(n_hist, 0.0);
         tape.arj.resize(n_hist, 0.0);
@@ -251,10 +266,27 @@ impl Rollout<'_> {
                 }
                 *df = acc;
             }
-            // x̄ = f̄_lin (where the map reads the column) + diag(inv_r)·Ωᵀū
+            // φ̄_i: f̄_i, or for a control-affine step Σ_l w_l·f̄_{i(1+m)+l} (w_0 = 1); φ_i
+            // itself is f_{i(1+m)}.
+            let x = &tape.xs[j * n..(j + 1) * n];
+            for (i, a) in phi_adj.iter_mut().enumerate() {
+                let d = &tape.dfeat[i * per..(i + 1) * per];
+                *a = if per == 1 {
+                    d[0]
+                } else {
+                    d[0] + inputs
+                        .iter()
+                        .zip(&d[1..])
+                        .map(|(&c, &v)| x[c] * v)
+                        .sum::<f64>()
+                };
+            }
+            let phi = |i: usize| feat[i * per];
+            // x̄ = f̄_lin (where W_1 reads the column) + diag(inv_r)·Ωᵀū; a control-affine
+            // step's multipliers are actions, which θ does not move: their adjoint is not needed.
             tape.dx.iter_mut().for_each(|v| *v = 0.0);
             for i in 0..nf {
-                let du = -feat[nf + i] * tape.dfeat[i] + feat[i] * tape.dfeat[nf + i];
+                let du = -phi(nf + i) * phi_adj[i] + phi(i) * phi_adj[nf + i];
                 if du != 0.0 {
                     let row = &freqs[i * n..(i + 1) * n];
                     for (dx, &w) in tape.dx.iter_mut().zip(row) {
@@ -263,11 +295,12 @@ impl Rollout<'_> {
                 }
             }
             for (c, (dx, &inv)) in tape.dx.iter_mut().zip(inv_r).enumerate() {
-                *dx = if inv == 0.0 {
+                let direct = if unread.contains(&c) {
                     0.0
                 } else {
-                    tape.dfeat[2 * nf + c] + inv * *dx
+                    tape.dfeat[lin + c]
                 };
+                *dx = direct + inv * *dx;
             }
             // Through the form's rewrite x[p] = r[p+1] − r[p] (older observations).
             for i in 0..n_hist {
@@ -418,7 +451,7 @@ pub fn refine(
     let (stop_after, theta) = best;
     report.stop_after = stop_after;
     report.train_after = ro.loss(&theta, train, &train_w, None);
-    let split = 2 * f.map.num_freqs * s.d_o;
+    let split = f.map.proj.len();
     f.map.proj = theta[..split].to_vec();
     f.w = theta[split..].to_vec();
     report
@@ -462,15 +495,15 @@ mod tests {
         }
     }
 
-    /// The recursive path's setup over `u`: horizon `k`, `lags`, `features`, λ, the form,
-    /// no history noise.
+    /// The recursive path's setup over `u`: horizon `k`, `lags`, `features`, λ, the form and
+    /// step, no history noise.
     fn setup(
         u: &Units,
         k: usize,
         lags: usize,
         features: usize,
         lambda: f64,
-        form: StepForm,
+        (form, affine): (StepForm, bool),
     ) -> Setup<'_> {
         Setup {
             d_o: 2,
@@ -478,10 +511,12 @@ mod tests {
             k,
             lags,
             features,
+            block: features.max(1),
             lambda: Some(lambda),
             noise: Some(0.0),
             bandwidth_scale: None,
             form: Some(form),
+            affine: Some(affine),
             seed: 3,
             bandwidth_percentile: 50.0,
             bandwidth_rows: 200,
@@ -514,16 +549,23 @@ mod tests {
 
     /// The forward pass is the core's rollout (clamps and form included), and the gradient
     /// of the window loss is the central finite difference of it, entry by entry, in both
-    /// forms, with a clamp that binds.
+    /// forms, plain and control-affine, with a clamp that binds.
     #[test]
     fn the_rollouts_gradient_is_its_finite_difference_and_its_forecast_the_cores() {
         let trajs = data();
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let u = units();
         let (mean, scale) = (u.mean, u.scale);
-        for form in [StepForm::Levels, StepForm::Differences] {
-            let s = setup(&u, 4, 3, 6, 1e-3, form);
+        let kinds = [StepForm::Levels, StepForm::Differences]
+            .into_iter()
+            .flat_map(|f| [(f, false), (f, true)]);
+        for (form, affine) in kinds {
+            let s = setup(&u, 4, 3, 6, 1e-3, (form, affine));
             let f = super::super::fit(&s, &refs[..3], &[]).unwrap();
+            assert_eq!(f.affine, affine);
+            // L = 3, d_a = 1: three multipliers, U_r 2D × 4·d_o.
+            let per = if affine { 4 } else { 1 };
+            assert_eq!(f.map.proj.len(), 2 * 6 * per * 2);
             let (lo, mut hi) = observation_range(&refs[..3], 2);
             // A clamp inside the data's range, so that some steps are clamped.
             hi[0] -= 0.5 * (hi[0] - lo[0]);
@@ -553,7 +595,7 @@ mod tests {
                 let got = ro.window(&theta, refs[3], t, &mut tape, None);
                 assert!(
                     (got - expected).abs() < 1e-9 * (1.0 + expected),
-                    "{form:?} t {t}: {got} against the core's {expected}"
+                    "{form:?} affine {affine} t {t}: {got} against the core's {expected}"
                 );
             }
             assert!(clamped > 0, "the clamp binds somewhere");
@@ -574,12 +616,15 @@ mod tests {
                 worst = worst.max(err);
                 assert!(
                     err < 1e-4,
-                    "{form:?} θ[{i}]: analytic {} finite difference {fd}",
+                    "{form:?} affine {affine} θ[{i}]: analytic {} finite difference {fd}",
                     grad[i]
                 );
             }
-            assert!(grad.iter().any(|g| g.abs() > 1e-6), "{form:?}: a gradient");
-            eprintln!("{form:?}: worst relative gradient error {worst:.2e}");
+            assert!(
+                grad.iter().any(|g| g.abs() > 1e-6),
+                "{form:?} affine {affine}: a gradient"
+            );
+            eprintln!("{form:?} affine {affine}: worst relative gradient error {worst:.2e}");
         }
     }
 
@@ -591,7 +636,7 @@ mod tests {
         let trajs = data();
         let refs: Vec<&Trajectory> = trajs.iter().collect();
         let u = units();
-        let s = setup(&u, 5, 2, 20, 1e-2, StepForm::Differences);
+        let s = setup(&u, 5, 2, 20, 1e-2, (StepForm::Differences, true));
         let (lo, hi) = observation_range(&refs[..3], 2);
         let run = |jobs: usize, stop: &[&Trajectory]| {
             crate::parallel::with_jobs(jobs, || {
