@@ -794,6 +794,15 @@ mod tests {
         }
     }
 
+    /// `trajectories` synth trajectories of `steps` steps.
+    fn synth(trajectories: usize, steps: usize) -> crate::data::Dataset {
+        generate(&SynthConfig {
+            trajectories,
+            steps,
+            ..SynthConfig::default()
+        })
+    }
+
     /// The standardisation and units of the tests' one-dimensional synth data.
     struct TestUnits {
         obs: FeatureMap,
@@ -872,11 +881,7 @@ mod tests {
     /// the combined map at `D^{−1/2}` agree on every training row.
     #[test]
     fn a_blocked_fit_is_the_size_weighted_mean_of_its_blocks_ridges() {
-        let ds = generate(&SynthConfig {
-            trajectories: 3,
-            steps: 50,
-            ..SynthConfig::default()
-        });
+        let ds = synth(3, 50);
         let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
         let u = TestUnits::new();
         let (lambda, form) = (1e-3, StepForm::Differences);
@@ -942,11 +947,7 @@ mod tests {
     /// action has no weight, and the choice on validation picks from the grids.
     #[test]
     fn the_design_is_the_cores_one_step_in_each_form() {
-        let ds = generate(&SynthConfig {
-            trajectories: 4,
-            steps: 60,
-            ..SynthConfig::default()
-        });
+        let ds = synth(4, 60);
         let trajs: Vec<&Trajectory> = ds.trajectories.iter().collect();
         let u = TestUnits::new();
         let kinds = FORMS
