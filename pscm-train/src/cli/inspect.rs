@@ -99,11 +99,12 @@ pub fn run(a: InspectArgs) -> Result<()> {
             )?;
             if let Some(f) = &l.recursive {
                 outln!(
-                    "  recursive map: history {}, input {}, D = {}, freqs {} bytes, U_r {}x{} (f32) {} bytes",
+                    "  recursive map: history {}, {} step, input {}, D = {}, freqs {} bytes, U_r {}x{} (f32) {} bytes",
                     match l.form {
                         pscm_core::linear::StepForm::Levels => "levels",
                         pscm_core::linear::StepForm::Differences => "differences",
                     },
+                    if l.affine { "control-affine" } else { "plain" },
                     f.input_dim(),
                     f.num_freqs(),
                     f.freqs.stored_bytes(),
