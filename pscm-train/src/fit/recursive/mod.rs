@@ -120,7 +120,7 @@ pub struct Setup<'a> {
 }
 
 /// A fitted recursive path: `W_1` (`(n+1) × d_o`, row-major), the map (its projection holds
-/// `U_r`, `2D × d_o`) and the λ and σ it was fitted with.
+/// `U_r`, `2D × d_o`, or `2D × (1+m)·d_o` for a control-affine step) and the λ and σ it was fitted with.
 #[derive(Clone, Debug)]
 pub struct Fitted {
     /// `W_1`.
@@ -374,7 +374,7 @@ impl<'s> Design<'s> {
     /// The solutions of every block of `map` ("Blocks"), for each of `lambdas`: one ridge
     /// system per block over the rows `range` (σ > 0: with their noisy copies), solved for
     /// every λ before the next block's is built, then combined into one solution of `map`'s
-    /// width (`2D + n + 1`) per λ.
+    /// width (`2D·(1+m) + n + 1`, [`Layout::width`]) per λ.
     #[allow(clippy::too_many_arguments)]
     fn solve_blocks(
         &self,
