@@ -12,7 +12,8 @@
 //! 8       4     payload length n, u32 LE
 //! 12      n     payload: postcard encoding of [`Payload`] (version ≥ 2: then of
 //!               `Option<`[`PolicyWire`]`>`, ≥ 3: `Option<`[`EnvironmentWire`]`>`,
-//!               4: `Option<`[`LinearWire`]`>`)
+//!               4: `Option<`[`LinearWire`]`>`, 5–7 the recursive path's map and step
+//!               byte, 8: `Option<`[`BilinearWire`]`>`)
 //! 12+n    4     CRC-32 (IEEE) of bytes 0..12+n, u32 LE
 //! ```
 //!
@@ -21,6 +22,7 @@
 //! writes each tensor as a length-prefixed byte string of little-endian elements, which the
 //! [`crate::Tensor`] kernels read in place.
 
+use crate::bilinear::BilinearRef;
 use crate::crc32::crc32;
 use crate::linear::{self, LinearRef, StepForm};
 use crate::model::ModelParts;
@@ -33,7 +35,10 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: [u8; 4] = *b"PSCM";
 /// The newest format version this build reads and writes (it reads every one from 1): the
 /// sections of format 3 followed by the linear path's, for a model with one.
-pub const FORMAT_VERSION: u16 = 7;
+pub const FORMAT_VERSION: u16 = 8;
+/// Format of a blob whose filter is the bilinear one ([`crate::bilinear`]): the sections of
+/// format 7 (the linear path's possibly absent), then the filter's factors.
+pub const BILINEAR_VERSION: u16 = 8;
 /// Format of a blob whose recursive linear path has a control-affine step (format 7: bit 1 of
 /// the step byte set; format 6 is the step byte of the plain step).
 pub const AFFINE_VERSION: u16 = 7;
@@ -138,9 +143,9 @@ impl Header {
 // (the `host` feature) fills them, so they are public there only.
 pub use wire::EnvironmentWire;
 #[cfg(not(feature = "host"))]
-use wire::{LinearWire, MapWire, Payload, PolicyWire, WeightWire};
+use wire::{BilinearWire, LinearWire, MapWire, Payload, PolicyWire, WeightWire};
 #[cfg(feature = "host")]
-pub use wire::{LinearWire, MapWire, Payload, PolicyWire, WeightWire};
+pub use wire::{BilinearWire, LinearWire, MapWire, Payload, PolicyWire, WeightWire};
 
 mod wire {
     use super::*;
@@ -253,6 +258,20 @@ mod wire {
         /// format 5 is not).
         #[serde(skip)]
         pub affine: bool,
+    }
+
+    /// The bilinear filter of a model that has it (format 8, after the step byte,
+    /// `pscm-core/BLOB.md`): its rank, radius and factors in the blob's weight type.
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct BilinearWire<'a> {
+        /// Rank R.
+        pub rank: u32,
+        /// Radius ρ of the normalised state.
+        pub radius: f64,
+        /// `U_q` (`p × R`), `U_o` (`p_o × R`), `U_a` (`p_a × R`), `U_out` (`R × p`), in this
+        /// order.
+        #[serde(borrow)]
+        pub factors: [WeightWire<'a>; 4],
     }
 
     /// The environment an agent was trained on (format 3, after the policy section), so that a
@@ -375,6 +394,7 @@ struct Sections<'a> {
     policy: Option<PolicyWire<'a>>,
     environment: Option<EnvironmentWire<'a>>,
     linear: Option<LinearWire<'a>>,
+    bilinear: Option<BilinearWire<'a>>,
 }
 
 fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
@@ -409,12 +429,26 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
     } else {
         ((StepForm::Levels, false), rest)
     };
+    let (bilinear, rest): (Option<BilinearWire<'_>>, &[u8]) = if header.version >= BILINEAR_VERSION
+    {
+        postcard::take_from_bytes(rest).map_err(|_| Error::Payload)?
+    } else {
+        (None, rest)
+    };
     // Nothing may follow; an environment needs a policy; format 4 exists for a linear path,
-    // format 5 for a recursive one and format 6 for a recursive one of another form or step.
+    // format 5 for a recursive one, formats 6–7 for a recursive one of another form or step
+    // and format 8 for the bilinear filter (any linear path or none; a map and a step byte
+    // other than 0 only with a recursive path).
+    let plain_step = form == StepForm::Levels && !affine;
     let bad_version = (header.version == LINEAR_VERSION && linear.is_none())
-        || (header.version >= RECURSIVE_VERSION && (linear.is_none() || recursive.is_none()))
+        || ((RECURSIVE_VERSION..BILINEAR_VERSION).contains(&header.version)
+            && (linear.is_none() || recursive.is_none()))
         || (header.version == STEP_FORM_VERSION && (form == StepForm::Levels || affine))
-        || (header.version == AFFINE_VERSION && !affine);
+        || (header.version == AFFINE_VERSION && !affine)
+        || (header.version == BILINEAR_VERSION
+            && (bilinear.is_none()
+                || (recursive.is_some() && linear.is_none())
+                || (recursive.is_none() && !plain_step)));
     if let Some(l) = linear.as_mut() {
         l.recursive = recursive;
         l.form = form;
@@ -432,30 +466,44 @@ fn sections(blob: &[u8]) -> Result<Sections<'_>, Error> {
         policy,
         environment,
         linear,
+        bilinear,
     })
 }
 
 /// Parses and checks a blob; the model's tensors borrow from `blob` (keep it in flash).
 pub fn load(blob: &[u8]) -> Result<ModelRef<'_>, Error> {
     let s = sections(blob)?;
-    model_from_payload(&s.header, &s.payload, s.policy.as_ref(), s.linear.as_ref())
+    model_from_payload(
+        &s.header,
+        &s.payload,
+        s.policy.as_ref(),
+        s.linear.as_ref(),
+        s.bilinear.as_ref(),
+    )
 }
 
 /// The environment an agent's blob names (format ≥ 3), after checking the whole blob as
 /// [`load`] does; `None` for a forecasting model or a format-2 agent, which name none.
 pub fn environment(blob: &[u8]) -> Result<Option<EnvironmentWire<'_>>, Error> {
     let s = sections(blob)?;
-    model_from_payload(&s.header, &s.payload, s.policy.as_ref(), s.linear.as_ref())?;
+    model_from_payload(
+        &s.header,
+        &s.payload,
+        s.policy.as_ref(),
+        s.linear.as_ref(),
+        s.bilinear.as_ref(),
+    )?;
     Ok(s.environment)
 }
 
-/// The [`ModelRef`] a payload (and policy section and linear path, if any) describes
-/// (shapes checked by `ModelRef::new`).
+/// The [`ModelRef`] a payload (and policy section, linear path and bilinear filter, if any)
+/// describes (shapes checked by `ModelRef::new`).
 pub(crate) fn model_from_payload<'a>(
     header: &Header,
     p: &Payload<'a>,
     policy: Option<&PolicyWire<'a>>,
     linear: Option<&LinearWire<'a>>,
+    bilinear: Option<&BilinearWire<'a>>,
 ) -> Result<ModelRef<'a>, Error> {
     if let Some(&big) = p.dims.iter().find(|&&x| x > MAX_DIM) {
         return Err(Error::Capacity {
@@ -585,6 +633,28 @@ pub(crate) fn model_from_payload<'a>(
             })
         }
     };
+    let bilinear = match bilinear {
+        None => None,
+        Some(b) => {
+            let rank = b.rank as usize;
+            if rank > crate::bilinear::MAX_RANK {
+                return Err(Error::Capacity {
+                    what: "bilinear filter rank (1 to 4096)",
+                    needed: rank,
+                    available: crate::bilinear::MAX_RANK,
+                });
+            }
+            let f = &b.factors;
+            Some(BilinearRef {
+                rank,
+                u_q: weight(&f[0], pp, rank)?,
+                u_o: weight(&f[1], p_o, rank)?,
+                u_a: weight(&f[2], p_a, rank)?,
+                u_out: weight(&f[3], rank, pp)?,
+                radius: b.radius,
+            })
+        }
+    };
     let w = &p.weights;
     let v = &p.vectors;
     ModelRef::validated(ModelParts {
@@ -647,6 +717,7 @@ pub(crate) fn model_from_payload<'a>(
             }
         },
         policy,
+        bilinear,
     })
 }
 
@@ -666,6 +737,37 @@ pub fn encode(
     policy: Option<&PolicyWire<'_>>,
     environment: Option<&EnvironmentWire<'_>>,
     linear: Option<&LinearWire<'_>>,
+    weights: WeightType,
+    regenerated: bool,
+    increments: bool,
+    out: &mut [u8],
+) -> Result<usize, Error> {
+    encode_with_filter(
+        payload,
+        policy,
+        environment,
+        linear,
+        None,
+        weights,
+        regenerated,
+        increments,
+        out,
+    )
+}
+
+/// [`encode`] for a model that may have the bilinear filter: with one, a format-8 blob
+/// ([`BILINEAR_VERSION`]) whose filter section follows the step byte; without, [`encode`]'s
+/// blob to the byte.
+///
+/// The writer's side: the `host` feature only.
+#[cfg(feature = "host")]
+#[allow(clippy::too_many_arguments)]
+pub fn encode_with_filter(
+    payload: &Payload<'_>,
+    policy: Option<&PolicyWire<'_>>,
+    environment: Option<&EnvironmentWire<'_>>,
+    linear: Option<&LinearWire<'_>>,
+    bilinear: Option<&BilinearWire<'_>>,
     weights: WeightType,
     regenerated: bool,
     increments: bool,
@@ -693,6 +795,7 @@ pub fn encode(
         e.validate(payload.dims[0] as usize)?;
     }
     let version = match (policy, environment, linear) {
+        _ if bilinear.is_some() => BILINEAR_VERSION,
         (_, _, Some(l)) if l.recursive.is_some() && l.affine => AFFINE_VERSION,
         (_, _, Some(l)) if l.recursive.is_some() && l.form != StepForm::Levels => STEP_FORM_VERSION,
         (_, _, Some(l)) if l.recursive.is_some() => RECURSIVE_VERSION,
@@ -726,6 +829,11 @@ pub fn encode(
     if version >= STEP_FORM_VERSION {
         let code = linear.map_or(0, |l| l.form.step_code(l.affine));
         n += postcard::to_slice(&code, &mut body[n..])
+            .map_err(|_| full())?
+            .len();
+    }
+    if version >= BILINEAR_VERSION {
+        n += postcard::to_slice(&bilinear.copied(), &mut body[n..])
             .map_err(|_| full())?
             .len();
     }
@@ -861,13 +969,13 @@ mod tests {
         b[0] = b'X';
         assert_eq!(parse_header(&b), Err(Error::BadMagic));
         let mut b = GOLDEN;
-        for v in [0, 8] {
+        for v in [0, 9] {
             b[4] = v;
             assert_eq!(
                 parse_header(&b),
                 Err(Error::UnsupportedVersion {
                     found: v as u16,
-                    supported: 7
+                    supported: 8
                 })
             );
         }
@@ -1616,7 +1724,7 @@ mod tests {
         let mut p2 = tiny_payload();
         p2.dims[3] = 2;
         assert!(matches!(
-            model_from_payload(&parse_header(&GOLDEN).unwrap(), &p2, None, None),
+            model_from_payload(&parse_header(&GOLDEN).unwrap(), &p2, None, None, None),
             Err(Error::Dimension { .. })
         ));
     }
@@ -1628,7 +1736,8 @@ mod tests {
             ..parse_header(&GOLDEN).unwrap()
         };
         let p = tiny_payload();
-        let load_with = |pw: PolicyWire<'_>| model_from_payload(&header, &p, Some(&pw), None).err();
+        let load_with =
+            |pw: PolicyWire<'_>| model_from_payload(&header, &p, Some(&pw), None, None).err();
         let big = PolicyWire {
             hidden: 65,
             ..tiny_policy()
@@ -1684,5 +1793,197 @@ mod tests {
         let crc = crc32(&cut[..body]);
         cut[body..body + 4].copy_from_slice(&crc.to_le_bytes());
         assert_eq!(load(&cut[..body + 4]).err(), Some(Error::Payload));
+    }
+
+    /// f32 bytes of a few numbers, for the bilinear tests' tensors.
+    fn f32s<const N: usize>(x: [f32; N]) -> [[u8; 4]; N] {
+        x.map(f32::to_le_bytes)
+    }
+
+    /// The tiny bilinear model's tensors: p = 2, p_o = p_a = p_fa = 1, R = 2; U_q, U_o, U_a,
+    /// U_out, W_h (2 × 1), q_0.
+    struct BilinearBytes {
+        u_q: [[u8; 4]; 4],
+        u_o: [[u8; 4]; 2],
+        u_a: [[u8; 4]; 2],
+        u_out: [[u8; 4]; 4],
+        w_h: [[u8; 4]; 2],
+        q0: [[u8; 4]; 2],
+    }
+
+    impl BilinearBytes {
+        const U_Q: [f32; 4] = [1.0, 0.5, -0.5, 1.0];
+        const U_O: [f32; 2] = [2.0, -1.0];
+        const U_A: [f32; 2] = [0.5, 1.0];
+        const U_OUT: [f32; 4] = [1.0, 0.0, 0.3, -1.0];
+        const RADIUS: f64 = 1.5;
+
+        fn new() -> Self {
+            BilinearBytes {
+                u_q: f32s(Self::U_Q),
+                u_o: f32s(Self::U_O),
+                u_a: f32s(Self::U_A),
+                u_out: f32s(Self::U_OUT),
+                w_h: f32s([0.7, -0.2]),
+                q0: f32s([0.6, 0.8]),
+            }
+        }
+
+        /// Encodes it (format 8) into `out`; returns the length.
+        fn encode(&self, out: &mut [u8]) -> usize {
+            fn flat(x: &[[u8; 4]]) -> &[u8] {
+                x.as_flattened()
+            }
+            fn f32w(data: &[u8]) -> WeightWire<'_> {
+                WeightWire { data, scales: &[] }
+            }
+            let empty = f32w(&[]);
+            let mut p = tiny_payload();
+            p.dims = [1, 1, 1, 2, 1, 1, 0, 1, 0, 0, 0];
+            p.weights = [
+                empty,
+                empty,
+                empty,
+                empty,
+                empty,
+                empty,
+                f32w(flat(&self.w_h)),
+            ];
+            p.vectors[0] = flat(&self.q0);
+            let b = BilinearWire {
+                rank: 2,
+                radius: Self::RADIUS,
+                factors: [
+                    f32w(flat(&self.u_q)),
+                    f32w(flat(&self.u_o)),
+                    f32w(flat(&self.u_a)),
+                    f32w(flat(&self.u_out)),
+                ],
+            };
+            encode_with_filter(
+                &p,
+                None,
+                None,
+                None,
+                Some(&b),
+                WeightType::F32,
+                false,
+                false,
+                out,
+            )
+            .unwrap()
+        }
+    }
+
+    /// What format 8 appends to its payload: no policy, environment, linear path or map,
+    /// step byte 0, then `Some` and the filter's rank, radius and four factors.
+    #[rustfmt::skip]
+    const GOLDEN_BILINEAR_TAIL: [u8; 71] = [
+        0x00, 0x00, 0x00, 0x00, 0x00, 0x01, 0x02, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xf8, 0x3f, 0x10,
+        0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0x3f, 0x00, 0x00, 0x00, 0xbf, 0x00, 0x00, 0x80, 0x3f,
+        0x00, 0x08, 0x00, 0x00, 0x00, 0x40, 0x00, 0x00, 0x80, 0xbf, 0x00, 0x08, 0x00, 0x00, 0x00, 0x3f,
+        0x00, 0x00, 0x80, 0x3f, 0x00, 0x10, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0x00, 0x9a, 0x99,
+        0x99, 0x3e, 0x00, 0x00, 0x80, 0xbf, 0x00,
+    ];
+
+    /// The bilinear filter is format 8, its section after the step byte (pinned bytes); a
+    /// step is `q' = ρ·v/‖v‖`, `v = U_outᵀ((U_qᵀq) ⊙ (U_oᵀφo) ⊙ (U_aᵀφa))` by hand; the
+    /// blob without its section, with kernel-Bayes-rule dimensions or with a zero radius is
+    /// refused.
+    #[test]
+    fn golden_bilinear_bytes_are_format_8_and_step_by_their_equation() {
+        let bytes = BilinearBytes::new();
+        let mut out = [0u8; 600];
+        let n = bytes.encode(&mut out);
+        assert_eq!(u16_at(&out, 4), BILINEAR_VERSION);
+        let tail = &out[n - TRAILER_LEN - GOLDEN_BILINEAR_TAIL.len()..n - TRAILER_LEN];
+        assert_eq!(tail, &GOLDEN_BILINEAR_TAIL[..], "{tail:02x?}");
+        let model = load(&out[..n]).unwrap();
+        let b = model.bilinear().unwrap();
+        assert_eq!((b.rank, b.radius), (2, BilinearBytes::RADIUS));
+        // Scratch: φa, φo, z, one factor's product, q'.
+        assert_eq!(model.step_scratch(), 1 + 1 + 2 + 2 + 2);
+        let mut state: State<f32, 4, 8> = State::initial(&model).unwrap();
+        let mut q = [0.6f32, 0.8];
+        let (u_q, u_o, u_a, u_out) = (
+            BilinearBytes::U_Q,
+            BilinearBytes::U_O,
+            BilinearBytes::U_A,
+            BilinearBytes::U_OUT,
+        );
+        for (a, o) in [(0.3f32, -0.2f32), (-1.0, 0.9), (0.05, 0.4)] {
+            let (mut phi_a, mut phi_o) = ([0.0f32], [0.0f32]);
+            let [act_map, obs_map, _] = model.feature_maps();
+            act_map.apply(&[a], &mut phi_a);
+            obs_map.apply(&[o], &mut phi_o);
+            let z: [f32; 2] = core::array::from_fn(|r| {
+                (q[0] * u_q[r] + q[1] * u_q[2 + r]) * (phi_o[0] * u_o[r]) * (phi_a[0] * u_a[r])
+            });
+            let v: [f32; 2] = core::array::from_fn(|i| z[0] * u_out[i] + z[1] * u_out[2 + i]);
+            let norm = libm::sqrtf(v[0] * v[0] + v[1] * v[1]);
+            q = v.map(|x| x * (1.5 / norm));
+            step(&model, &mut state, &[a], &[o]).unwrap();
+            for (x, y) in state.as_slice().iter().zip(&q) {
+                assert!((x - y).abs() < 1e-6, "{:?} {q:?}", state.as_slice());
+            }
+            let norm = libm::sqrtf(state.as_slice().iter().map(|x| x * x).sum());
+            assert!((norm - 1.5).abs() < 1e-6);
+            // The forecast is W_hᵀ(q ⊗ ψa), as the other filter's.
+            let mut f = [0.0f32];
+            forecast(&model, &state, &[0.2], &mut f).unwrap();
+            assert!(f[0].is_finite());
+        }
+        // Format 8 announces the filter: without its section (a `None`) it is refused.
+        let body_end = n - TRAILER_LEN;
+        let cut = body_end - GOLDEN_BILINEAR_TAIL.len() + 1;
+        let mut body = [0u8; 600];
+        body[..cut - HEADER_LEN].copy_from_slice(&out[HEADER_LEN..cut]);
+        body[cut - HEADER_LEN - 1] = 0;
+        let (refused, r) = rewrap(8, &body[..cut - HEADER_LEN]);
+        assert_eq!(load(&refused[..r]).err(), Some(Error::Payload));
+        // Format 7 does not hold it: the same bytes as format 7 have a section too many.
+        let (seven, r) = rewrap(7, &out[HEADER_LEN..body_end]);
+        assert_eq!(load(&seven[..r]).err(), Some(Error::Payload));
+    }
+
+    /// A bilinear filter's model with a kernel-Bayes-rule dimension, a zero radius or a
+    /// zero rank is refused, each error naming it.
+    #[test]
+    fn a_bilinear_model_with_kbr_dimensions_or_a_bad_radius_is_refused() {
+        let bytes = BilinearBytes::new();
+        let mut out = [0u8; 600];
+        let n = bytes.encode(&mut out);
+        let model = load(&out[..n]).unwrap();
+        let mut parts = *model.parts();
+        parts.dims.p_oo = 1;
+        assert!(matches!(
+            ModelRef::new(parts).err(),
+            Some(Error::Dimension { .. })
+        ));
+        let mut parts = *model.parts();
+        let mut b = *model.bilinear().unwrap();
+        b.radius = 0.0;
+        parts.bilinear = Some(b);
+        assert_eq!(
+            ModelRef::new(parts).err(),
+            Some(Error::InvalidParameter {
+                name: "bilinear radius"
+            })
+        );
+        let mut parts = *model.parts();
+        b.radius = 1.0;
+        b.rank = 0;
+        parts.bilinear = Some(b);
+        assert!(matches!(
+            ModelRef::new(parts).err(),
+            Some(Error::Capacity { .. })
+        ));
+        // Without the filter, its zero dimensions are refused as before.
+        let mut parts = *model.parts();
+        parts.bilinear = None;
+        assert_eq!(
+            ModelRef::new(parts).err(),
+            Some(Error::ZeroDimension { name: "p_fo" })
+        );
     }
 }

@@ -71,7 +71,7 @@ impl<S: Real, const P: usize, const W: usize, const H: usize> State<S, P, W, H> 
                 });
             }
         }
-        let needed = d.step_scratch();
+        let needed = model.step_scratch();
         if needed > W {
             return Err(Error::Capacity {
                 what: "step scratch",
@@ -166,7 +166,8 @@ pub fn step<S: Real, const P: usize, const W: usize, const H: usize>(
     step_probed(model, state, action, obs, &mut |_| {})
 }
 
-/// The parts of a filter step, in the order [`step_probed`] reports their ends.
+/// The parts of a filter step, in the order [`step_probed`] reports their ends (the
+/// bilinear filter reports all five, the middle three empty and its update as `NewState`).
 #[doc(hidden)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Phase {
@@ -206,14 +207,25 @@ pub fn step_probed<S: Real, const P: usize, const W: usize, const H: usize>(
         history,
         ..
     } = state;
-    let mut buf = &mut scratch[..d.step_scratch()];
+    let mut buf = &mut scratch[..model.step_scratch()];
     let phi_a = take(&mut buf, d.p_a);
     let phi_o = take(&mut buf, d.p_o);
     // φa = φ_a(a_t), φo = φ_o(o_t)
     m.act_map.apply(action, phi_a);
     m.obs_map.apply(obs, phi_o);
     probe(Phase::Features);
-    update(model, q_store, buf, phi_a, phi_o, probe)?;
+    match &m.bilinear {
+        None => update(model, q_store, buf, phi_a, phi_o, probe)?,
+        Some(b) => {
+            // Kernel Bayes rule's three middle phases are empty here: the whole update is
+            // the new state's.
+            probe(Phase::ExtendedState);
+            probe(Phase::Covariance);
+            probe(Phase::Solve);
+            b.update(&d, q_store, buf, phi_a, phi_o)?;
+            probe(Phase::NewState);
+        }
+    }
     // The linear path's history takes the pair only once the update has succeeded.
     if let Some(history) = history.get_mut(..model_history_len(model)) {
         push(model, history, action, obs);
@@ -247,8 +259,11 @@ pub fn step_features<S: Real, const P: usize, const W: usize, const H: usize>(
         scratch,
         ..
     } = state;
-    let buf = &mut scratch[d.p_a + d.p_o..d.step_scratch()];
-    update(model, q_store, buf, phi_a, phi_o, &mut |_| {})
+    let buf = &mut scratch[d.p_a + d.p_o..model.step_scratch()];
+    match &model.parts.bilinear {
+        None => update(model, q_store, buf, phi_a, phi_o, &mut |_| {}),
+        Some(b) => b.update(&d, q_store, buf, phi_a, phi_o),
+    }
 }
 
 /// `g[i·n + j] = Σ_r c[r·n + i]·c[r·n + j]` for j ≤ i (G = CᵀC's lower triangle; the rest of

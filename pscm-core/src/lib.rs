@@ -4,6 +4,8 @@
 //! - [`blob`]: the model blob (header, postcard payload, CRC-32) read in place from flash;
 //! - [`filter`]: `q_{t+1} = f(q_t, a_t, o_t)`, the kernel-Bayes-rule state update (§5), and
 //!   [`State`];
+//! - [`bilinear`]: the bilinear (PSRNN) filter, a normalised multiplicative update with no
+//!   solve, in place of kernel Bayes rule;
 //! - [`mod@forecast`]: the k-step forecast given the planned actions (§6);
 //! - [`linear`]: the linear path beside the state, `W_linᵀ x_t` of the recent pairs and the
 //!   plan, direct or rolled out;
@@ -14,6 +16,7 @@
 #![no_std]
 #![forbid(unsafe_code)]
 
+pub mod bilinear;
 pub mod blob;
 pub mod error;
 pub mod filter;

@@ -3,6 +3,7 @@
 //! Parameters are [`Tensor`]s, so the host points them at `f64` memory and a device at the
 //! bytes of a blob in flash. [`ModelRef::new`] checks every shape once; the filter trusts them.
 
+use crate::bilinear::BilinearRef;
 use crate::linear::LinearRef;
 use crate::policy::PolicyRef;
 use crate::{Error, FeatureMapRef, Real, Tensor};
@@ -146,6 +147,10 @@ pub struct ModelParts<'a> {
     /// The reactive policy over the state, for an agent (docs/algorithm.md §9); `None` for a
     /// forecasting model.
     pub policy: Option<PolicyRef<'a>>,
+    /// The bilinear filter ([`crate::bilinear`]) in place of kernel Bayes rule: the model
+    /// then has no kernel-Bayes-rule tensors (`p_fo = p_ξo = p_ξa = p_oo = 0`, those tensors
+    /// empty); `None` for the kernel-Bayes-rule filter.
+    pub bilinear: Option<BilinearRef<'a>>,
 }
 
 /// A validated model: every tensor has the shape and storage its dimensions need.
@@ -165,8 +170,19 @@ impl<'a> ModelRef<'a> {
     /// [`ModelRef::new`]'s checks, for the blob reader.
     pub(crate) fn validated(parts: ModelParts<'a>) -> Result<Self, Error> {
         let d = parts.dims;
-        if let Some(&(name, _)) = d.named().iter().find(|(_, v)| *v == 0) {
+        // The bilinear filter's model has none of the dimensions only kernel Bayes rule uses
+        // (p_fo, p_ξo, p_ξa, p_oo: [`BilinearRef::validate`] holds them 0).
+        let kbr_only = |name: &str| matches!(name, "p_fo" | "p_xo" | "p_xa" | "p_oo");
+        let bilinear = parts.bilinear.is_some();
+        if let Some(&(name, _)) = d
+            .named()
+            .iter()
+            .find(|(name, v)| *v == 0 && !(bilinear && kbr_only(name)))
+        {
             return Err(Error::ZeroDimension { name });
+        }
+        if let Some(b) = &parts.bilinear {
+            b.validate(&d)?;
         }
         let mul = |a: usize, b: usize, what| crate::linalg::product(a, b, what);
         parts.obs_map.validate("obs_map", d.d_o, d.p_o)?;
@@ -217,6 +233,22 @@ impl<'a> ModelRef<'a> {
     /// The dimensions.
     pub fn dims(&self) -> Dims {
         self.parts.dims
+    }
+
+    /// Scratch elements one [`crate::step()`] of this model needs (the `W` of its
+    /// [`crate::State`]): [`Dims::step_scratch`] for the kernel-Bayes-rule filter, φa, φo and
+    /// the bilinear filter's vectors for that one.
+    pub fn step_scratch(&self) -> usize {
+        let d = self.parts.dims;
+        match &self.parts.bilinear {
+            None => d.step_scratch(),
+            Some(b) => (d.p_a + d.p_o).saturating_add(b.update_scratch(&d)),
+        }
+    }
+
+    /// The bilinear filter, if the model has that one ([`crate::bilinear`]).
+    pub fn bilinear(&self) -> Option<&BilinearRef<'a>> {
+        self.parts.bilinear.as_ref()
     }
 
     /// A model of observation increments: [`step`](crate::step) takes `o_t − o_{t−1}` and
@@ -293,5 +325,6 @@ impl<'a> ModelRef<'a> {
                     })
             })
             + m.policy.as_ref().map_or(0, PolicyRef::stored_bytes)
+            + m.bilinear.as_ref().map_or(0, BilinearRef::stored_bytes)
     }
 }

@@ -117,9 +117,12 @@ impl<'a> Tensor<'a> {
         }
     }
 
-    /// Checks that the storage holds exactly `rows×cols` elements (and `rows` scales).
+    /// Checks that the storage holds exactly `rows×cols` elements (and `rows` scales; none
+    /// for a tensor without elements, as the bilinear filter's model has in place of the
+    /// kernel-Bayes-rule tensors).
     pub fn validate(&self, name: &'static str) -> Result<(), Error> {
         let n = self.len();
+        let scale_rows = if n == 0 { 0 } else { self.rows };
         let check = |found: usize, expected: usize| {
             if found == expected {
                 Ok(())
@@ -136,11 +139,11 @@ impl<'a> Tensor<'a> {
             Storage::F32(d) => check(d.len(), n.saturating_mul(4)),
             Storage::I16 { data, scales } | Storage::Q15 { data, scales } => {
                 check(data.len(), n.saturating_mul(2))?;
-                check(scales.len(), self.rows.saturating_mul(4))
+                check(scales.len(), scale_rows.saturating_mul(4))
             }
             Storage::I8 { data, scales } => {
                 check(data.len(), n)?;
-                check(scales.len(), self.rows.saturating_mul(4))
+                check(scales.len(), scale_rows.saturating_mul(4))
             }
             Storage::Normal { sigma, .. } => {
                 if sigma.is_finite() && sigma > 0.0 {

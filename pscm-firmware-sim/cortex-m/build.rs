@@ -45,7 +45,7 @@ fn main() {
          /// The board.\n\
          pub const BOARD: &str = \"{board}\";\n",
         d.max_vector(),
-        d.step_scratch(),
+        model.step_scratch(),
         pscm_core::linear::model_history_len(&model),
         (d.k * d.d_o).max(d.k * d.d_a).max(2 * d.d_o).max(d.d_a),
     );

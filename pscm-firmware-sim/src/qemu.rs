@@ -106,7 +106,7 @@ pub const INTEGER_PATH_STACK: usize = pscm_core::fixed::EXTRA_STACK;
 pub fn ram_needed(model: &pscm_core::ModelRef<'_>) -> usize {
     let d = model.dims();
     let integer = matches!(model.parts().w_ex.storage, pscm_core::Storage::Q15 { .. });
-    4 * (d.max_vector() + d.step_scratch())
+    4 * (d.max_vector() + model.step_scratch())
         + STACK_BASE
         + if integer { INTEGER_PATH_STACK } else { 0 }
 }

@@ -137,7 +137,7 @@ fn fixture() -> &'static Fixture {
                     ..pscm_train::fit::config::RecursiveConfig::new(16)
                 }),
             }),
-            ..cfg
+            ..cfg.clone()
         };
         let affine =
             pscm_train::fit::two_stage::fit(&ds.select("0-3").unwrap(), 1, 1, &affine_cfg, &|_| {})
@@ -145,6 +145,25 @@ fn fixture() -> &'static Fixture {
         let p = dir.path().join("m-affine-F32.pscm");
         let bytes = to_blob(&affine, WeightType::F32, true).unwrap();
         assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 7);
+        std::fs::write(&p, bytes).unwrap();
+        blobs.push((WeightType::F32, p));
+        // The bilinear filter (format 8: its factors in place of kernel Bayes rule's tensors,
+        // no solve in the step).
+        let bilinear_cfg = Config {
+            bilinear: Some(pscm_train::fit::config::BilinearConfig { rank: 7 }),
+            ..cfg
+        };
+        let bilinear = pscm_train::fit::two_stage::fit(
+            &ds.select("0-3").unwrap(),
+            1,
+            1,
+            &bilinear_cfg,
+            &|_| {},
+        )
+        .unwrap();
+        let p = dir.path().join("m-bilinear-F32.pscm");
+        let bytes = to_blob(&bilinear, WeightType::F32, false).unwrap();
+        assert_eq!(pscm_core::blob::parse_header(&bytes).unwrap().version, 8);
         std::fs::write(&p, bytes).unwrap();
         blobs.push((WeightType::F32, p));
         let agent = Path::new(env!("CARGO_MANIFEST_DIR")).join("../pscm-core/golden/agent.pscm");
@@ -212,7 +231,14 @@ fn conforms_on(board: &str, target: &str) {
         .iter()
         .map(|k| ph[k].as_f64().unwrap_or_else(|| panic!("{k}: {r}")))
         .collect();
-        assert!(parts.iter().all(|&x| x > 0.0), "{r}");
+        // The bilinear filter's update is all new state: kernel Bayes rule's three middle
+        // phases are the probe's own few instructions there.
+        let bilinear = pscm_core::blob::parse_header(&std::fs::read(blob).unwrap())
+            .unwrap()
+            .version
+            == pscm_core::blob::BILINEAR_VERSION;
+        let timed: &[usize] = if bilinear { &[0, 4] } else { &[0, 1, 2, 3, 4] };
+        assert!(timed.iter().all(|&i| parts[i] > 0.0), "{r}");
         let whole = parts.iter().sum::<f64>() / r["instructions_per_step"].as_f64().unwrap();
         assert!((0.8..1.2).contains(&whole), "parts / step = {whole}: {r}");
         // The board's profile, calibrated on these boards, estimates within the fit's spread

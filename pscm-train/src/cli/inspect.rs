@@ -53,6 +53,15 @@ pub fn run(a: InspectArgs) -> Result<()> {
         d.p_oo
     )?;
     let parts = model.parts();
+    match &parts.bilinear {
+        None => outln!("filter: kernel Bayes rule (λ = {})", parts.lambda)?,
+        Some(b) => outln!(
+            "filter: bilinear, rank {}, radius {}, factors {} bytes (no kernel-Bayes-rule tensors)",
+            b.rank,
+            b.radius,
+            b.stored_bytes()
+        )?,
+    }
     let tensors = [
         ("w_ex", parts.w_ex),
         ("w_oo", parts.w_oo),

@@ -22,8 +22,10 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pscm_train::data::Dataset;
 use pscm_train::eval::baselines::{GruConfig, Readout};
 use pscm_train::eval::report::Report;
+use pscm_train::fit::config::{
+    BilinearConfig, LinearConfig, Preset, RecursiveConfig, RefineConfig, RefineScope,
+};
 use pscm_train::fit::config::{Config, Stage1Method};
-use pscm_train::fit::config::{LinearConfig, Preset, RecursiveConfig, RefineConfig, RefineScope};
 use pscm_train::fit::model::Model;
 use pscm_train::optim::Optimizer;
 use std::path::{Path, PathBuf};
@@ -299,6 +301,24 @@ pub struct HyperArgs {
     /// `--preset pscm`), 0 in `bench` and `control`.
     #[arg(long, value_name = "EPOCHS")]
     pub recursive_refine: Option<usize>,
+    /// The filter's state update: `kbr` (kernel Bayes rule, the paper's: a p_o×p_o solve a
+    /// step) or `bilinear` (the normalised multiplicative update of PSRNNs in a factorised
+    /// form, q' = ρ·v/‖v‖, v = U_outᵀ((U_qᵀq)⊙(U_oᵀφo)⊙(U_aᵀφa)): no solve, a smaller blob;
+    /// fitted to the stage-1 states, then refined as the other).
+    #[arg(long, value_enum, default_value_t = FilterArg::Kbr)]
+    pub filter: FilterArg,
+    /// Rank R of the bilinear filter's factorisation (`--filter bilinear`). Default: 2p.
+    #[arg(long, value_name = "R")]
+    pub bilinear_rank: Option<usize>,
+}
+
+/// `--filter`'s values.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FilterArg {
+    /// Kernel Bayes rule (docs/algorithm.md §5).
+    Kbr,
+    /// The bilinear (PSRNN) filter (docs/algorithm.md §5b).
+    Bilinear,
 }
 
 /// `--recursive-form`'s values.
@@ -366,6 +386,11 @@ impl HyperArgs {
                 }
             );
         }
+        if let (Some(r), FilterArg::Kbr) = (self.bilinear_rank, self.filter) {
+            anyhow::bail!(
+                "--bilinear-rank {r}: it sizes the bilinear filter, and this model's filter is kernel Bayes rule (add --filter bilinear, or drop --bilinear-rank)"
+            );
+        }
         let refine = self.refine.unwrap_or(preset.refine_epochs());
         let refine_scope = self.refine_scope.unwrap_or(preset.refine_scope());
         let cfg = Config {
@@ -417,6 +442,11 @@ impl HyperArgs {
                 horizon_weight_power: self.horizon_weight_power,
                 seed,
                 scope: refine_scope,
+            }),
+            bilinear: (self.filter == FilterArg::Bilinear).then(|| BilinearConfig {
+                rank: self
+                    .bilinear_rank
+                    .unwrap_or(pscm_train::fit::bilinear::default_rank(self.p)),
             }),
         };
         cfg.check()?;

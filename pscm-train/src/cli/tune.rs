@@ -307,6 +307,9 @@ pub fn settings(c: &Config) -> String {
     if c.orthogonal_features {
         s.push_str(" --orthogonal-features");
     }
+    if let Some(b) = &c.bilinear {
+        s.push_str(&format!(" --filter bilinear --bilinear-rank {}", b.rank));
+    }
     if let Some(l) = &c.linear {
         s.push_str(&format!(
             " --linear {} --linear-lambda {}",

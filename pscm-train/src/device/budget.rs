@@ -55,7 +55,7 @@ fn regenerated(t: &pscm_core::Tensor<'_>) -> u64 {
 pub fn ram_needed<S>(model: &pscm_core::ModelRef<'_>) -> usize {
     let d = model.dims();
     let history = pscm_core::linear::model_history_len(model);
-    std::mem::size_of::<S>() * (d.max_vector() + d.step_scratch() + history)
+    std::mem::size_of::<S>() * (d.max_vector() + model.step_scratch() + history)
         + std::mem::size_of::<usize>()
 }
 

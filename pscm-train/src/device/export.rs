@@ -6,7 +6,8 @@ use crate::control::agent::{AgentEnvironment, DevicePolicy};
 use crate::fit::features::FeatureMap;
 use crate::fit::model::Model;
 use pscm_core::blob::{
-    self, EnvironmentWire, LinearWire, MapWire, Payload, PolicyWire, WeightType, WeightWire,
+    self, BilinearWire, EnvironmentWire, LinearWire, MapWire, Payload, PolicyWire, WeightType,
+    WeightWire,
 };
 use pscm_core::linear::StepForm;
 use pscm_core::{Error, ModelRef};
@@ -329,12 +330,38 @@ fn encode_blob(
         + recursive.as_ref().map_or(0, |(_, b)| {
             b.offset.len() + b.inv_scale.len() + b.freqs.len() + b.proj.data.len() + 64
         });
+    // The bilinear filter's factors, in the blob's weight type as the filter's other weights.
+    let factors = model.bilinear.as_ref().map(|b| {
+        [
+            quantise(&b.u_q, b.rank, kind),
+            quantise(&b.u_o, b.rank, kind),
+            quantise(&b.u_a, b.rank, kind),
+            quantise(&b.u_out, d.p, kind),
+        ]
+    });
+    let bilinear_wire = model
+        .bilinear
+        .as_ref()
+        .zip(factors.as_ref())
+        .map(|(b, f)| BilinearWire {
+            rank: b.rank as u32,
+            radius: b.radius,
+            factors: [0, 1, 2, 3].map(|i| f[i].wire()),
+        });
+    let bound = bound
+        + factors.as_ref().map_or(0, |f| {
+            f.iter()
+                .map(|w| w.data.len() + w.scales.len() + 16)
+                .sum::<usize>()
+                + 32
+        });
     let mut out = vec![0u8; bound];
-    let n = blob::encode(
+    let n = blob::encode_with_filter(
         &payload,
         policy_wire.as_ref(),
         environment_wire.as_ref(),
         linear_wire.as_ref(),
+        bilinear_wire.as_ref(),
         kind,
         regenerate,
         model.config.increments,
@@ -369,8 +396,12 @@ pub struct Footprint {
 pub fn state_type(model: &ModelRef<'_>) -> String {
     let d = model.dims();
     match pscm_core::linear::model_history_len(model) {
-        0 => format!("State<f32, {}, {}>", d.max_vector(), d.step_scratch()),
-        h => format!("State<f32, {}, {}, {h}>", d.max_vector(), d.step_scratch()),
+        0 => format!("State<f32, {}, {}>", d.max_vector(), model.step_scratch()),
+        h => format!(
+            "State<f32, {}, {}, {h}>",
+            d.max_vector(),
+            model.step_scratch()
+        ),
     }
 }
 
@@ -394,9 +425,9 @@ impl Footprint {
         Footprint {
             flash: blob_len,
             state: 4 * d.p,
-            scratch: 4 * d.step_scratch(),
+            scratch: 4 * model.step_scratch(),
             state_struct: 4
-                * (p_cap + d.step_scratch() + pscm_core::linear::model_history_len(model))
+                * (p_cap + model.step_scratch() + pscm_core::linear::model_history_len(model))
                 + std::mem::size_of::<usize>(),
             stack: 4 * (pscm_core::features::MAX_FEATURE_INPUT * (1 + rollout) + p_cap)
                 + if integer {

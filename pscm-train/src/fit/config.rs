@@ -147,6 +147,18 @@ pub struct Config {
     /// `config.json` when absent, so unrefined models keep their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refine: Option<RefineConfig>,
+    /// The bilinear filter ([`pscm_core::bilinear`], `--filter bilinear`) in place of
+    /// kernel Bayes rule, if chosen (omitted from `config.json` for kernel Bayes rule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bilinear: Option<BilinearConfig>,
+}
+
+/// Settings of the bilinear filter (`--filter bilinear`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BilinearConfig {
+    /// Rank R of its factorisation (`--bilinear-rank`).
+    pub rank: usize,
 }
 
 /// Settings of the linear path (`--linear L`).
@@ -254,6 +266,7 @@ impl Default for Config {
             orthogonal_features: false,
             linear: None,
             refine: None,
+            bilinear: None,
         }
     }
 }
@@ -415,6 +428,19 @@ impl Config {
                 self.bandwidth_percentile.to_string(),
                 "must be in (0, 100]",
             );
+        }
+        if let Some(b) = &self.bilinear {
+            if b.rank == 0 || b.rank > pscm_core::bilinear::MAX_RANK {
+                return fail("bilinear.rank", b.rank.to_string(), "must be 1 to 4096");
+            }
+            if let Some(c) = self.state_norm_clamp {
+                return fail(
+                    "state_norm_clamp",
+                    c.to_string(),
+                    "has no effect on the bilinear filter, whose state has the norm ρ at every \
+                     step: drop --state-norm-clamp or use --filter kbr",
+                );
+            }
         }
         if let Some(l) = &self.linear {
             if l.lags == 0 || l.lags > pscm_core::linear::MAX_LAGS {

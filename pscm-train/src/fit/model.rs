@@ -4,6 +4,7 @@
 use crate::fit::config::Config;
 use crate::fit::features::FeatureMap;
 use pscm_core::ModelParts;
+use pscm_core::bilinear::BilinearRef;
 use pscm_core::linear::{LinearRef, StepForm};
 use pscm_core::{Dims, ModelRef, Tensor};
 use serde::{Deserialize, Serialize};
@@ -100,6 +101,28 @@ pub struct Model {
     /// configured `lambda_filter` otherwise; omitted from `model.json` then).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refined_lambda_filter: Option<f64>,
+    /// The bilinear filter ([`pscm_core::bilinear`]) in place of kernel Bayes rule (whose
+    /// tensors are then empty); omitted from `model.json` for the kernel-Bayes-rule filter.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bilinear: Option<Bilinear>,
+}
+
+/// The bilinear filter of a model: `q_{t+1} = ρ·v/‖v‖`,
+/// `v = U_outᵀ((U_qᵀq_t) ⊙ (U_oᵀφ_o(o_t)) ⊙ (U_aᵀφ_a(a_t)))` ([`pscm_core::bilinear`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Bilinear {
+    /// Rank R.
+    pub rank: usize,
+    /// `U_q` (`p × R`), row-major.
+    pub u_q: Vec<f64>,
+    /// `U_o` (`p_o × R`).
+    pub u_o: Vec<f64>,
+    /// `U_a` (`p_a × R`).
+    pub u_a: Vec<f64>,
+    /// `U_out` (`R × p`).
+    pub u_out: Vec<f64>,
+    /// Radius ρ.
+    pub radius: f64,
 }
 
 /// The linear path of a model: `ô_std += W_linᵀ x_t` of the last `lags` standardised
@@ -192,7 +215,8 @@ impl Model {
             u_xa: matrix(&self.u_xa, d.p_a * d.p_fa),
             u_oo: matrix(&self.u_oo, d.p_o * d.p_o),
             u_xo: matrix(&self.u_xo, d.p_fo * d.p_o),
-            u_st: matrix(&self.u_st, d.p_fo * d.p_fa),
+            // (p_fo·p_fa) × p: empty, and still p columns, for the bilinear filter (p_fo = 0).
+            u_st: Tensor::f64(&self.u_st, d.p_fo * d.p_fa, d.p),
             w_h: matrix(&self.w_h, d.p * d.p_fa),
             q0: Tensor::vector(&self.q0),
             obs_mean: Tensor::vector(&self.obs_mean),
@@ -214,6 +238,14 @@ impl Model {
                 }
             }),
             policy: None,
+            bilinear: self.bilinear.as_ref().map(|b| BilinearRef {
+                rank: b.rank,
+                u_q: matrix(&b.u_q, d.p),
+                u_o: matrix(&b.u_o, d.p_o),
+                u_a: matrix(&b.u_a, d.p_a),
+                u_out: matrix(&b.u_out, b.rank),
+                radius: b.radius,
+            }),
         })
     }
 

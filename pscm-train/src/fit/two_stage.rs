@@ -6,9 +6,9 @@ use crate::fit::config::{Config, ConfigError, DEFAULT_RECURSIVE_BLOCK};
 use crate::fit::features::{FeatureConfig, FeatureMap};
 use crate::fit::linear::{self, Shape as LinearShape, Standardise};
 use crate::fit::model::{DimsRecord, LinearPath, MODEL_FORMAT, Model};
-use crate::fit::recursive;
 use crate::fit::stage1::Stage1Op;
 use crate::fit::windows::{Standardizer, Windows};
+use crate::fit::{bilinear, recursive};
 use crate::linalg::rows::{CACHE_BYTES, Rows, kron_into, row_of};
 use crate::linalg::{LinalgError, RsvdConfig, project_on_left_singular_vectors, ridge};
 use faer::Mat;
@@ -52,6 +52,21 @@ pub enum LearnError {
 }
 
 pub use crate::linalg::rows::row_major;
+
+/// The filter's fitted operators, before they become the model's tensors.
+enum Filter {
+    /// Kernel Bayes rule: `(p_ξo, p_ξa, p_oo)` and W_ex, W_oo, U_ξa, U_oo, U_ξo.
+    Kbr {
+        dims: (usize, usize, usize),
+        w_ex: Mat<f64>,
+        w_oo: Mat<f64>,
+        u_xa: Mat<f64>,
+        u_oo: Mat<f64>,
+        u_xo: Mat<f64>,
+    },
+    /// The bilinear filter.
+    Bilinear(crate::fit::model::Bilinear),
+}
 
 /// Appends a column of ones (the constant history feature, K_h = p+1).
 fn with_ones(m: &Mat<f64>) -> Mat<f64> {
@@ -200,27 +215,8 @@ pub fn fit_validated(
     let n = w.len();
     let (p_o, p_a, p_fo, p_fa) = (phi_o.ncols(), phi_a.ncols(), psi_o.ncols(), psi_a.ncols());
 
-    // Derived tensor features, each projected to p by randomised SVD.
-    progress("features: extended and covariance");
     let seed = cfg.seed;
-    // ξo_t = U_ξoᵀ(ψo_{t+1} ⊗ φ_o(o_t))
-    let xo_rows = Rows::from_fn(p_fo * p_o, n, |t, out| {
-        kron_into(&row_of(&psi_o_next, t), &row_of(&phi_o, t), out)
-    });
-    let (u_xo, xi_o) = project_rows(xo_rows, cfg.p, rsvd, seed ^ 0x10, "U_ξo")?;
-    // ξa_t = U_ξaᵀ(φ_a(a_t) ⊗ ψa_{t+1})
-    let xa_rows = Rows::from_fn(p_a * p_fa, n, |t, out| {
-        kron_into(&row_of(&phi_a, t), &row_of(&psi_a_next, t), out)
-    });
-    let (u_xa, xi_a) = project_rows(xa_rows, cfg.p, rsvd, seed ^ 0x11, "U_ξa")?;
-    // φoo_t = U_ooᵀ vec(φ_o φ_oᵀ)
-    let oo_rows = Rows::from_fn(p_o * p_o, n, |t, out| {
-        let f = row_of(&phi_o, t);
-        kron_into(&f, &f, out)
-    });
-    let (u_oo, phi_oo) = project_rows(oo_rows, cfg.p, rsvd, seed ^ 0x12, "U_oo")?;
-
-    // §3 stage 1: S_t from (ψo, ψa), P_t from (ξo, ξa), R_t from (φoo, φa).
+    // §3 stage 1 of the state: S_t from (ψo, ψa).
     progress("stage 1");
     let s_op = Stage1Op::fit(
         cfg.method,
@@ -230,15 +226,6 @@ pub fn fit_validated(
         cfg.lambda,
         "stage 1 (ψo|ψa)",
     )?;
-    let p_op = Stage1Op::fit(cfg.method, &h, &xi_o, &xi_a, cfg.lambda, "stage 1 (ξo|ξa)")?;
-    let r_op = Stage1Op::fit(
-        cfg.method,
-        &h,
-        &phi_oo,
-        &phi_a,
-        cfg.lambda,
-        "stage 1 (φoo|φa)",
-    )?;
 
     // State projection: q_t = U_stᵀ vec(S_t).
     progress("state projection");
@@ -247,20 +234,74 @@ pub fn fit_validated(
     let (u_st, q) = project_on_left_singular_vectors(&s_rows, cfg.p, rsvd, seed ^ 0x13, "U_st")?;
     check_finite("stage-1 states q_t", &row_major(&q))?;
     let p = q.ncols();
-
-    // §4 stage 2: W_ex: q → vec(P_t), W_oo: q → vec(R_t).
-    progress("stage 2");
-    let q_rows = Rows::of(&q);
-    let w_ex = ridge(&q_rows, &p_op.rows(&h), cfg.lambda, "stage 2 W_ex")?;
-    let w_oo = ridge(&q_rows, &r_op.rows(&h), cfg.lambda, "stage 2 W_oo")?;
     let q0: Vec<f64> = (0..p)
         .map(|j| (0..n).map(|t| q[(t, j)]).sum::<f64>() / n as f64)
         .collect();
 
+    // The filter: kernel Bayes rule's operators (§2–4), or the bilinear filter fitted to
+    // carry q_t to q_{t+1} (§5b), which needs none of them.
+    let filter = match &cfg.bilinear {
+        Some(b) => {
+            progress("bilinear filter");
+            let inputs = bilinear::Inputs {
+                q: &q,
+                phi_o: &phi_o,
+                phi_a: &phi_a,
+                last: &w.last,
+            };
+            Filter::Bilinear(bilinear::fit(&inputs, b.rank, cfg.lambda, seed)?)
+        }
+        None => {
+            // Derived tensor features, each projected to p by randomised SVD.
+            progress("features: extended and covariance");
+            // ξo_t = U_ξoᵀ(ψo_{t+1} ⊗ φ_o(o_t))
+            let xo_rows = Rows::from_fn(p_fo * p_o, n, |t, out| {
+                kron_into(&row_of(&psi_o_next, t), &row_of(&phi_o, t), out)
+            });
+            let (u_xo, xi_o) = project_rows(xo_rows, cfg.p, rsvd, seed ^ 0x10, "U_ξo")?;
+            // ξa_t = U_ξaᵀ(φ_a(a_t) ⊗ ψa_{t+1})
+            let xa_rows = Rows::from_fn(p_a * p_fa, n, |t, out| {
+                kron_into(&row_of(&phi_a, t), &row_of(&psi_a_next, t), out)
+            });
+            let (u_xa, xi_a) = project_rows(xa_rows, cfg.p, rsvd, seed ^ 0x11, "U_ξa")?;
+            // φoo_t = U_ooᵀ vec(φ_o φ_oᵀ)
+            let oo_rows = Rows::from_fn(p_o * p_o, n, |t, out| {
+                let f = row_of(&phi_o, t);
+                kron_into(&f, &f, out)
+            });
+            let (u_oo, phi_oo) = project_rows(oo_rows, cfg.p, rsvd, seed ^ 0x12, "U_oo")?;
+
+            // §3 stage 1: P_t from (ξo, ξa), R_t from (φoo, φa).
+            progress("stage 1: extended and covariance");
+            let p_op = Stage1Op::fit(cfg.method, &h, &xi_o, &xi_a, cfg.lambda, "stage 1 (ξo|ξa)")?;
+            let r_op = Stage1Op::fit(
+                cfg.method,
+                &h,
+                &phi_oo,
+                &phi_a,
+                cfg.lambda,
+                "stage 1 (φoo|φa)",
+            )?;
+            // §4 stage 2: W_ex: q → vec(P_t), W_oo: q → vec(R_t).
+            progress("stage 2");
+            let q_rows = Rows::of(&q);
+            let w_ex = ridge(&q_rows, &p_op.rows(&h), cfg.lambda, "stage 2 W_ex")?;
+            let w_oo = ridge(&q_rows, &r_op.rows(&h), cfg.lambda, "stage 2 W_oo")?;
+            Filter::Kbr {
+                dims: (xi_o.ncols(), xi_a.ncols(), phi_oo.ncols()),
+                w_ex,
+                w_oo,
+                u_xa,
+                u_oo,
+                u_xo,
+            }
+        }
+    };
+
     let qa_rows = Rows::from_fn(p * p_fa, n, |t, out| {
         kron_into(&row_of(&q, t), &row_of(&psi_a, t), out)
     });
-    let (w_h, linear) = match &cfg.linear {
+    let (w_h, linear, target) = match &cfg.linear {
         // Horizon predictor W_h = W_h1·W_dec: W_h1 = ridge(q⊗ψa → ψo), W_dec = ridge(ψo → ō).
         None => {
             progress("horizon predictor");
@@ -271,7 +312,7 @@ pub fn fit_validated(
                 cfg.lambda,
                 "W_dec",
             )?;
-            (&w_h1 * &w_dec, None)
+            (&w_h1 * &w_dec, None, w.fut_obs.clone())
         }
         // The linear path first, W_lin = ridge(x_t → ō); then the horizon predictor on what
         // it leaves, W_h = ridge(q⊗ψa → ō − W_linᵀx).
@@ -385,7 +426,7 @@ pub fn fit_validated(
                 "W_h on the residuals",
             )?;
             check_finite("W_lin", &path.w)?;
-            (w_h, Some(path))
+            (w_h, Some(path), left)
         }
     };
 
@@ -393,7 +434,23 @@ pub fn fit_validated(
     let (obs_min, obs_max) = observation_range(train, d_o);
     // The observations' own range: the protocol's clamp of the summed forecasts.
     let level_range = cfg.increments.then(|| observation_range(raw_train, d_o));
-    let model = Model {
+    let empty = Vec::new;
+    let (kbr_dims, [w_ex, w_oo, u_xa, u_oo, u_xo, u_st], bilinear) = match filter {
+        Filter::Kbr {
+            dims,
+            w_ex,
+            w_oo,
+            u_xa,
+            u_oo,
+            u_xo,
+        } => (
+            (p_fo, dims.0, dims.1, dims.2),
+            [w_ex, w_oo, u_xa, u_oo, u_xo, u_st].map(|m| row_major(&m)),
+            None,
+        ),
+        Filter::Bilinear(b) => ((0, 0, 0, 0), [(); 6].map(|_| empty()), Some(b)),
+    };
+    let mut model = Model {
         format: MODEL_FORMAT,
         config: cfg.clone(),
         dims: DimsRecord {
@@ -403,21 +460,21 @@ pub fn fit_validated(
             p,
             p_o,
             p_a,
-            p_fo,
+            p_fo: kbr_dims.0,
             p_fa,
-            p_xo: xi_o.ncols(),
-            p_xa: xi_a.ncols(),
-            p_oo: phi_oo.ncols(),
+            p_xo: kbr_dims.1,
+            p_xa: kbr_dims.2,
+            p_oo: kbr_dims.3,
         },
         obs_map,
         act_map,
         fut_act_map,
-        w_ex: row_major(&w_ex),
-        w_oo: row_major(&w_oo),
-        u_xa: row_major(&u_xa),
-        u_oo: row_major(&u_oo),
-        u_xo: row_major(&u_xo),
-        u_st: row_major(&u_st),
+        w_ex,
+        w_oo,
+        u_xa,
+        u_oo,
+        u_xo,
+        u_st,
         w_h: row_major(&w_h),
         q0,
         obs_mean: std.obs_mean.clone(),
@@ -427,7 +484,25 @@ pub fn fit_validated(
         level_range,
         linear,
         refined_lambda_filter: None,
+        bilinear,
     };
+    // The bilinear filter's states are its own, not the stage-1 estimates W_h was fitted
+    // on: the horizon predictor again, on the states it will see, W_h = ridge(q⊗ψa → ō)
+    // (ō less the linear path's part).
+    if model.bilinear.is_some() {
+        progress("horizon predictor on the bilinear filter's states");
+        let qf = bilinear::filtered_states(&model, train, &w.index)?;
+        let qa_rows = Rows::from_fn(p * p_fa, n, |t, out| {
+            kron_into(&row_of(&qf, t), &row_of(&psi_a, t), out)
+        });
+        let w_h = ridge(
+            &qa_rows,
+            &Rows::of(&target),
+            cfg.lambda,
+            "W_h on the bilinear filter's states",
+        )?;
+        model.w_h = row_major(&w_h);
+    }
     for (what, t) in [
         ("W_ex", &model.w_ex),
         ("W_oo", &model.w_oo),
@@ -668,6 +743,110 @@ mod recursive_tests {
         let blob = crate::device::export::to_blob(&refined, pscm_core::blob::WeightType::F32, true)
             .unwrap();
         device_agrees(&protocol, blob, test, &r);
+    }
+
+    /// The bilinear filter: fitted without the kernel-Bayes-rule operators (their dimensions
+    /// 0), its states of norm ρ, better than the last observation, the same bits on one
+    /// thread and on three, through `model.json` unchanged, and exported (format 8) and run by
+    /// the core within the f32 and i16 tolerances; a refinement of it lowers the training
+    /// loss it starts from.
+    #[test]
+    fn the_bilinear_filter_fits_refines_and_exports() {
+        use crate::fit::config::BilinearConfig;
+        let ds = generate(&SynthConfig {
+            trajectories: 10,
+            steps: 120,
+            ..SynthConfig::default()
+        });
+        let all: Vec<&Trajectory> = ds.trajectories.iter().collect();
+        let (train, test) = all.split_at(8);
+        let cfg = Config {
+            past: 6,
+            horizon: 5,
+            num_freqs: 100,
+            p: 6,
+            bilinear: Some(BilinearConfig { rank: 12 }),
+            ..Config::default()
+        };
+        let m = fit(train, 1, 1, &cfg, &|_| {}).unwrap();
+        let d = m.dims;
+        assert_eq!((d.p_fo, d.p_xo, d.p_xa, d.p_oo), (0, 0, 0, 0));
+        assert!(m.w_ex.is_empty() && m.u_st.is_empty());
+        let b = m.bilinear.as_ref().unwrap();
+        assert_eq!((b.rank, b.u_q.len(), b.u_out.len()), (12, 6 * 12, 12 * 6));
+        let three = crate::parallel::with_jobs(3, || fit(train, 1, 1, &cfg, &|_| {}).unwrap());
+        assert_eq!(m, three);
+        // Every filtered state has the norm ρ.
+        let core = m.as_core().unwrap();
+        let mut state = Box::new(pscm_core::HostState::initial(&core).unwrap());
+        for t in 0..20 {
+            pscm_core::step(
+                &core,
+                &mut *state,
+                &test[0].act[t..t + 1],
+                &test[0].obs[t..t + 1],
+            )
+            .unwrap();
+            let norm = state.as_slice().iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!(
+                (norm - b.radius).abs() < 1e-9 * b.radius,
+                "{norm} {}",
+                b.radius
+            );
+        }
+        let protocol = Protocol::for_model(&m);
+        let mse = protocol.mse(&m, test).unwrap();
+        let last = protocol
+            .mse(&crate::eval::baselines::LastObs { d_o: 1, k: 5 }, test)
+            .unwrap();
+        assert!(
+            mse[4] < last[4],
+            "h = 5: {} against last-obs {}",
+            mse[4],
+            last[4]
+        );
+        let json = serde_json::to_string(&m).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("model.json");
+        std::fs::write(&file, json).unwrap();
+        assert_eq!(Model::load(&file).unwrap(), m);
+        for (kind, tolerance) in [
+            (pscm_core::blob::WeightType::F32, 1e-3),
+            (pscm_core::blob::WeightType::I16, 1e-2),
+        ] {
+            let blob = crate::device::export::to_blob(&m, kind, true).unwrap();
+            assert_eq!(pscm_core::blob::parse_header(&blob).unwrap().version, 8);
+            assert!(pscm_core::blob::load(&blob).unwrap().bilinear().is_some());
+            let device = protocol.mse(&DeviceModel { blob }, test).unwrap();
+            for (h, (a, b)) in device.iter().zip(&mse).enumerate() {
+                assert!(
+                    (a - b).abs() <= tolerance * b,
+                    "{kind:?} h = {}: {a} against f64 {b}",
+                    h + 1
+                );
+            }
+        }
+        // The refinement moves the factors and lowers the loss it starts from.
+        let seqs: Vec<crate::refine::Sequence> = train
+            .iter()
+            .map(|t| crate::refine::Sequence::new(&m, t))
+            .collect();
+        let refs: Vec<&crate::refine::Sequence> = seqs.iter().collect();
+        let rcfg = crate::fit::config::RefineConfig {
+            iterations: 20,
+            ..Default::default()
+        };
+        let start = crate::refine::Params::of(&m);
+        let before = crate::refine::loss_and_grad(&m, &start, &refs, &rcfg, None).unwrap();
+        let mut refined = m.clone();
+        crate::refine::refine(&mut refined, train, &[], &rcfg, &|_, _, _| {
+            std::ops::ControlFlow::Continue(())
+        })
+        .unwrap();
+        let after = crate::refine::Params::of(&refined);
+        assert_ne!(after.bl_q, start.bl_q, "the factors moved");
+        let loss = crate::refine::loss_and_grad(&refined, &after, &refs, &rcfg, None).unwrap();
+        assert!(loss < before, "refined {loss} against {before}");
     }
 
     /// The f32 blob's forecasts score within 0.1 % of the f64 model's `host` MSE.

@@ -43,6 +43,10 @@ fn backward_step(
     g_q: &mut Vec<f64>,
 ) -> Result<(), pscm_core::Error> {
     let d = f.d;
+    if let Some((rank, radius)) = f.bilinear {
+        bilinear_backward(rank, radius, p, tape, phi_a, phi_o, g_next, grad, work, g_q);
+        return Ok(());
+    }
     let n = d.p_o;
     let full = grad.refines_filter();
     let Reverse {
@@ -222,6 +226,68 @@ fn backward_step(
         g_q[s] += acc;
     }
     Ok(())
+}
+
+/// Reverse of the bilinear filter's step (docs/algorithm.md §5b): given `g = ∂L/∂q'`,
+/// `q' = ρ·v/‖v‖` gives `∂L/∂v = (ρ/‖v‖)·(g − u·(uᵀg))`, `u = v/‖v‖`; `v = U_outᵀz` gives
+/// `∂L/∂z = U_out·∂L/∂v` and `∂L/∂U_out += z·(∂L/∂v)ᵀ`; `z = α ⊙ β ⊙ γ` (α = U_qᵀq,
+/// β = U_oᵀφo, γ = U_aᵀφa) gives `∂L/∂α = ∂L/∂z ⊙ β ⊙ γ` (and so on), each factor's
+/// `∂L/∂U += x·(∂L/∂·)ᵀ` and `∂L/∂q = U_q·∂L/∂α` into `g_q`; with the projections refined,
+/// `∂L/∂φo = U_o·∂L/∂β` and `∂L/∂φa = U_a·∂L/∂γ` into `work`.
+#[allow(clippy::too_many_arguments)]
+fn bilinear_backward(
+    rank: usize,
+    radius: f64,
+    p: &Params,
+    tape: &Tape,
+    phi_a: &[f64],
+    phi_o: &[f64],
+    g_next: &[f64],
+    grad: &mut Params,
+    work: &mut Reverse,
+    g_q: &mut Vec<f64>,
+) {
+    let n_p = g_next.len();
+    let v = &tape.bl_v;
+    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let ug: f64 = v.iter().zip(g_next).map(|(a, b)| a * b).sum::<f64>() / norm;
+    let g_v: Vec<f64> = v
+        .iter()
+        .zip(g_next)
+        .map(|(&vi, &gi)| radius / norm * (gi - vi / norm * ug))
+        .collect();
+    let (al, be, ga) = (&tape.bl_q, &tape.bl_o, &tape.bl_a);
+    let mut g_z = vec![0.0; rank];
+    for r in 0..rank {
+        let row = &p.bl_out[r * n_p..(r + 1) * n_p];
+        g_z[r] = row.iter().zip(&g_v).map(|(w, g)| w * g).sum();
+        let z = al[r] * be[r] * ga[r];
+        for (gw, &g) in grad.bl_out[r * n_p..(r + 1) * n_p].iter_mut().zip(&g_v) {
+            *gw += z * g;
+        }
+    }
+    let g_al: Vec<f64> = (0..rank).map(|r| g_z[r] * be[r] * ga[r]).collect();
+    let g_be: Vec<f64> = (0..rank).map(|r| g_z[r] * al[r] * ga[r]).collect();
+    let g_ga: Vec<f64> = (0..rank).map(|r| g_z[r] * al[r] * be[r]).collect();
+    // For a factor U (rows x): ∂L/∂U[s, :] += x_s·g, and ∂L/∂x_s = U[s, :]·g into `into`.
+    let factor = |u: &[f64], x: &[f64], g: &[f64], gu: &mut [f64], into: &mut Vec<f64>| {
+        into.clear();
+        for (s, &xs) in x.iter().enumerate() {
+            let (row, grow) = (
+                &u[s * rank..(s + 1) * rank],
+                &mut gu[s * rank..(s + 1) * rank],
+            );
+            let mut acc = 0.0;
+            for r in 0..rank {
+                grow[r] += xs * g[r];
+                acc += row[r] * g[r];
+            }
+            into.push(acc);
+        }
+    };
+    factor(&p.bl_q, &tape.q, &g_al, &mut grad.bl_q, g_q);
+    factor(&p.bl_o, phi_o, &g_be, &mut grad.bl_o, &mut work.g_phi_o);
+    factor(&p.bl_a, phi_a, &g_ga, &mut grad.bl_a, &mut work.g_phi_a);
 }
 
 /// Loss over `seqs` (mean over all loss windows) and, if `grad` is given, its gradient.
@@ -573,6 +639,9 @@ mod tests {
             (6, 0.5, RefineScope::All),
             (8, 0.0, RefineScope::All),
             (9, 0.0, RefineScope::Filter),
+            (10, 0.0, RefineScope::Weights),
+            (10, 0.5, RefineScope::Filter),
+            (10, 0.0, RefineScope::All),
         ] {
             let (m, trajs) = small(seed);
             let seqs: Vec<Sequence> = trajs
@@ -598,6 +667,7 @@ mod tests {
             let mut g = p.zeros_like();
             loss_and_grad(&m, &p, &refs, &cfg, Some(&mut g)).unwrap();
             assert_eq!(seed == 8, !p.w_lin.is_empty());
+            assert_eq!(seed == 10, !p.bl_out.is_empty());
             assert_eq!(scope == RefineScope::All, !p.fa_freqs.is_empty());
             for (b, name) in BLOCK_NAMES.iter().enumerate() {
                 let n = p.blocks()[b].len();

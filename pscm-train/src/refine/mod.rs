@@ -51,21 +51,31 @@ mod fixture {
             horizon: 3,
             seed,
             // Seed 6 models increments (the loss on their running sums), seed 8 has a
-            // linear path, seed 9 a recursive one (its rollout a fixed part of the targets).
+            // linear path, seed 9 a recursive one (its rollout a fixed part of the targets),
+            // seed 10 the bilinear filter.
             increments: seed == 6,
             linear: (seed == 8 || seed == 9).then_some(crate::fit::config::LinearConfig {
                 lags: 2,
                 lambda: 1e-3,
                 recursive: (seed == 9).then_some(crate::fit::config::RecursiveConfig::new(6)),
             }),
+            bilinear: (seed == 10).then_some(crate::fit::config::BilinearConfig { rank: 5 }),
             ..Config::default()
         };
         let refs: Vec<&Trajectory> = ds.trajectories.iter().collect();
         let mut m = crate::fit::two_stage::fit(&refs, 1, 1, &cfg, &|_| {}).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
         let lin = m.linear.as_mut().map(|l| &mut l.w);
+        let bl = m
+            .bilinear
+            .as_mut()
+            .map(|b| [&mut b.u_q, &mut b.u_o, &mut b.u_a, &mut b.u_out]);
         let blocks = [&mut m.w_ex, &mut m.w_oo, &mut m.w_h, &mut m.q0];
-        for block in blocks.into_iter().chain(lin) {
+        for block in blocks
+            .into_iter()
+            .chain(lin)
+            .chain(bl.into_iter().flatten())
+        {
             for w in block.iter_mut() {
                 *w *= 1.0 + 0.1 * rng.random_range(-1.0..1.0);
             }

@@ -53,6 +53,15 @@ pub struct Params {
     pub act_freqs: Vec<f64>,
     /// Frequencies of φ_fa (`D × k·d_a`).
     pub fa_freqs: Vec<f64>,
+    /// The bilinear filter's `U_q` (`p × R`; empty for kernel Bayes rule), refined in every
+    /// scope as W_ex is.
+    pub bl_q: Vec<f64>,
+    /// The bilinear filter's `U_o` (`p_o × R`).
+    pub bl_o: Vec<f64>,
+    /// The bilinear filter's `U_a` (`p_a × R`).
+    pub bl_a: Vec<f64>,
+    /// The bilinear filter's `U_out` (`R × p`).
+    pub bl_out: Vec<f64>,
 }
 
 /// Names of the blocks of [`Params::blocks`], in order.
@@ -73,16 +82,20 @@ pub const BLOCK_NAMES: [&str; BLOCKS] = [
     "obs_freqs",
     "act_freqs",
     "fa_freqs",
+    "bilinear_U_q",
+    "bilinear_U_o",
+    "bilinear_U_a",
+    "bilinear_U_out",
 ];
 
 /// Number of parameter blocks.
-pub const BLOCKS: usize = 16;
+pub const BLOCKS: usize = 20;
 
 /// Whether each block of [`Params::blocks`] is a weight matrix, which weight decay shrinks
 /// (not q_0, λ or the frequencies).
 pub const DECAYED: [bool; BLOCKS] = [
     true, true, true, false, true, true, true, true, true, false, true, true, true, false, false,
-    false,
+    false, true, true, true, true,
 ];
 
 impl Params {
@@ -96,6 +109,10 @@ impl Params {
         let filter = scope != RefineScope::Weights;
         let all = scope == RefineScope::All;
         let take = |v: &Vec<f64>, on: bool| if on { v.clone() } else { Vec::new() };
+        let bl = m.bilinear.as_ref();
+        let factor = |f: fn(&crate::fit::model::Bilinear) -> &Vec<f64>| {
+            bl.map_or(Vec::new(), |b| f(b).clone())
+        };
         Params {
             w_ex: m.w_ex.clone(),
             w_oo: m.w_oo.clone(),
@@ -112,7 +129,8 @@ impl Params {
             u_oo: take(&m.u_oo, filter),
             u_xo: take(&m.u_xo, filter),
             u_st: take(&m.u_st, filter),
-            log_lambda: if filter {
+            // The bilinear filter has no kernel-Bayes-rule regulariser.
+            log_lambda: if filter && bl.is_none() {
                 vec![m.lambda_filter().ln()]
             } else {
                 Vec::new()
@@ -123,6 +141,10 @@ impl Params {
             obs_freqs: take(&m.obs_map.freqs, all),
             act_freqs: take(&m.act_map.freqs, all),
             fa_freqs: take(&m.fut_act_map.freqs, all),
+            bl_q: factor(|b| &b.u_q),
+            bl_o: factor(|b| &b.u_o),
+            bl_a: factor(|b| &b.u_a),
+            bl_out: factor(|b| &b.u_out),
         }
     }
 
@@ -146,6 +168,10 @@ impl Params {
             obs_freqs: z(&self.obs_freqs),
             act_freqs: z(&self.act_freqs),
             fa_freqs: z(&self.fa_freqs),
+            bl_q: z(&self.bl_q),
+            bl_o: z(&self.bl_o),
+            bl_a: z(&self.bl_a),
+            bl_out: z(&self.bl_out),
         }
     }
 
@@ -175,6 +201,10 @@ impl Params {
             &mut self.obs_freqs,
             &mut self.act_freqs,
             &mut self.fa_freqs,
+            &mut self.bl_q,
+            &mut self.bl_o,
+            &mut self.bl_a,
+            &mut self.bl_out,
         ]
     }
 
@@ -197,6 +227,10 @@ impl Params {
             &self.obs_freqs,
             &self.act_freqs,
             &self.fa_freqs,
+            &self.bl_q,
+            &self.bl_o,
+            &self.bl_a,
+            &self.bl_out,
         ]
     }
 
@@ -230,6 +264,12 @@ impl Params {
         put(&mut m.fut_act_map.proj, &self.fa_proj);
         if let Some(&l) = self.log_lambda.first() {
             m.refined_lambda_filter = Some(l.exp());
+        }
+        if let Some(b) = m.bilinear.as_mut() {
+            put(&mut b.u_q, &self.bl_q);
+            put(&mut b.u_o, &self.bl_o);
+            put(&mut b.u_a, &self.bl_a);
+            put(&mut b.u_out, &self.bl_out);
         }
         for (map, freqs) in [
             (&mut m.obs_map, &self.obs_freqs),
@@ -525,6 +565,8 @@ pub(super) struct Fixed<'a> {
     pub(super) weight: Vec<f64>,
     /// The model forecasts increments: the loss is on their running sums (the observations).
     pub(super) integrate: bool,
+    /// The bilinear filter's rank and radius ρ (`None`: kernel Bayes rule).
+    pub(super) bilinear: Option<(usize, f64)>,
 }
 
 impl<'a> Fixed<'a> {
@@ -559,6 +601,7 @@ impl<'a> Fixed<'a> {
                 .map(|i| wh[i / d_o] * m.obs_scale[i % d_o].powi(2))
                 .collect(),
             integrate: m.config.increments,
+            bilinear: m.bilinear.as_ref().map(|b| (b.rank, b.radius)),
         }
     }
 }
@@ -576,6 +619,52 @@ pub(super) struct Tape {
     pub(super) chol: Vec<f64>,
     pub(super) v: Vec<f64>,
     pub(super) a: Vec<f64>,
+    /// The bilinear filter's `U_qᵀq`, `U_oᵀφo`, `U_aᵀφa` (R each) and `v = U_outᵀz` (p,
+    /// before the normalisation).
+    pub(super) bl_q: Vec<f64>,
+    pub(super) bl_o: Vec<f64>,
+    pub(super) bl_a: Vec<f64>,
+    pub(super) bl_v: Vec<f64>,
+}
+
+/// `out = Uᵀx` for a row-major `U` of `x.len()` rows and `out.len()` columns, the sum over
+/// the rows in order (the core's `axpy_rows`).
+fn transposed_times(u: &[f64], x: &[f64], out: &mut Vec<f64>, cols: usize) {
+    zeroed(out, cols);
+    for (s, &xs) in x.iter().enumerate() {
+        for (o, &w) in out.iter_mut().zip(&u[s * cols..(s + 1) * cols]) {
+            *o += xs * w;
+        }
+    }
+}
+
+/// The bilinear filter's step (docs/algorithm.md §5b) keeping its intermediates:
+/// `q' = ρ·v/‖v‖`, `v = U_outᵀ((U_qᵀq) ⊙ (U_oᵀφo) ⊙ (U_aᵀφa))`, in the core's order.
+fn bilinear_step_into(
+    (rank, radius): (usize, f64),
+    p: &Params,
+    q: &[f64],
+    phi_a: &[f64],
+    phi_o: &[f64],
+    tape: &mut Tape,
+    q_next: &mut Vec<f64>,
+) -> Result<(), pscm_core::Error> {
+    transposed_times(&p.bl_q, q, &mut tape.bl_q, rank);
+    transposed_times(&p.bl_o, phi_o, &mut tape.bl_o, rank);
+    transposed_times(&p.bl_a, phi_a, &mut tape.bl_a, rank);
+    let z: Vec<f64> = (0..rank)
+        .map(|r| tape.bl_q[r] * tape.bl_o[r] * tape.bl_a[r])
+        .collect();
+    let n_p = q.len();
+    transposed_times(&p.bl_out, &z, &mut tape.bl_v, n_p);
+    let norm = tape.bl_v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if !(norm.is_finite() && norm > 0.0) {
+        return Err(pscm_core::Error::Diverged);
+    }
+    let f = radius / norm;
+    q_next.clear();
+    q_next.extend(tape.bl_v.iter().map(|x| x * f));
+    Ok(())
 }
 
 /// `v` as `n` zeros, reusing its allocation.
@@ -615,6 +704,9 @@ pub(super) fn forward_step_into(
     let d = f.d;
     tape.q.clear();
     tape.q.extend_from_slice(q);
+    if let Some(bl) = f.bilinear {
+        return bilinear_step_into(bl, p, q, phi_a, phi_o, tape, q_next);
+    }
     // 1. C_ξ = mat(W_exᵀq)
     let n_ex = d.p_xo * d.p_xa;
     zeroed(&mut tape.c_xi, n_ex);
@@ -711,7 +803,15 @@ mod tests {
 
     #[test]
     fn tape_forward_equals_the_core_step() {
-        let (m, trajs) = small(1);
+        // Seed 10: the bilinear filter.
+        for seed in [1, 10] {
+            tape_forward_equals_the_core_step_of(seed);
+        }
+    }
+
+    fn tape_forward_equals_the_core_step_of(seed: u64) {
+        let (m, trajs) = small(seed);
+        assert_eq!(seed == 10, m.bilinear.is_some());
         let f = Fixed::of(&m, &RefineConfig::default());
         let p = Params::of(&m);
         let core = m.as_core().unwrap();

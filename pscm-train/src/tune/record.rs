@@ -24,6 +24,7 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
         "linear",
         "orthogonal_features",
         "recursive",
+        "filter",
         "learning_rate",
         "weight_decay",
         "batch",
@@ -77,6 +78,9 @@ pub fn tune_csv(trials: &[Trial], k: usize, chosen: usize) -> Result<Vec<u8>, cs
                 .and_then(|l| l.recursive.as_ref())
                 .map_or(0, |r| r.features)
                 .to_string(),
+            c.bilinear
+                .as_ref()
+                .map_or("kbr".into(), |b| format!("bilinear:{}", b.rank)),
             opt(r.map(|r| r.learning_rate.to_string())),
             opt(r.map(|r| r.weight_decay.to_string())),
             opt(r.map(|r| r.batch.to_string())),

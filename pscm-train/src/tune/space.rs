@@ -2,7 +2,7 @@
 //! index into each list (so that trials can be drawn, mutated and told apart exactly).
 
 use crate::fit::config::{
-    Config, LinearConfig, RecursiveConfig, RefineConfig, RefineScope, Stage1Method,
+    BilinearConfig, Config, LinearConfig, RecursiveConfig, RefineConfig, RefineScope, Stage1Method,
 };
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -16,7 +16,7 @@ pub struct Structure(pub [usize; STRUCTURE_AXES]);
 pub struct Refinement(pub [usize; REFINEMENT_AXES]);
 
 /// Number of structural settings searched.
-pub const STRUCTURE_AXES: usize = 13;
+pub const STRUCTURE_AXES: usize = 14;
 /// Number of refinement settings searched.
 pub const REFINEMENT_AXES: usize = 4;
 
@@ -53,6 +53,8 @@ pub struct Space {
     /// Epochs of the recursive form's refinement through its rollout (0 = none; ignored
     /// without the recursive form).
     pub recursive_refine: Vec<usize>,
+    /// The bilinear filter (at its default rank, 2p) in place of kernel Bayes rule.
+    pub bilinear: Vec<bool>,
     /// Refinement step size.
     pub learning_rate: Vec<f64>,
     /// Refinement weight decay.
@@ -89,6 +91,7 @@ impl Space {
             orthogonal: vec![false, true],
             recursive: vec![0, 500, 1000, 2000],
             recursive_refine: vec![0, 60],
+            bilinear: vec![false, true],
             learning_rate: vec![3e-4, 1e-3, 3e-3],
             weight_decay: vec![0.0, 0.1, 1.0],
             batch: vec![1, 2, 0],
@@ -113,6 +116,7 @@ impl Space {
             self.orthogonal.len(),
             self.recursive.len(),
             self.recursive_refine.len(),
+            self.bilinear.len(),
         ]
     }
 
@@ -174,6 +178,9 @@ impl Space {
                     recursive.map_or(0, |r| r.refine) as f64 + 1.0,
                 )
             }),
+            near(&self.bilinear, |v| {
+                f64::from(u8::from(v != cfg.bilinear.is_some()))
+            }),
         ])
     }
 
@@ -231,6 +238,7 @@ impl Space {
             orth,
             rec,
             rec_refine,
+            bilinear,
         ] = s.0;
         let linear_lambda = base.linear.as_ref().map_or(1e-3, |l| l.lambda);
         Config {
@@ -261,6 +269,9 @@ impl Space {
                 }),
             }),
             refine: None,
+            bilinear: self.bilinear[bilinear].then(|| BilinearConfig {
+                rank: crate::fit::bilinear::default_rank(self.p[p]),
+            }),
             ..base.clone()
         }
     }
