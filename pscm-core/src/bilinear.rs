@@ -19,7 +19,7 @@ use crate::{Dims, Error, Real, Tensor};
 #[doc(hidden)]
 pub const MAX_RANK: usize = 4096;
 
-/// The bilinear filter's parameters ([`crate::ModelParts::bilinear`]).
+/// The bilinear filter's parameters (`ModelParts::bilinear`, [`crate::ModelRef::bilinear`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BilinearRef<'a> {
     /// Rank R: the number of factors.

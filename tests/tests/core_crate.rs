@@ -74,7 +74,7 @@ fn the_crate_example_runs_the_golden_blob_the_package_ships() {
     let model = pscm_core::blob::load(&blob).unwrap();
     let d = model.dims();
     // The README's capacities and buffers.
-    assert!(d.max_vector() <= 16 && d.step_scratch() <= 1024);
+    assert!(d.max_vector() <= 16 && model.step_scratch() <= 1024);
     assert_eq!((d.d_o, d.d_a, d.k), (1, 1, 4));
     assert_eq!(pscm_core::policy::recent_len(&model), 2);
 }
