@@ -21,13 +21,26 @@
 
 use crate::data::Trajectory;
 use crate::fit::model::{Bilinear, Model};
-use crate::fit::two_stage::LearnError;
 use crate::linalg::rows::{Rows, kron_into, row_of};
-use crate::linalg::{gram, ridge, solve_ridge};
+use crate::linalg::{LinalgError, gram, ridge, solve_ridge};
 use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+
+/// What can go wrong in the bilinear filter's fit, in words.
+#[derive(Debug, thiserror::Error)]
+pub enum BilinearError {
+    /// A regression failed.
+    #[error(transparent)]
+    Linalg(#[from] LinalgError),
+    /// Something of the fit is missing or not finite.
+    #[error("{what}")]
+    Failed {
+        /// What, in words.
+        what: &'static str,
+    },
+}
 
 /// Sweeps of alternating least squares over the four factors.
 pub const ALS_SWEEPS: usize = 8;
@@ -83,7 +96,7 @@ fn solve_factor(
     y: &Mat<f64>,
     lambda: f64,
     what: &str,
-) -> Result<Mat<f64>, LearnError> {
+) -> Result<Mat<f64>, BilinearError> {
     let (n, r, len) = (u.ncols(), g.ncols(), u.nrows());
     // K = Σ_t (u_t ⊗ g_t)(u_t ⊗ g_t)ᵀ, then N = K ∘ (1 ⊗ M), M = U_out·U_outᵀ
     let rows = Rows::from_fn(n * r, len, |t, out| {
@@ -119,7 +132,7 @@ fn hadamard(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
 /// The factors and radius of a rank-`rank` bilinear filter fitted to the stage-1 states
 /// by [`ALS_SWEEPS`] sweeps of alternating least squares (the module's equations), every
 /// draw from `seed`.
-pub fn fit(x: &Inputs<'_>, rank: usize, lambda: f64, seed: u64) -> Result<Bilinear, LearnError> {
+pub fn fit(x: &Inputs<'_>, rank: usize, lambda: f64, seed: u64) -> Result<Bilinear, BilinearError> {
     let n = x.q.nrows();
     let p = x.q.ncols();
     let mut is_last = vec![false; n];
@@ -131,8 +144,8 @@ pub fn fit(x: &Inputs<'_>, rank: usize, lambda: f64, seed: u64) -> Result<Biline
     let from: Vec<usize> = (0..n).filter(|&r| !is_last[r] && r + 1 < n).collect();
     let to: Vec<usize> = from.iter().map(|r| r + 1).collect();
     if from.is_empty() {
-        return Err(LearnError::NonFinite {
-            what: "bilinear filter: no pair of consecutive training windows",
+        return Err(BilinearError::Failed {
+            what: "the bilinear filter needs two consecutive training windows in one trajectory, and the data has none (longer trajectories, or a smaller --past or --horizon)",
         });
     }
     let q = gather(x.q, &from);
@@ -152,15 +165,16 @@ pub fn fit(x: &Inputs<'_>, rank: usize, lambda: f64, seed: u64) -> Result<Biline
     unit_rms(&q, &mut u_q);
     unit_rms(&o, &mut u_o);
     unit_rms(&a, &mut u_a);
-    let out_of = |u_q: &Mat<f64>, u_o: &Mat<f64>, u_a: &Mat<f64>| -> Result<Mat<f64>, LearnError> {
-        let z = hadamard(&hadamard(&apply(&q, u_q), &apply(&o, u_o)), &apply(&a, u_a));
-        Ok(ridge(
-            &Rows::of(&z),
-            &Rows::of(&y),
-            lambda,
-            "bilinear U_out",
-        )?)
-    };
+    let out_of =
+        |u_q: &Mat<f64>, u_o: &Mat<f64>, u_a: &Mat<f64>| -> Result<Mat<f64>, BilinearError> {
+            let z = hadamard(&hadamard(&apply(&q, u_q), &apply(&o, u_o)), &apply(&a, u_a));
+            Ok(ridge(
+                &Rows::of(&z),
+                &Rows::of(&y),
+                lambda,
+                "bilinear U_out",
+            )?)
+        };
     let mut u_out = out_of(&u_q, &u_o, &u_a)?;
     for _ in 0..ALS_SWEEPS {
         let g = hadamard(&apply(&o, &u_o), &apply(&a, &u_a));
@@ -181,18 +195,30 @@ pub fn fit(x: &Inputs<'_>, rank: usize, lambda: f64, seed: u64) -> Result<Biline
         radius,
     };
     for (what, v) in [
-        ("bilinear U_q", &b.u_q),
-        ("bilinear U_o", &b.u_o),
-        ("bilinear U_a", &b.u_a),
-        ("bilinear U_out", &b.u_out),
+        (
+            "the bilinear filter's U_q is not finite (the data or λ give an ill-posed regression: raise --lambda)",
+            &b.u_q,
+        ),
+        (
+            "the bilinear filter's U_o is not finite (the data or λ give an ill-posed regression: raise --lambda)",
+            &b.u_o,
+        ),
+        (
+            "the bilinear filter's U_a is not finite (the data or λ give an ill-posed regression: raise --lambda)",
+            &b.u_a,
+        ),
+        (
+            "the bilinear filter's U_out is not finite (the data or λ give an ill-posed regression: raise --lambda)",
+            &b.u_out,
+        ),
     ] {
         if v.iter().any(|x| !x.is_finite()) {
-            return Err(LearnError::NonFinite { what });
+            return Err(BilinearError::Failed { what });
         }
     }
     if !(radius.is_finite() && radius > 0.0) {
-        return Err(LearnError::NonFinite {
-            what: "bilinear radius (the stage-1 states are zero)",
+        return Err(BilinearError::Failed {
+            what: "the bilinear filter's radius is not positive: the stage-1 states are all zero",
         });
     }
     Ok(b)
@@ -206,9 +232,9 @@ pub fn filtered_states(
     model: &Model,
     train: &[&Trajectory],
     index: &[(usize, usize)],
-) -> Result<Mat<f64>, LearnError> {
-    let core = model.as_core().map_err(|_| LearnError::NonFinite {
-        what: "the bilinear model (the core refuses it)",
+) -> Result<Mat<f64>, BilinearError> {
+    let core = model.as_core().map_err(|_| BilinearError::Failed {
+        what: "the fitted bilinear model is not one the core accepts (a non-finite tensor)",
     })?;
     let d = model.dims;
     let mut out = Mat::<f64>::zeros(index.len(), d.p);
@@ -216,8 +242,8 @@ pub fn filtered_states(
     for (i, traj) in train.iter().enumerate() {
         let mut state =
             Box::new(
-                pscm_core::HostState::initial(&core).map_err(|_| LearnError::NonFinite {
-                    what: "bilinear q_0",
+                pscm_core::HostState::initial(&core).map_err(|_| BilinearError::Failed {
+                    what: "the fitted bilinear model's q_0 does not fit the host state",
                 })?,
             );
         let len = traj.len(d.d_o);
@@ -237,14 +263,14 @@ pub fn filtered_states(
                 &traj.act[t * d.d_a..(t + 1) * d.d_a],
                 &traj.obs[t * d.d_o..(t + 1) * d.d_o],
             )
-            .map_err(|_| LearnError::NonFinite {
-                what: "the bilinear filter's states on the training data",
+            .map_err(|_| BilinearError::Failed {
+                what: "the bilinear filter diverged on the training data (a state of norm 0 or not finite): try --filter kbr or another --bilinear-rank",
             })?;
         }
     }
     if row != index.len() {
-        return Err(LearnError::NonFinite {
-            what: "the bilinear filter's states: windows out of trajectory order",
+        return Err(BilinearError::Failed {
+            what: "the bilinear filter's states: the training windows are not in trajectory order (an internal error)",
         });
     }
     Ok(out)

@@ -43,6 +43,9 @@ pub enum LearnError {
     /// A regression or decomposition failed.
     #[error(transparent)]
     Linalg(#[from] LinalgError),
+    /// The bilinear filter's fit failed.
+    #[error(transparent)]
+    Bilinear(#[from] bilinear::BilinearError),
     /// A tensor became non-finite.
     #[error("{what} is not finite (the data or λ give an ill-posed regression)")]
     NonFinite {
