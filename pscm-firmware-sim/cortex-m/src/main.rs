@@ -16,6 +16,7 @@
 #![no_main]
 
 use core::fmt::Write;
+use core::sync::atomic::{AtomicU32, Ordering};
 use cortex_m::peripheral::SYST;
 use cortex_m::peripheral::syst::SystClkSource;
 use cortex_m_rt::entry;
@@ -79,20 +80,43 @@ fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
 /// SysTick's reload value: the counter runs down from it at the core clock.
 const RELOAD: u32 = 0x00FF_FFFF;
 
-/// SysTick ticks `f` took. The counter runs down from [`RELOAD`] and sets COUNTFLAG when it
-/// wraps; one wrap is accounted for, so `f` must take less than 2^24 ticks (at 40
-/// instructions a tick, 6.7·10^8 instructions).
-fn timed<R>(syst: &mut SYST, f: impl FnOnce() -> R) -> (R, u32) {
-    let _ = syst.has_wrapped();
-    let t0 = SYST::get_current();
+/// SysTick's wraps so far, counted by its exception (only the handler writes it: a load and
+/// a store, which ARMv6-M has, no read-modify-write).
+static WRAPS: AtomicU32 = AtomicU32::new(0);
+
+#[cortex_m_rt::exception]
+fn SysTick() {
+    WRAPS.store(
+        WRAPS.load(Ordering::Relaxed).wrapping_add(1),
+        Ordering::Relaxed,
+    );
+}
+
+/// Ticks since the counter started: the wraps so far, and the counter's run down from
+/// [`RELOAD`] within the current one. Read until consistent: the count of wraps unchanged
+/// across the reads, the counter not reloaded between its two reads, and a wrap whose
+/// exception is still pending (taken after these instructions) added.
+fn now() -> u64 {
+    loop {
+        let before = WRAPS.load(Ordering::SeqCst);
+        let first = SYST::get_current();
+        let pending = cortex_m::peripheral::SCB::is_pendst_pending();
+        let current = SYST::get_current();
+        if WRAPS.load(Ordering::SeqCst) != before || current > first {
+            continue;
+        }
+        let wraps = before as u64 + u64::from(pending);
+        return (wraps + 1) * (RELOAD as u64 + 1) - current as u64;
+    }
+}
+
+/// SysTick ticks `f` took, however many times the counter wrapped meanwhile (its exception
+/// counts them: an operation of 2^24 ticks or more — about 10^8 instructions on the
+/// STM32F405 — is not reported short by whole wraps, as it was when only one was accounted).
+fn timed<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    let t0 = now();
     let r = f();
-    let t1 = SYST::get_current();
-    let ticks = if syst.has_wrapped() {
-        t0 + (RELOAD + 1 - t1)
-    } else {
-        t0 - t1
-    };
-    (r, ticks)
+    (r, now() - t0)
 }
 
 /// `n` iterations of `subs r0, #1; bne` — exactly 2n instructions.
@@ -169,10 +193,11 @@ fn main() -> ! {
     syst.set_clock_source(SystClkSource::Core);
     syst.set_reload(RELOAD);
     syst.clear_current();
+    syst.enable_interrupt();
     syst.enable_counter();
     // The counter reloads from 0 on its first tick (without setting COUNTFLAG): wait for it.
     while SYST::get_current() == 0 {}
-    let ((), cal) = timed(syst, || spin(CALIBRATION_LOOPS));
+    let ((), cal) = timed(|| spin(CALIBRATION_LOOPS));
     out.line(format_args!("board {BOARD}"));
     out.line(format_args!("cal {} {cal}", 2 * CALIBRATION_LOOPS));
 
@@ -197,7 +222,7 @@ fn main() -> ! {
         recent[d_o + c] = row(0, d_a + d_o + c);
     }
     let n_recent = pscm_core::policy::recent_len(&model);
-    let (mut step_total, mut step_max, mut act_total) = (0u64, 0u32, 0u64);
+    let (mut step_total, mut step_max, mut act_total) = (0u64, 0u64, 0u64);
     let mut a = [0.0f32; IO_CAP];
     let mut o = [0.0f32; IO_CAP];
     for t in 0..steps {
@@ -207,11 +232,11 @@ fn main() -> ! {
         for c in 0..d_o {
             o[c] = row(t, d_a + c);
         }
-        let (r, ticks) = timed(syst, || step(&model, &mut state, &a[..d_a], &o[..d_o]));
+        let (r, ticks) = timed(|| step(&model, &mut state, &a[..d_a], &o[..d_o]));
         if let Err(e) = r {
             fail(&mut out, "step", e);
         }
-        step_total += ticks as u64;
+        step_total += ticks;
         step_max = step_max.max(ticks);
         out.words("q", t, state.as_slice());
         if has_policy {
@@ -220,13 +245,11 @@ fn main() -> ! {
                 recent[c] = row(t, d_a + d_o + c);
             }
             let mut next = [0.0f32; IO_CAP];
-            let (r, ticks) = timed(syst, || {
-                act(&model, &state, &recent[..n_recent], &mut next[..d_a])
-            });
+            let (r, ticks) = timed(|| act(&model, &state, &recent[..n_recent], &mut next[..d_a]));
             if let Err(e) = r {
                 fail(&mut out, "act", e);
             }
-            act_total += ticks as u64;
+            act_total += ticks;
             out.words("a", t, &next[..d_a]);
         }
     }
@@ -238,20 +261,18 @@ fn main() -> ! {
     // makes first — and of the plan, the forecast's first call, timed on their own.
     let [act_map, obs_map, fut_act_map] = model.feature_maps();
     let mut phi = [0.0f32; P_CAP];
-    let ((), step_features) = timed(syst, || {
+    let ((), step_features) = timed(|| {
         act_map.apply(&a[..d_a], &mut phi[..d.p_a]);
         obs_map.apply(&o[..d_o], &mut phi[..d.p_o]);
     });
     core::hint::black_box(&phi);
-    let ((), forecast_features) = timed(syst, || {
+    let ((), forecast_features) = timed(|| {
         fut_act_map.apply(&plan[..plan_len], &mut phi[..d.p_fa]);
     });
     core::hint::black_box(&phi);
     let mut fc = [0.0f32; IO_CAP];
     let n_out = d.k * d_o;
-    let (r, f_ticks) = timed(syst, || {
-        forecast(&model, &state, &plan[..plan_len], &mut fc[..n_out])
-    });
+    let (r, f_ticks) = timed(|| forecast(&model, &state, &plan[..plan_len], &mut fc[..n_out]));
     if let Err(e) = r {
         fail(&mut out, "forecast", e);
     }
