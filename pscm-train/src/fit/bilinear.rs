@@ -63,7 +63,7 @@ pub struct Inputs<'a> {
     pub last: &'a [usize],
 }
 
-/// `x` as a row-major `Vec` of its rows `rows`.
+/// The rows `rows` of `x`, in that order.
 fn gather(x: &Mat<f64>, rows: &[usize]) -> Mat<f64> {
     Mat::from_fn(rows.len(), x.ncols(), |i, j| x[(rows[i], j)])
 }

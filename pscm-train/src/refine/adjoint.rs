@@ -261,7 +261,7 @@ fn bilinear_backward(
     for r in 0..rank {
         let row = &p.bl_out[r * n_p..(r + 1) * n_p];
         g_z[r] = row.iter().zip(&g_v).map(|(w, g)| w * g).sum();
-        let z = al[r] * be[r] * ga[r];
+        let z = tape.bl_z[r];
         for (gw, &g) in grad.bl_out[r * n_p..(r + 1) * n_p].iter_mut().zip(&g_v) {
             *gw += z * g;
         }

@@ -619,11 +619,12 @@ pub(super) struct Tape {
     pub(super) chol: Vec<f64>,
     pub(super) v: Vec<f64>,
     pub(super) a: Vec<f64>,
-    /// The bilinear filter's `U_qᵀq`, `U_oᵀφo`, `U_aᵀφa` (R each) and `v = U_outᵀz` (p,
-    /// before the normalisation).
+    /// The bilinear filter's `U_qᵀq`, `U_oᵀφo`, `U_aᵀφa`, their product z (R each) and
+    /// `v = U_outᵀz` (p, before the normalisation).
     pub(super) bl_q: Vec<f64>,
     pub(super) bl_o: Vec<f64>,
     pub(super) bl_a: Vec<f64>,
+    pub(super) bl_z: Vec<f64>,
     pub(super) bl_v: Vec<f64>,
 }
 
@@ -652,11 +653,11 @@ fn bilinear_step_into(
     transposed_times(&p.bl_q, q, &mut tape.bl_q, rank);
     transposed_times(&p.bl_o, phi_o, &mut tape.bl_o, rank);
     transposed_times(&p.bl_a, phi_a, &mut tape.bl_a, rank);
-    let z: Vec<f64> = (0..rank)
-        .map(|r| tape.bl_q[r] * tape.bl_o[r] * tape.bl_a[r])
-        .collect();
+    tape.bl_z.clear();
+    tape.bl_z
+        .extend((0..rank).map(|r| tape.bl_q[r] * tape.bl_o[r] * tape.bl_a[r]));
     let n_p = q.len();
-    transposed_times(&p.bl_out, &z, &mut tape.bl_v, n_p);
+    transposed_times(&p.bl_out, &tape.bl_z, &mut tape.bl_v, n_p);
     let norm = tape.bl_v.iter().map(|x| x * x).sum::<f64>().sqrt();
     if !(norm.is_finite() && norm > 0.0) {
         return Err(pscm_core::Error::Diverged);
