@@ -114,36 +114,27 @@ impl FeatureMapRef<'_> {
 
     /// `out = r·scale·Σ_j (cos(ω_jᵀs)·q[j, :] + sin(ω_jᵀs)·q[D+j, :])` for a Q15 projection,
     /// the integer path ([`crate::fixed`]): its rows share one scale (checked at load), so the
-    /// pair `(sin u_j, cos u_j)` in Q15 ([`fixed::sin_cos_q15`]) multiplies the stored integers
-    /// directly; 16 frequencies' 32 products summed in `i64` for each output, one conversion a
-    /// block, and `r·scale` once an output at the end (`out` starts at zero). The order of a
-    /// block's products does not matter: integer sums are exact.
+    /// pair `(sin u_j, cos u_j)` in Q15 (from the integer phase of [`FeatureMapRef::pairs_q15`])
+    /// multiplies the stored integers directly; for each output, a frequency's two products
+    /// summed in 32 bits and shifted right by 4, 16 frequencies' such sums in an `i32`, one
+    /// conversion a block, and `r·scale` once an output at the end (`out` starts at zero). The
+    /// order of a block's products does not matter: integer sums are exact.
     #[inline(never)]
     fn apply_q15<S: Real>(&self, s: &[S], r: S, data: &[u8], scales: &[u8], out: &mut [S]) {
         const FREQS: usize = fixed::BLOCK / 2;
         const OUTS: usize = 16;
+        const PAIR_SHIFT: u32 = 4;
         let (n_freq, p) = (self.num_freqs(), self.proj.cols);
         let scale = match scales.get(..4) {
             Some(b) => S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
             None => S::ZERO,
         };
         let mut m = [0i32; fixed::BLOCK];
+        let turns = fixed::Turns::of(s);
         let mut j0 = 0;
         while j0 < n_freq {
             let n = FREQS.min(n_freq - j0);
-            // u_j = ω_jᵀ s for the block's frequencies (with integer frequencies, s quantised
-            // once and each dot summed in integers; f32 ones have the bits of row by row),
-            // then each pair in Q15.
-            let mut u = [S::ZERO; FREQS];
-            self.freqs.dot_rows(j0, s, &mut u[..n]);
-            let mut finite = true;
-            for (pair, &uj) in m.chunks_exact_mut(2).zip(&u[..n]) {
-                match fixed::sin_cos_q15(uj) {
-                    Some((sin, cos)) => (pair[0], pair[1]) = (cos, sin),
-                    None => finite = false,
-                }
-            }
-            if !finite {
+            if !self.pairs_q15(turns.as_ref(), s, j0, &mut m[..2 * n]) {
                 fixed::poison(out);
             } else {
                 // 16 outputs at a time, their sums in registers while each frequency's cos
@@ -155,7 +146,7 @@ impl FeatureMapRef<'_> {
                 let width = p.min(out.len());
                 for (chunk, outs) in out[..width].chunks_mut(OUTS).enumerate() {
                     let c0 = chunk * OUTS;
-                    let mut acc = [0i64; OUTS];
+                    let mut acc = [0i32; OUTS];
                     let rows = cos_rows.chunks(row_bytes.max(1));
                     let rows = rows.zip(sin_rows.chunks(row_bytes.max(1)));
                     for (pair, (cos_row, sin_row)) in m[..2 * n].chunks_exact(2).zip(rows) {
@@ -169,15 +160,16 @@ impl FeatureMapRef<'_> {
                         let (mc, ms) = (pair[0], pair[1]);
                         let qs = cr.chunks_exact(2).zip(sr.chunks_exact(2));
                         // The cosine's and the sine's products summed in 32 bits (each
-                        // at most (2^15 − 1)·2^15), then one 64-bit addition.
+                        // at most (2^15 − 1)·2^15), shifted by PAIR_SHIFT: the 16 pairs of a
+                        // block stay within an i32 (16·2·(2^15 − 1)·2^15/2^4 < 2^31).
                         for (t, (wc, ws)) in acc.iter_mut().zip(qs) {
                             let pc = mc * i16::from_le_bytes([wc[0], wc[1]]) as i32;
                             let ps = ms * i16::from_le_bytes([ws[0], ws[1]]) as i32;
-                            *t += (pc + ps) as i64;
+                            *t += (pc + ps) >> PAIR_SHIFT;
                         }
                     }
                     for (o, &t) in outs.iter_mut().zip(&acc) {
-                        *o += fixed::block_sum::<S>(t, -fixed::MANTISSA_BITS);
+                        *o += S::from_mantissa(t, PAIR_SHIFT as i32 - fixed::MANTISSA_BITS);
                     }
                 }
             }
@@ -185,6 +177,62 @@ impl FeatureMapRef<'_> {
         }
         let factor = r * scale;
         out.iter_mut().take(p).for_each(|o| *o *= factor);
+    }
+
+    /// The Q15 pairs `(cos u_j, sin u_j)`, `u_j = ω_jᵀs`, of the frequencies `j0..j0 + n`
+    /// into `m` (`2n` long); false if one is not finite. Frequencies stored as `f32` or Q15
+    /// rows take the integer phase `θ_j = ω_jᵀs/2π` of [`fixed::Turns`] and
+    /// [`fixed::sin_cos_of_turn`] (no float operation per frequency); any other storage, or
+    /// an input of more than [`fixed::BLOCK`] coordinates, `u_j` in float and
+    /// [`fixed::sin_cos_q15`].
+    fn pairs_q15<S: Real>(
+        &self,
+        turns: Option<&fixed::Turns>,
+        s: &[S],
+        j0: usize,
+        m: &mut [i32],
+    ) -> bool {
+        let d = self.freqs.cols;
+        let mut finite = true;
+        let put = |pair: &mut [i32], phase: Option<u32>| match phase {
+            Some(phase) => {
+                S::note_integer_products(d);
+                S::note_integer_sin_cos();
+                let (sin, cos) = fixed::sin_cos_of_turn(phase);
+                (pair[0], pair[1]) = (cos, sin);
+                true
+            }
+            None => false,
+        };
+        match (turns, self.freqs.storage) {
+            (Some(t), Storage::F32(bytes)) if d > 0 => {
+                let rows = bytes.get(j0 * d * 4..).unwrap_or(&[]).chunks_exact(4 * d);
+                for (pair, row) in m.chunks_exact_mut(2).zip(rows) {
+                    finite &= put(pair, t.phase_of_f32_row(row));
+                }
+            }
+            (Some(t), Storage::Q15 { data, scales }) if d > 0 => {
+                let rows = data.get(j0 * d * 2..).unwrap_or(&[]).chunks_exact(2 * d);
+                let row_scales = scales.get(j0 * 4..).unwrap_or(&[]).chunks_exact(4);
+                for ((pair, row), b) in m.chunks_exact_mut(2).zip(rows).zip(row_scales) {
+                    let scale = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    finite &= put(pair, t.phase_of_q15_row(row, scale));
+                }
+            }
+            _ => {
+                // u_j = ω_jᵀ s for the block's frequencies, then each pair in Q15.
+                let mut u = [S::ZERO; fixed::BLOCK / 2];
+                let n = m.len() / 2;
+                self.freqs.dot_rows(j0, s, &mut u[..n]);
+                for (pair, &uj) in m.chunks_exact_mut(2).zip(&u[..n]) {
+                    match fixed::sin_cos_q15(uj) {
+                        Some((sin, cos)) => (pair[0], pair[1]) = (cos, sin),
+                        None => finite = false,
+                    }
+                }
+            }
+        }
+        finite
     }
 
     /// `out += Σ_j r·(cos(ω_jᵀs)·U[j, :] + sin(ω_jᵀs)·U[D+j, :])` through the row kernels

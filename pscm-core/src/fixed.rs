@@ -322,17 +322,156 @@ pub fn sin_cos_q15<S: Real>(u: S) -> Option<(i32, i32)> {
     S::note_integer_sin_cos();
     let fixed_u = u.to_mantissa(21) as i64;
     let phase = ((fixed_u * C) >> 30) as u32;
-    let at = |phase: u32| {
-        let phase = phase & ((1 << PHASE_BITS) - 1);
-        let frac_bits = PHASE_BITS - TABLE_BITS;
-        let i = (phase >> frac_bits) as usize;
-        let frac = (phase & ((1 << frac_bits) - 1)) as i32;
-        let y0 = SIN_Q15[i] as i32;
-        let y1 = SIN_Q15[(i + 1) & ((1 << TABLE_BITS) - 1)] as i32;
-        // y0 + (y1 − y0)·frac/2^14, rounded (|y1 − y0| ≤ 202, so the product fits 22 bits)
-        y0 + (((y1 - y0) * frac + (1 << (frac_bits - 1))) >> frac_bits)
-    };
-    Some((at(phase), at(phase.wrapping_add(1 << (PHASE_BITS - 2)))))
+    Some((
+        sine_at(phase),
+        sine_at(phase.wrapping_add(1 << (PHASE_BITS - 2))),
+    ))
+}
+
+/// `32767·sin(2π·phase/2^24)` from [`SIN_Q15`] at the phase's top 10 bits, interpolated
+/// linearly over the other 14 and rounded (bits above the 24th are whole turns, ignored).
+#[inline(always)]
+fn sine_at(phase: u32) -> i32 {
+    let phase = phase & ((1 << PHASE_BITS) - 1);
+    let frac_bits = PHASE_BITS - TABLE_BITS;
+    let i = (phase >> frac_bits) as usize;
+    let frac = (phase & ((1 << frac_bits) - 1)) as i32;
+    let y0 = SIN_Q15[i] as i32;
+    let y1 = SIN_Q15[(i + 1) & ((1 << TABLE_BITS) - 1)] as i32;
+    // y0 + (y1 − y0)·frac/2^14, rounded (|y1 − y0| ≤ 202, so the product fits 22 bits)
+    y0 + (((y1 - y0) * frac + (1 << (frac_bits - 1))) >> frac_bits)
+}
+
+/// `(sin 2πθ, cos 2πθ)` as Q15 integers for a phase `θ = turn/2^32` (a fraction of a turn,
+/// wrapping): [`sin_cos_q15`]'s table at the phase's top 24 bits, within 1.1 units of
+/// `32767·sin` (test `the_pair_of_a_phase_is_within_a_unit_of_the_sine`). No float operation:
+/// the pair of the integer phases [`Turns`] computes.
+#[inline]
+pub fn sin_cos_of_turn(turn: u32) -> (i32, i32) {
+    let phase = turn >> (32 - PHASE_BITS);
+    (
+        sine_at(phase),
+        sine_at(phase.wrapping_add(1 << (PHASE_BITS - 2))),
+    )
+}
+
+/// `round(2^32/2π)`: a radian on the scale of `2^−32` turns (30 bits).
+const TURN_PER_RADIAN: i64 = 683_565_276;
+
+/// `⌊x·2^e·2^32⌋` modulo `2^32`: the value `x·2^e` turns as a phase on the scale of `2^−32`
+/// turns. Whole turns drop out of the two's complement wrap, so a left shift needs only the
+/// low 32 bits of `x`, and a shift of 32 or more is a whole number of turns (0).
+#[inline(always)]
+fn turn_of(x: i64, e: i32) -> u32 {
+    let k = e.saturating_add(32);
+    if k >= 32 {
+        0
+    } else if k >= 0 {
+        (x as u32) << k
+    } else {
+        (x >> k.unsigned_abs().min(63)) as u32
+    }
+}
+
+/// A standardised input in turns, `t = s/2π`, for the integer phases of the integer path's
+/// feature maps: `θ_j = ω_jᵀt` modulo a turn with no float operation per frequency — on a
+/// core without a float unit a float multiply-add is two library calls; here the phase is
+/// one 64-bit product per coordinate and a shift, exact but for the last bit of each `t_i`.
+///
+/// Each `t_i = m_i·2^{e_i}` (`|m_i| < 2^30`: `s_i`'s split ([`Real::split`]) normalised to
+/// 30 bits, times `round(2^32/2π)`, the top 30 bits kept), and the same values as one block
+/// of 15-bit mantissas `q_i·2^{q_exp}` for frequencies stored as Q15 rows.
+pub struct Turns {
+    m: [i32; BLOCK],
+    e: [i32; BLOCK],
+    q: [i32; BLOCK],
+    q_exp: i32,
+    len: usize,
+}
+
+impl Turns {
+    /// `s` in turns; `None` when it has more than [`BLOCK`] coordinates or one that is not
+    /// finite (the caller then takes the float phase, which makes the outputs NaN for the
+    /// latter).
+    pub fn of<S: Real>(s: &[S]) -> Option<Self> {
+        if s.len() > BLOCK {
+            return None;
+        }
+        let mut t = Turns {
+            m: [0; BLOCK],
+            e: [0; BLOCK],
+            q: [0; BLOCK],
+            q_exp: 0,
+            len: s.len(),
+        };
+        // t_i = s_i/2π = m_s·2^{e_s}·C·2^−32 = ⌊m_s·C/2^30⌋·2^{e_s − 2}, m_s normalised to
+        // 30 bits (exact: a left shift) so that the product keeps 30 of them.
+        let mut top = i32::MIN;
+        for ((m, e), &x) in t.m.iter_mut().zip(t.e.iter_mut()).zip(s) {
+            let (ms, es) = x.split()?;
+            if ms == 0 {
+                continue;
+            }
+            let up = ms.unsigned_abs().leading_zeros() as i32 - 2;
+            let (ms, es) = if up > 0 {
+                (ms << up, es - up)
+            } else {
+                (ms, es)
+            };
+            *m = ((ms as i64 * TURN_PER_RADIAN) >> 30) as i32;
+            *e = es - 2;
+            let bits = 32 - m.unsigned_abs().leading_zeros() as i32;
+            top = top.max(*e + bits);
+        }
+        // One block of 15-bit mantissas: |t_i| < 2^top, q_i = round(t_i·2^{15−top}).
+        if top != i32::MIN {
+            t.q_exp = top - MANTISSA_BITS;
+            for ((q, &m), &e) in t.q.iter_mut().zip(&t.m).zip(&t.e).take(t.len) {
+                let shift = (t.q_exp - e).clamp(1, 62) as u32;
+                let rounded = (m as i64 + (1i64 << (shift - 1))) >> shift;
+                *q = (rounded as i32).clamp(-MANTISSA_MAX, MANTISSA_MAX);
+            }
+        }
+        Some(t)
+    }
+
+    /// `θ = ω·t` for a frequency row stored as little-endian `f32` (`row` its `4·d` bytes):
+    /// each `ω_i` split exactly from its bits, `m_{ω,i}·m_i` exact in 64 bits, the terms
+    /// summed modulo a turn. `None` for a frequency that is not finite.
+    #[inline]
+    pub fn phase_of_f32_row(&self, row: &[u8]) -> Option<u32> {
+        let mut turn = 0u32;
+        let terms = self.m.iter().zip(&self.e).take(self.len);
+        for (w, (&m, &e)) in row.chunks_exact(4).zip(terms) {
+            let (mw, ew) = f32::from_le_bytes([w[0], w[1], w[2], w[3]]).split()?;
+            turn = turn.wrapping_add(turn_of(mw as i64 * m as i64, ew + e));
+        }
+        Some(turn)
+    }
+
+    /// `θ = scale·Σ_i w_i·t_i` for a frequency row stored as Q15 integers `w_i` (`row` its
+    /// `2·d` bytes) with its row's scale: the dot with the 15-bit block in integers
+    /// (`< 32·2^30`), times the scale's 24-bit significand (`< 2^59`), one shift. `None` for
+    /// a scale that is not finite.
+    #[inline]
+    pub fn phase_of_q15_row(&self, row: &[u8], scale: f32) -> Option<u32> {
+        let (ms, es) = scale.split()?;
+        let mut acc = 0i64;
+        for (w, &q) in row.chunks_exact(2).zip(&self.q[..self.len]) {
+            acc += (q * i16::from_le_bytes([w[0], w[1]]) as i32) as i64;
+        }
+        Some(turn_of(acc * ms as i64, es + self.q_exp))
+    }
+
+    /// Coordinates held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// No coordinates.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
 }
 
 #[cfg(test)]
@@ -414,6 +553,109 @@ mod tests {
         assert_eq!(sin_cos_q15(0.0f32), Some((0, 32767)));
         assert_eq!(sin_cos_q15(f32::NAN), None);
         assert_eq!(sin_cos_q15(f64::INFINITY), None);
+    }
+
+    /// The pair of a phase is within 1.1 units of `32767·(sin, cos)` of `2π·phase/2^32`.
+    #[test]
+    fn the_pair_of_a_phase_is_within_a_unit_of_the_sine() {
+        let mut worst = 0.0f64;
+        for k in 0..200_000u64 {
+            let turn = (standard_normal(22, 0, k).abs() * 1e9) as u64 as u32;
+            let (s, c) = sin_cos_of_turn(turn);
+            let (s64, c64) =
+                libm::sincos(2.0 * core::f64::consts::PI * turn as f64 / 2f64.powi(32));
+            worst = worst
+                .max((s as f64 - 32767.0 * s64).abs())
+                .max((c as f64 - 32767.0 * c64).abs());
+        }
+        assert!(worst <= 1.1, "worst {worst} units");
+        assert_eq!(sin_cos_of_turn(0), (0, 32767));
+        assert_eq!(sin_cos_of_turn(1 << 30), (32767, 0));
+    }
+
+    /// The integer phases are `ω·s/2π` modulo a turn to within `2^−28` of `Σ|ω_i s_i|/2π`
+    /// for f32 rows (any magnitude: whole turns drop out exactly), and to within the 15-bit block's
+    /// rounding for Q15 rows; a non-finite input or frequency is refused.
+    #[test]
+    fn integer_phases_are_the_reduced_products() {
+        // The distance between a phase and the exact ω·s/2π, in turns, modulo a turn (f64 of
+        // the f32 values: exact products of 24-bit significands).
+        let distance = |turn: u32, exact: f64| {
+            let d = turn as f64 / 2f64.powi(32) - exact.rem_euclid(1.0);
+            d - libm::round(d)
+        };
+        let tau = 2.0 * core::f64::consts::PI;
+        for k in 0..20_000u64 {
+            let d = 1 + (k % 7) as usize;
+            let size = [1e-3, 1.0, 30.0, 1e4][(k % 4) as usize];
+            let s: [f32; 7] =
+                core::array::from_fn(|i| (standard_normal(23, k, i as u64) * size) as f32);
+            let w: [f32; 7] =
+                core::array::from_fn(|i| (standard_normal(24, k, i as u64) * 3.0) as f32);
+            let t = Turns::of(&s[..d]).unwrap();
+            let row: [u8; 28] = core::array::from_fn(|b| w[b / 4].to_le_bytes()[b % 4]);
+            let exact: f64 = (0..d).map(|i| w[i] as f64 * s[i] as f64).sum::<f64>() / tau;
+            let got = t.phase_of_f32_row(&row[..4 * d]).unwrap();
+            // t_i to 2^−28 relative (30 bits, floored; the constant's rounding), each term
+            // floored to 2^−32 turns.
+            let size: f64 = (0..d)
+                .map(|i| (w[i] as f64 * s[i] as f64).abs())
+                .sum::<f64>()
+                / tau;
+            let bound = size * 2f64.powi(-28) + d as f64 * 2f64.powi(-32);
+            assert!(distance(got, exact).abs() <= bound, "{k}: {got} {exact}");
+            // Q15 rows: w_i = q_i·scale, the block of t to 15 bits.
+            let scale = 3.0f32 / 32767.0 * 4.0;
+            let q: [i16; 7] = core::array::from_fn(|i| (w[i] / scale).round() as i16);
+            let row: [u8; 14] = core::array::from_fn(|b| q[b / 2].to_le_bytes()[b % 2]);
+            let exact: f64 = (0..d)
+                .map(|i| q[i] as f64 * scale as f64 * s[i] as f64)
+                .sum::<f64>()
+                / tau;
+            let got = t.phase_of_q15_row(&row[..2 * d], scale).unwrap();
+            let top = s[..d].iter().fold(0.0f64, |a, &x| a.max(x.abs() as f64)) / tau;
+            let terms: f64 = (0..d).map(|i| (q[i] as f64 * scale as f64).abs()).sum();
+            let bound = terms * top * 2f64.powi(-14) + 2f64.powi(-30);
+            assert!(distance(got, exact).abs() <= bound, "{k}: {got} {exact}");
+        }
+        assert!(Turns::of(&[1.0f32, f32::NAN]).is_none());
+        assert!(Turns::of(&[0.5f32; BLOCK + 1]).is_none());
+        let t = Turns::of(&[0.0f32, 2.0]).unwrap();
+        assert_eq!(t.phase_of_f32_row(&[0u8; 8]), Some(0));
+        let inf = f32::INFINITY.to_le_bytes();
+        assert_eq!(
+            t.phase_of_f32_row(&[0, 0, 0, 0, inf[0], inf[1], inf[2], inf[3]]),
+            None
+        );
+        assert_eq!(t.phase_of_q15_row(&[1, 0, 1, 0], f32::NAN), None);
+        // A quarter turn: ω·s = π/2.
+        let t = Turns::of(&[core::f32::consts::FRAC_PI_2]).unwrap();
+        let (sin, cos) = sin_cos_of_turn(t.phase_of_f32_row(&1.0f32.to_le_bytes()).unwrap());
+        assert_eq!((sin, cos), (32767, 0));
+    }
+
+    /// `split` is exact for f32 (every kind of value) and agrees with f64 on f32's values.
+    #[test]
+    fn split_is_the_exact_significand_and_exponent() {
+        for x in [
+            1.0f32,
+            -1.5,
+            3e-41,
+            -f32::MAX,
+            f32::MIN_POSITIVE,
+            0.1,
+            12345.678,
+        ] {
+            let (m, e) = x.split().unwrap();
+            assert!(m.unsigned_abs() < 1 << 24);
+            assert_eq!(m as f64 * 2f64.powi(e), x as f64, "{x}");
+            let (m64, e64) = (x as f64).split().unwrap();
+            assert_eq!(m64 as f64 * 2f64.powi(e64), x as f64, "{x} in f64");
+        }
+        assert_eq!(0.0f32.split(), Some((0, -149)));
+        assert_eq!((-0.0f64).split(), Some((0, 0)));
+        assert_eq!(f32::NAN.split(), None);
+        assert_eq!(f64::NEG_INFINITY.split(), None);
     }
 
     /// The quantised matrices' products (`C_ξ·B`, `A·C`, `CᵀC`, `Cᵀf`) are within 2^−13 of the

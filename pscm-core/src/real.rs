@@ -67,6 +67,17 @@ pub trait Real:
     fn to_mantissa(self, shift: i32) -> i32;
     /// `m·2^exp`, rounded once (in the conversion of `m`, for |m| > 2^24 in f32).
     fn from_mantissa(m: i32, exp: i32) -> Self;
+    /// `x = m·2^e` with `|m| ≤ 2^30` (`(0, 0)` for ±0), `None` for a value that is not
+    /// finite: exact for `f32` (its 24-bit significand, from the bits), rounded to 31 bits
+    /// for `f64`. The integer phases of [`crate::fixed::Turns`] multiply these mantissas.
+    #[inline]
+    fn split(self) -> Option<(i32, i32)> {
+        match self.block_key() {
+            i32::MAX => None,
+            i32::MIN => Some((0, 0)),
+            key => Some((self.to_mantissa(30 - key), key - 30)),
+        }
+    }
     /// Told by the integer path that it has summed `n` integer products (nothing in `f32` and
     /// `f64`): the hook by which the trainer's operation counter sees work done outside `Self`.
     #[inline(always)]
@@ -220,6 +231,20 @@ impl Real for f32 {
         } else {
             magnitude
         }
+    }
+    /// The significand and exponent fields, exactly: `|m| < 2^24` (a subnormal's fraction
+    /// with `e = −149`).
+    #[inline]
+    fn split(self) -> Option<(i32, i32)> {
+        let bits = self.to_bits();
+        let biased = ((bits >> 23) & 0xff) as i32;
+        let fraction = (bits & 0x7f_ffff) as i32;
+        let (m, e) = match biased {
+            0xff => return None,
+            0 => (fraction, -149),
+            _ => (fraction | 0x80_0000, biased - 150),
+        };
+        Some((if bits >> 31 == 1 { -m } else { m }, e))
     }
     /// `m` converted, then its exponent bits moved by `exp` when the result stays normal
     /// (libm's `scalbnf` otherwise): exactly `scalbnf(m as f32, exp)`.

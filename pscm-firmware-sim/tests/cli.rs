@@ -79,6 +79,30 @@ fn budget_conform_run_and_soak() {
             .status
             .success()
     );
+    // The built-in profiles as a profile file: read back, the estimate is the built-in one's.
+    let o = run(&["budget", "--print-profiles"]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let file = dir.path().join("profiles.json");
+    std::fs::write(&file, &o.stdout).unwrap();
+    let f = file.to_str().unwrap();
+    let o = run(&[
+        "budget",
+        "--blob",
+        b,
+        "--profile-file",
+        f,
+        "--profile",
+        "cortex-m4f",
+        "--json",
+    ]);
+    let w: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(w["profiles"], v["profiles"]);
+    assert!(!run(&["budget"]).status.success());
+    assert!(
+        !run(&["budget", "--print-profiles", "--blob", b])
+            .status
+            .success()
+    );
 
     let o = run(&[
         "conform",

@@ -15,8 +15,12 @@ use std::path::PathBuf;
 #[derive(Args)]
 pub struct BudgetArgs {
     /// The model blob.
-    #[arg(long)]
-    blob: PathBuf,
+    #[arg(long, required_unless_present = "print_profiles")]
+    blob: Option<PathBuf>,
+    /// Print the built-in profiles as JSON (the form `--profile-file` reads: a template for
+    /// a profile of your own) and exit.
+    #[arg(long, conflicts_with_all = ["blob", "profile", "profile_file"])]
+    print_profiles: bool,
     /// One profile (default: every built-in one): cortex-m4f, cortex-m7, cortex-m0plus, esp32-s3.
     #[arg(long)]
     profile: Option<String>,
@@ -38,12 +42,20 @@ pub struct BudgetArgs {
 pub fn run(a: BudgetArgs) -> Result<()> {
     let BudgetArgs {
         blob,
+        print_profiles,
         profile,
         profile_file,
         rate,
         with_forecast,
         json,
     } = a;
+    if print_profiles {
+        outln!("{}", serde_json::to_string_pretty(&profiles::builtin())?)?;
+        return Ok(());
+    }
+    let Some(blob) = blob else {
+        bail!("budget needs --blob FILE (or --print-profiles)");
+    };
     if !(rate > 0.0 && rate.is_finite()) {
         bail!("--rate {rate}: the control rate must be a positive number of ticks per second");
     }

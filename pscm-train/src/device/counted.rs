@@ -165,6 +165,10 @@ impl Real for Counted {
         // Integer work on the bits (a few instructions), not a conversion: uncounted.
         Real::block_key(self.0)
     }
+    fn split(self) -> Option<(i32, i32)> {
+        // The bits' fields (a few integer instructions): uncounted, as `block_key`.
+        Real::split(self.0)
+    }
     fn to_mantissa(self, shift: i32) -> i32 {
         bump(|c| c.conv += 1);
         self.0.to_mantissa(shift)
