@@ -15,8 +15,9 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-/// Small, fast settings: 3 iterations of 400 samples, a small PSCM.
-const SHORT: [&str; 13] = [
+/// Small, fast settings: 3 iterations of 400 samples, a small PSCM refined for 2 epochs
+/// (`control`'s default is 300).
+const SHORT: [&str; 15] = [
     "control",
     "--env",
     "pendulum",
@@ -30,6 +31,8 @@ const SHORT: [&str; 13] = [
     "8",
     "--past",
     "10",
+    "--refine",
+    "2",
 ];
 
 #[test]

@@ -27,6 +27,8 @@ use std::path::PathBuf;
     mut_arg("past", |a| a.default_value("5")),
     mut_arg("horizon", |a| a.default_value("5")),
     mut_arg("lambda_filter", |a| a.default_value("1e-2")),
+    mut_arg("refine", |a| a.default_value("300")),
+    mut_arg("refine_scope", |a| a.default_value("filter")),
     mut_arg("increments", |a| a
         .action(clap::ArgAction::Set)
         .value_parser(clap::value_parser!(bool))
@@ -350,6 +352,7 @@ pub fn run(a: ControlArgs) -> Result<()> {
 mod tests {
     use super::*;
     use clap::Parser;
+    use pscm_train::fit::config::RefineScope;
 
     #[derive(Parser)]
     struct Control {
@@ -378,6 +381,16 @@ mod tests {
         let a = parse(&[]);
         let got = pscm_settings(&a);
         assert_eq!(got, (200, 10, 5, 5, 1e-2, true));
+        // The filter refined on the exploration, every projection and λ too.
+        let r = a.hyper.config(0).unwrap().refine.unwrap();
+        assert_eq!((r.iterations, r.scope), (300, RefineScope::Filter));
+        let off = parse(&["--refine", "0"]).hyper.config(0).unwrap();
+        assert!(off.refine.is_none());
+        let weights = parse(&["--refine-scope", "weights"])
+            .hyper
+            .config(0)
+            .unwrap();
+        assert_eq!(weights.refine.unwrap().scope, RefineScope::Weights);
         assert_eq!(a.policy_input, PolicyInput::StateObs);
         assert_eq!((a.pscm_learning_rate, a.pscm_policy_weight), (1e-4, 0.0));
         let a = parse(&[

@@ -187,7 +187,7 @@ pub struct HyperArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub state_norm_clamp: Option<f64>,
     /// Refine by back-propagation through time for this many epochs (0 = no refinement).
-    /// Default: `train`'s preset (300 with `--preset pscm`), 0 in `bench` and `control`.
+    /// Default: `train`'s preset (300 with `--preset pscm`), 0 in `bench`, 300 in `control`.
     #[arg(long)]
     pub refine: Option<usize>,
     /// Refinement optimiser.
@@ -227,8 +227,8 @@ pub struct HyperArgs {
     /// What the refinement moves: `weights` (W_ex, W_oo, W_h, q_0 and a linear path's
     /// W_lin), `filter` (also every projection and the filter's λ; the frequencies stay the
     /// seed's, so `export --regenerate-features` holds) or `all` (also the frequencies).
-    /// Default: `train`'s preset (`filter` with `--preset pscm`), `weights` in `bench` and
-    /// `control`.
+    /// Default: `train`'s preset (`filter` with `--preset pscm`), `weights` in `bench`,
+    /// `filter` in `control`.
     #[arg(long, value_enum)]
     pub refine_scope: Option<RefineScope>,
     /// Refinement loss weight of horizon h ∝ h^α (mean 1; 0 = every horizon alike).
