@@ -73,6 +73,11 @@ pub const MAX_DIM: u32 = 65_536;
 pub const FLAG_REGENERATED: u16 = 1 << 2;
 /// Flag bit: the model filters and forecasts observation increments.
 pub const FLAG_INCREMENTS: u16 = 1 << 3;
+/// Flag bit, set in every q15 blob and only there: the filter's feature-map projections are
+/// stored output-major with each frequency's cosine and sine weights side by side (BLOB.md
+/// "q15"). A q15 blob without it has the layout before that (2D × p rows) and is refused:
+/// readers of that layout refuse this bit in turn, so neither misreads the other's blobs.
+pub const FLAG_Q15_INTERLEAVED: u16 = 1 << 4;
 
 /// How the weight tensors are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -136,6 +141,11 @@ impl Header {
         weights as u16
             | if regenerated { FLAG_REGENERATED } else { 0 }
             | if increments { FLAG_INCREMENTS } else { 0 }
+            | if matches!(weights, WeightType::Q15) {
+                FLAG_Q15_INTERLEAVED
+            } else {
+                0
+            }
     }
 }
 
@@ -355,7 +365,11 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         2 => WeightType::I8,
         _ => WeightType::Q15,
     };
-    if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS) != 0 {
+    // The interleaved projections' bit goes with the q15 weight type, both ways.
+    let interleaved = flags & FLAG_Q15_INTERLEAVED != 0;
+    if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS | FLAG_Q15_INTERLEAVED) != 0
+        || interleaved != matches!(weights, WeightType::Q15)
+    {
         return Err(Error::BadFlags { found: flags });
     }
     let payload_len = u32_at(blob, 8) as usize;
@@ -602,7 +616,13 @@ pub(crate) fn model_from_payload<'a>(
                     rows: nf,
                     cols: d,
                 },
-                proj: weight(&m.proj, 2 * nf, out)?,
+                // A filter map's q15 projection is stored output-major (p × 2D, each
+                // frequency's cosine and sine weights side by side); every other is 2D × p.
+                proj: if filter && header.weights == WeightType::Q15 {
+                    weight(&m.proj, out, nf.saturating_mul(2))?
+                } else {
+                    weight(&m.proj, nf.saturating_mul(2), out)?
+                },
             })
         };
     let policy = match policy {
@@ -982,9 +1002,19 @@ mod tests {
         let mut b = GOLDEN;
         b[6] = 0x10;
         assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 0x10 }));
-        // Weight type 3 (q15) passes the flags; the changed byte then fails the CRC.
-        b[6] = 3;
+        // Weight type 3 (q15) passes the flags with the interleaved projections' bit (the
+        // changed byte then fails the CRC), and without it is refused: a q15 blob of the
+        // layout before; that bit with another weight type is refused too.
+        b[6] = 3 | 0x10;
         assert!(matches!(parse_header(&b), Err(Error::Crc { .. })));
+        b[6] = 3;
+        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 3 }));
+        b[6] = 1 | 0x10;
+        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 0x11 }));
+        assert_eq!(
+            Header::flags(WeightType::Q15, false, false),
+            3 | FLAG_Q15_INTERLEAVED
+        );
         assert_eq!(
             parse_header(&GOLDEN[..20]),
             Err(Error::Length {

@@ -64,7 +64,8 @@ pub enum Error {
         /// The newest version this build reads (it reads every one from 1).
         supported: u16,
     },
-    /// A blob's flags name an unknown weight type or set reserved bits.
+    /// A blob's flags name an unknown weight type or set reserved bits, or a q15 blob lacks
+    /// the bit of its interleaved projections (the layout before it: re-export the model).
     BadFlags {
         /// The flags field.
         found: u16,
@@ -157,9 +158,15 @@ impl fmt::Display for Error {
                     "blob format version {found}, this build reads versions 1 to {supported}"
                 )
             }
+            Error::BadFlags { found } if found & 0b11 == 3 && found & 0x10 == 0 => write!(
+                f,
+                "blob flags {found:#06x}: a q15 blob of the layout before interleaved \
+                 projections (flag bit 4), which this build does not read; export the model again"
+            ),
             Error::BadFlags { found } => write!(
                 f,
-                "blob flags {found:#06x} name no known weight type or set reserved bits"
+                "blob flags {found:#06x} name no known weight type, set reserved bits, or set \
+                 bit 4 (q15 projections) without the q15 weight type"
             ),
             Error::Length { expected, found } => {
                 write!(f, "blob has {found} bytes, its header says {expected}")

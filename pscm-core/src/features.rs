@@ -22,7 +22,9 @@ pub struct FeatureMapRef<'a> {
     pub inv_scale: Tensor<'a>,
     /// Frequencies `V_Xᵀ` (`D×d`): row `j` is `ω_j`, already divided by `σ_X`.
     pub freqs: Tensor<'a>,
-    /// Projection `U_X` (`2D×p`: cos rows first, then sin rows).
+    /// Projection `U_X` (`2D×p`: cos rows first, then sin rows). Stored as Q15 (the integer
+    /// path) it is `p×2D`, output-major with each frequency's cosine and sine weights side by
+    /// side: `P[k, 2j] = U[j, k]`, `P[k, 2j+1] = U[D+j, k]` (BLOB.md "q15").
     pub proj: Tensor<'a>,
 }
 
@@ -39,7 +41,10 @@ impl FeatureMapRef<'_> {
 
     /// Output dimension `p`.
     pub fn out_dim(&self) -> usize {
-        self.proj.cols
+        match self.proj.storage {
+            Storage::Q15 { .. } => self.proj.rows,
+            _ => self.proj.cols,
+        }
     }
 
     /// Checks every shape against `(d, p)`; `name` says which map failed.
@@ -65,7 +70,10 @@ impl FeatureMapRef<'_> {
         let rows = n_freq
             .checked_mul(2)
             .ok_or(Error::Overflow { what: name })?;
-        self.proj.check_shape(name, rows, p)?;
+        match self.proj.storage {
+            Storage::Q15 { .. } => self.proj.check_shape(name, p, rows)?,
+            _ => self.proj.check_shape(name, rows, p)?,
+        }
         // The integer path multiplies the stored integers by the Q15 pair directly: one scale
         // for every row of a Q15 projection.
         if let Storage::Q15 { scales, .. } = self.proj.storage {
@@ -92,7 +100,7 @@ impl FeatureMapRef<'_> {
         let r = S::ONE / S::from_f64(n_freq as f64).sqrt();
         // The storage pairs blobs and the trainer make run a loop monomorphic in both (the
         // features are most of a step's time); any other takes the generic row kernels.
-        let (d, p) = (self.freqs.cols, self.proj.cols);
+        let (d, p) = (self.freqs.cols, self.out_dim());
         let (f, u) = (self.freqs.storage, self.proj.storage);
         match (f, u) {
             (Storage::F64(f), Storage::F64(u)) => {
@@ -112,65 +120,62 @@ impl FeatureMapRef<'_> {
         }
     }
 
-    /// `out = r·scale·Σ_j (cos(ω_jᵀs)·q[j, :] + sin(ω_jᵀs)·q[D+j, :])` for a Q15 projection,
-    /// the integer path ([`crate::fixed`]): its rows share one scale (checked at load), so the
-    /// pair `(sin u_j, cos u_j)` in Q15 (from the integer phase of [`FeatureMapRef::pairs_q15`])
-    /// multiplies the stored integers directly; for each output, a frequency's two products
-    /// summed in 32 bits and shifted right by 4, 16 frequencies' such sums in an `i32`, one
-    /// conversion a block, and `r·scale` once an output at the end (`out` starts at zero). The
-    /// order of a block's products does not matter: integer sums are exact.
+    /// `out = r·scale·Σ_j (cos(ω_jᵀs)·U[j, :] + sin(ω_jᵀs)·U[D+j, :])` for a Q15 projection,
+    /// the integer path ([`crate::fixed`]). Its rows share one scale (checked at load), so the
+    /// pair `(cos u_j, sin u_j)` in Q15 (from the integer phase of [`FeatureMapRef::pairs_q15`])
+    /// multiplies the stored integers directly, and it is stored output-major with each
+    /// frequency's two weights side by side (`P[k, 2j] = U[j, k]`, `P[k, 2j+1] = U[D+j, k]`,
+    /// BLOB.md "q15"): an output's sum over a block of 16 frequencies reads the frequency's
+    /// two weights and its pair side by side, two 16×16 products (one dual multiply-add,
+    /// `smlad`, on cores with the DSP extension) summed in 32 bits and shifted right by 4, the
+    /// block's 16 such sums in an `i32` held in a register, one conversion a block and output,
+    /// and `r·scale` once an output at the end (`out` starts at zero). The order of a block's
+    /// products does not matter: integer sums are exact (the bits of the frequency-major
+    /// loop this replaced).
     #[inline(never)]
     fn apply_q15<S: Real>(&self, s: &[S], r: S, data: &[u8], scales: &[u8], out: &mut [S]) {
         const FREQS: usize = fixed::BLOCK / 2;
-        const OUTS: usize = 16;
         const PAIR_SHIFT: u32 = 4;
-        let (n_freq, p) = (self.num_freqs(), self.proj.cols);
+        let (n_freq, p) = (self.num_freqs(), self.out_dim());
         let scale = match scales.get(..4) {
             Some(b) => S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
             None => S::ZERO,
         };
         let mut m = [0i32; fixed::BLOCK];
+        let mut pairs = [0i16; fixed::BLOCK];
         let turns = fixed::Turns::of(s);
+        // An output's stored row: D pairs of i16 weights, 4 bytes a frequency.
+        let row_bytes = n_freq.saturating_mul(4);
+        let width = p.min(out.len());
         let mut j0 = 0;
         while j0 < n_freq {
             let n = FREQS.min(n_freq - j0);
             if !self.pairs_q15(turns.as_ref(), s, j0, &mut m[..2 * n]) {
                 fixed::poison(out);
             } else {
-                // 16 outputs at a time, their sums in registers while each frequency's cos
-                // and sin rows add their products (the rows read as contiguous slices).
-                let row_bytes = p.saturating_mul(2);
-                let cos_rows = data.get(j0.saturating_mul(row_bytes)..).unwrap_or(&[]);
-                let sin_at = n_freq.saturating_add(j0).saturating_mul(row_bytes);
-                let sin_rows = data.get(sin_at..).unwrap_or(&[]);
-                let width = p.min(out.len());
-                for (chunk, outs) in out[..width].chunks_mut(OUTS).enumerate() {
-                    let c0 = chunk * OUTS;
-                    let mut acc = [0i32; OUTS];
-                    let rows = cos_rows.chunks(row_bytes.max(1));
-                    let rows = rows.zip(sin_rows.chunks(row_bytes.max(1)));
-                    for (pair, (cos_row, sin_row)) in m[..2 * n].chunks_exact(2).zip(rows) {
-                        let (Some(cr), Some(sr)) = (
-                            cos_row.get(2 * c0..2 * (c0 + outs.len())),
-                            sin_row.get(2 * c0..2 * (c0 + outs.len())),
-                        ) else {
-                            break;
-                        };
-                        S::note_integer_products(2 * outs.len());
-                        let (mc, ms) = (pair[0], pair[1]);
-                        let qs = cr.chunks_exact(2).zip(sr.chunks_exact(2));
-                        // The cosine's and the sine's products summed in 32 bits (each
-                        // at most (2^15 − 1)·2^15), shifted by PAIR_SHIFT: the 16 pairs of a
-                        // block stay within an i32 (16·2·(2^15 − 1)·2^15/2^4 < 2^31).
-                        for (t, (wc, ws)) in acc.iter_mut().zip(qs) {
-                            let pc = mc * i16::from_le_bytes([wc[0], wc[1]]) as i32;
-                            let ps = ms * i16::from_le_bytes([ws[0], ws[1]]) as i32;
-                            *t += (pc + ps) >> PAIR_SHIFT;
-                        }
+                // The pairs as 16-bit integers side by side, as the weights are (both within
+                // ±32767: the table's range).
+                for (x, &v) in pairs.iter_mut().zip(&m[..2 * n]) {
+                    *x = v as i16;
+                }
+                let pairs = &pairs[..2 * n];
+                S::note_integer_products(2 * n * width);
+                for (k, o) in out[..width].iter_mut().enumerate() {
+                    let at = k.saturating_mul(row_bytes).saturating_add(j0 * 4);
+                    let Some(row) = data.get(at..at.saturating_add(4 * n)) else {
+                        break;
+                    };
+                    // Σ_j (cos_j·U[j, k] + sin_j·U[D+j, k]) >> 4: each product at most
+                    // (2^15 − 1)^2, so the pair within an i32 and the 16 pairs of a block too
+                    // (16·2·(2^15 − 1)^2/2^4 < 2^31). Two adjacent 16-bit reads of each side
+                    // (arrays of the chunk, not byte reads): the M4's dual multiply `smlad`.
+                    let mut acc = 0i32;
+                    for (w, x) in row.chunks_exact(4).zip(pairs.chunks_exact(2)) {
+                        let wc = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
+                        let ws = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
+                        acc += (wc * x[0] as i32 + ws * x[1] as i32) >> PAIR_SHIFT;
                     }
-                    for (o, &t) in outs.iter_mut().zip(&acc) {
-                        *o += S::from_mantissa(t, PAIR_SHIFT as i32 - fixed::MANTISSA_BITS);
-                    }
+                    *o += S::from_mantissa(acc, PAIR_SHIFT as i32 - fixed::MANTISSA_BITS);
                 }
             }
             j0 += n;
@@ -403,15 +408,44 @@ mod tests {
         for r in 0..2 * N_FREQ {
             scales[4 * r..4 * r + 4].copy_from_slice(&s16.to_le_bytes());
         }
+        // The integer path's layout of the same integers: output-major, each frequency's
+        // cosine and sine weights side by side, one scale per output row.
+        let mut interleaved = [0u8; 2 * 2 * N_FREQ * P];
+        for k in 0..P {
+            for j in 0..N_FREQ {
+                for (half, row) in [j, N_FREQ + j].into_iter().enumerate() {
+                    let at = 2 * (k * 2 * N_FREQ + 2 * j + half);
+                    interleaved[at..at + 2].copy_from_slice(&data[2 * (row * P + k)..][..2]);
+                }
+            }
+        }
         let map = |storage| test_map(&offset, &inv_scale, &freq_bytes, storage);
-        let integer = map(Storage::Q15 {
-            data: &data,
-            scales: &scales,
-        });
+        let integer_map = |scales| FeatureMapRef {
+            proj: Tensor {
+                storage: Storage::Q15 {
+                    data: &interleaved,
+                    scales,
+                },
+                rows: P,
+                cols: 2 * N_FREQ,
+            },
+            ..map(Storage::F32(&[]))
+        };
+        let integer = integer_map(&scales[..4 * P]);
         let float = map(Storage::I16 {
             data: &data,
             scales: &scales,
         });
+        assert_eq!(integer.out_dim(), P);
+        // The 2D×p shape of the other storages is a dimension error for Q15.
+        assert!(
+            map(Storage::Q15 {
+                data: &data,
+                scales: &scales,
+            })
+            .validate("test", D_IN, P)
+            .is_err()
+        );
         integer.validate("test", D_IN, P).unwrap();
         for k in 0..100u64 {
             let x: [f32; D_IN] =
@@ -426,10 +460,7 @@ mod tests {
         }
         let mut uneven_scales = scales;
         uneven_scales[4..8].copy_from_slice(&(2.0 * s16).to_le_bytes());
-        let uneven = map(Storage::Q15 {
-            data: &data,
-            scales: &uneven_scales,
-        });
+        let uneven = integer_map(&uneven_scales[..4 * P]);
         assert_eq!(
             uneven.validate("test", D_IN, P),
             Err(Error::InvalidParameter { name: "test" })

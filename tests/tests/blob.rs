@@ -184,6 +184,22 @@ fn export_load_gives_the_same_parameters() {
                 };
                 assert_eq!(map.freqs.stored_bytes(), bytes, "d = {d}");
             }
+            // The projection: a q15 blob's output-major with each frequency's cosine and
+            // sine weight side by side, one scale (BLOB.md "q15").
+            let (outs, nf) = (host.out_dim, host.num_freqs);
+            assert_eq!(map.out_dim(), outs);
+            if kind == WeightType::Q15 {
+                assert_eq!((map.proj.rows, map.proj.cols), (outs, 2 * nf));
+                let amax = host.proj.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+                let tol = amax / 32767.0 * 0.5 + amax * 1e-7;
+                for (i, &u) in host.proj.iter().enumerate() {
+                    let (row, k) = (i / outs, i % outs);
+                    let got = map.proj.get::<f64>(k * 2 * nf + 2 * (row % nf) + row / nf);
+                    assert!((got - u).abs() <= tol, "U {got} vs {u} (tol {tol})");
+                }
+            } else {
+                assert_eq!((map.proj.rows, map.proj.cols), (2 * nf, outs));
+            }
             for (i, &f) in host.freqs.iter().enumerate() {
                 let got = map.freqs.get::<f64>(i);
                 if integer {

@@ -78,22 +78,28 @@ fn quantise(w: &[f64], cols: usize, kind: WeightType) -> Quantised {
     Quantised { data, scales }
 }
 
-/// Quantises a row-major matrix to i16 with one scale for every row (`max |W| / 32767`, each
-/// row's scale field holding it): a q15 feature map's projection.
-fn quantise_uniform(w: &[f64], cols: usize) -> Quantised {
-    let amax = w.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+/// A q15 feature map's projection `U` (`2D×p` row-major: cosine rows, then sine rows)
+/// quantised to i16 with one scale (`max |U| / 32767`) and stored output-major, each
+/// frequency's two weights side by side: the stored `p×2D` matrix `P[k, 2j] = U[j, k]`,
+/// `P[k, 2j+1] = U[D+j, k]`, each of its `p` rows' scale fields holding the one scale (BLOB.md
+/// "q15"). The device's sum for output `k` then reads one word per frequency.
+fn interleaved_q15(u: &[f64], num_freqs: usize, p: usize) -> Quantised {
+    let amax = u.iter().fold(0.0f64, |m, x| m.max(x.abs()));
     let scale = if amax > 0.0 {
         (amax / i16::MAX as f64) as f32
     } else {
         1.0
     };
     let q_max = i16::MAX as f64;
-    let data = w
-        .iter()
-        .flat_map(|&x| ((x / scale as f64).round().clamp(-q_max, q_max) as i16).to_le_bytes())
+    let q = |row: usize, k: usize| {
+        let x = u.get(row * p + k).copied().unwrap_or(0.0);
+        ((x / scale as f64).round().clamp(-q_max, q_max) as i16).to_le_bytes()
+    };
+    let data = (0..p)
+        .flat_map(|k| (0..num_freqs).flat_map(move |j| [q(j, k), q(num_freqs + j, k)]))
+        .flatten()
         .collect();
-    let rows = w.len() / cols.max(1);
-    let scales = (0..rows).flat_map(|_| scale.to_le_bytes()).collect();
+    let scales = (0..p).flat_map(|_| scale.to_le_bytes()).collect();
     Quantised { data, scales }
 }
 
@@ -130,8 +136,9 @@ fn map_bytes(m: &FeatureMap, kind: WeightType, regenerate: bool, filter: bool) -
         },
         proj: match kind {
             // The integer path multiplies a projection's integers by Q15 sines and cosines
-            // directly: one scale for every row.
-            WeightType::Q15 => quantise_uniform(&m.proj, m.out_dim),
+            // directly: one scale for every row, stored output-major with each frequency's
+            // cosine and sine weights side by side.
+            WeightType::Q15 if filter => interleaved_q15(&m.proj, m.num_freqs, m.out_dim),
             _ => quantise(&m.proj, m.out_dim, kind),
         },
     }
@@ -455,6 +462,41 @@ mod tests {
         assert_eq!(scale1, 1.0, "an all-zero row keeps a finite scale");
         let q16 = quantise(&w, 3, WeightType::I16);
         assert_eq!(i16::from_le_bytes([q16.data[2], q16.data[3]]), -32767);
+    }
+
+    /// A q15 projection: one scale, output-major, each frequency's cosine and sine weight side
+    /// by side (BLOB.md "q15"): `P[k, 2j] = U[j, k]`, `P[k, 2j+1] = U[D+j, k]`.
+    #[test]
+    fn a_q15_projection_is_interleaved_output_major_with_one_scale() {
+        // U (2D × p, D = 2, p = 3): cosine rows 0–1, sine rows 2–3.
+        let u = [
+            1.0, 2.0, 3.0, //
+            4.0, 5.0, 6.0, //
+            -7.0, 8.0, 9.0, //
+            10.0, 11.0, -12.0,
+        ];
+        let q = interleaved_q15(&u, 2, 3);
+        let scale = (12.0f64 / 32767.0) as f32;
+        assert_eq!(q.scales.len(), 3 * 4);
+        for b in q.scales.chunks_exact(4) {
+            assert_eq!(f32::from_le_bytes(b.try_into().unwrap()), scale);
+        }
+        let got: Vec<i16> = q
+            .data
+            .chunks_exact(2)
+            .map(|b| i16::from_le_bytes([b[0], b[1]]))
+            .collect();
+        let want: Vec<i16> = [
+            [1.0, -7.0, 4.0, 10.0],
+            [2.0, 8.0, 5.0, 11.0],
+            [3.0, 9.0, 6.0, -12.0],
+        ]
+        .iter()
+        .flatten()
+        .map(|&x: &f64| (x / scale as f64).round() as i16)
+        .collect();
+        assert_eq!(got, want);
+        assert_eq!(got[11], -32767);
     }
 
     /// f32 export: the exact cast, except numerically-zero residue (below 2^-30 of the
