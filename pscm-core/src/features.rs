@@ -210,6 +210,13 @@ impl FeatureMapRef<'_> {
             None => false,
         };
         match (turns, self.freqs.storage) {
+            (Some(t), Storage::F32(bytes)) if d == 1 => {
+                let omegas = bytes.get(j0 * 4..).unwrap_or(&[]).chunks_exact(4);
+                for (pair, w) in m.chunks_exact_mut(2).zip(omegas) {
+                    let omega = f32::from_le_bytes(w.try_into().unwrap_or([0; 4]));
+                    finite &= put(pair, t.phase_of_f32(omega));
+                }
+            }
             (Some(t), Storage::F32(bytes)) if d > 0 => {
                 let rows = bytes.get(j0 * d * 4..).unwrap_or(&[]).chunks_exact(4 * d);
                 for (pair, row) in m.chunks_exact_mut(2).zip(rows) {

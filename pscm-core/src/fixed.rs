@@ -443,10 +443,21 @@ impl Turns {
         let mut turn = 0u32;
         let terms = self.m.iter().zip(&self.e).take(self.len);
         for (w, (&m, &e)) in row.chunks_exact(4).zip(terms) {
-            let (mw, ew) = f32::from_le_bytes([w[0], w[1], w[2], w[3]]).split()?;
+            // The chunk as an array: one word read (four byte reads and their shifts when the
+            // compiler takes the bytes apart for the fields).
+            let (mw, ew) = f32::from_le_bytes(w.try_into().unwrap_or([0; 4])).split()?;
             turn = turn.wrapping_add(turn_of(mw as i64 * m as i64, ew + e));
         }
         Some(turn)
+    }
+
+    /// `θ = ω·t_0` for a frequency of a one-coordinate input: [`Turns::phase_of_f32_row`] of
+    /// a one-element row (the same bits) without the row's loop, which is most of a
+    /// one-coordinate map's per-frequency work. `None` for a frequency that is not finite.
+    #[inline]
+    pub fn phase_of_f32(&self, omega: f32) -> Option<u32> {
+        let (mw, ew) = omega.split()?;
+        Some(turn_of(mw as i64 * self.m[0] as i64, ew + self.e[0]))
     }
 
     /// `θ = scale·Σ_i w_i·t_i` for a frequency row stored as Q15 integers `w_i` (`row` its
@@ -596,6 +607,10 @@ mod tests {
             let row: [u8; 28] = core::array::from_fn(|b| w[b / 4].to_le_bytes()[b % 4]);
             let exact: f64 = (0..d).map(|i| w[i] as f64 * s[i] as f64).sum::<f64>() / tau;
             let got = t.phase_of_f32_row(&row[..4 * d]).unwrap();
+            if d == 1 {
+                // The one-coordinate phase is the one-element row's, to the bit.
+                assert_eq!(t.phase_of_f32(w[0]), Some(got));
+            }
             // t_i to 2^−28 relative (30 bits, floored; the constant's rounding), each term
             // floored to 2^−32 turns.
             let size: f64 = (0..d)

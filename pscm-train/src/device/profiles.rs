@@ -19,11 +19,11 @@
 //! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
 //! forecast. The integer path (q15 blobs; refitted 2026-12-24 by `scripts/profile-fit` over
 //! the 24 runs of `WEIGHTS=q15 scripts/qemu-sweep` of the interleaved projections' build, the
-//! other costs held) adds an integer multiply-add with its loads (`imac`: 6.6 / 7.1 / 17.2
+//! other costs held) adds an integer multiply-add with its loads (`imac`: 8.2 / 8.7 / 17.7
 //! instructions on the M4F / M7 / M0), a conversion between a float and a mantissa (`conv`:
-//! 80.4 / 73.5 / 115.5, with the block's search for its largest value and the loops around it)
-//! and an integer sine–cosine pair with its phase (`itrig`: 121.1 / 129.5 / 204.8), within
-//! −18…+18 % of every step and forecast. The sweep's
+//! 62.5 / 56.7 / 101.7, with the block's search for its largest value and the loops around it)
+//! and an integer sine–cosine pair with its phase (`itrig`: 92.1 / 97.0 / 195.5), within
+//! −20…+20 % of every step and forecast. The sweep's
 //! models do not separate the first two (their counts grow together): the sum is what
 //! predicts, not either figure alone (docs/DEVICE.md). The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
@@ -126,7 +126,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
-            Some([6.6, 80.4, 121.1]),
+            Some([8.2, 62.5, 92.1]),
         ),
         profile(
             "cortex-m7",
@@ -136,7 +136,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
-            Some([7.1, 73.5, 129.5]),
+            Some([8.7, 56.7, 97.0]),
         ),
         profile(
             "cortex-m0plus",
@@ -146,7 +146,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
-            Some([17.2, 115.5, 204.8]),
+            Some([17.7, 101.7, 195.5]),
         ),
         profile(
             "esp32-s3",
@@ -224,15 +224,15 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
-        // The integer path's operations: 10 integer multiply-adds at 6.6, 2 conversions at
-        // 80.4, one integer sine–cosine pair at 121.1; q15's float multiplications are f32's.
+        // The integer path's operations: 10 integer multiply-adds at 8.2, 2 conversions at
+        // 62.5, one integer sine–cosine pair at 92.1; q15's float multiplications are f32's.
         let int = OpCounts {
             imac: 10,
             conv: 2,
             itrig: 1,
             ..ops
         };
-        let q15 = 1226.4 + 66.0 + 160.8 + 121.1;
+        let q15 = 1226.4 + 82.0 + 125.0 + 92.1;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
