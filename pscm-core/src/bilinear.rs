@@ -13,13 +13,16 @@
 //! 0`, those tensors empty);
 //! the features, the forecast and the linear path are the same as the other filter's.
 
-use crate::{Dims, Error, Real, Tensor};
+use crate::{Dims, Error, Real, Storage, Tensor};
 
 /// The most factors a bilinear filter may have.
 #[doc(hidden)]
 pub const MAX_RANK: usize = 4096;
 
 /// The bilinear filter's parameters (`ModelParts::bilinear`, [`crate::ModelRef::bilinear`]).
+/// Each factor is its `input × output` matrix, or stored as Q15 (the integer path) its
+/// transpose, `output × input` with one scale per output (BLOB.md "q15"): each output of
+/// the factor's product is then one integer dot over a contiguous row.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BilinearRef<'a> {
     /// Rank R: the number of factors.
@@ -63,10 +66,10 @@ impl BilinearRef<'_> {
             }
         }
         let r = self.rank;
-        self.u_q.check_shape("bilinear u_q", d.p, r)?;
-        self.u_o.check_shape("bilinear u_o", d.p_o, r)?;
-        self.u_a.check_shape("bilinear u_a", d.p_a, r)?;
-        self.u_out.check_shape("bilinear u_out", r, d.p)?;
+        check_factor(&self.u_q, "bilinear u_q", d.p, r)?;
+        check_factor(&self.u_o, "bilinear u_o", d.p_o, r)?;
+        check_factor(&self.u_a, "bilinear u_a", d.p_a, r)?;
+        check_factor(&self.u_out, "bilinear u_out", r, d.p)?;
         if !(self.radius.is_finite() && self.radius > 0.0) {
             return Err(Error::InvalidParameter {
                 name: "bilinear radius",
@@ -113,19 +116,16 @@ impl BilinearRef<'_> {
         let (factor, rest) = rest.split_at_mut(r);
         let q_next = &mut rest[..d.p];
         // z = U_qᵀq
-        z.iter_mut().for_each(|x| *x = S::ZERO);
-        self.u_q.axpy_rows(0, &q_store[..d.p], z);
+        product(&self.u_q, &q_store[..d.p], z);
         // z ⊙= U_oᵀφo, then z ⊙= U_aᵀφa
         for (u, phi) in [(&self.u_o, phi_o), (&self.u_a, phi_a)] {
-            factor.iter_mut().for_each(|x| *x = S::ZERO);
-            u.axpy_rows(0, phi, factor);
+            product(u, phi, factor);
             for (x, &f) in z.iter_mut().zip(factor.iter()) {
                 *x *= f;
             }
         }
         // v = U_outᵀz
-        q_next.iter_mut().for_each(|x| *x = S::ZERO);
-        self.u_out.axpy_rows(0, z, q_next);
+        product(&self.u_out, z, q_next);
         // q' = ρ·v/‖v‖
         let mut norm2 = S::ZERO;
         for &x in q_next.iter() {
@@ -142,5 +142,31 @@ impl BilinearRef<'_> {
         }
         q_store[..d.p].copy_from_slice(q_next);
         Ok(())
+    }
+}
+
+/// Checks a factor's shape: `input × output`, or its transpose when stored as Q15.
+fn check_factor(
+    u: &Tensor<'_>,
+    name: &'static str,
+    input: usize,
+    output: usize,
+) -> Result<(), Error> {
+    match u.storage {
+        Storage::Q15 { .. } => u.check_shape(name, output, input),
+        _ => u.check_shape(name, input, output),
+    }
+}
+
+/// `out = Uᵀx` for a factor `U` (`input × output`): the rows of `U` scaled by `x` and summed
+/// ([`Tensor::axpy_rows`]), or for a Q15 factor, stored transposed, each output's dot with
+/// `x` ([`Tensor::dot_rows`]: `x` quantised once, each sum in integers over a contiguous row).
+fn product<S: Real>(u: &Tensor<'_>, x: &[S], out: &mut [S]) {
+    match u.storage {
+        Storage::Q15 { .. } => u.dot_rows(0, x, out),
+        _ => {
+            out.iter_mut().for_each(|o| *o = S::ZERO);
+            u.axpy_rows(0, x, out);
+        }
     }
 }

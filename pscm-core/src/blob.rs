@@ -78,6 +78,15 @@ pub const FLAG_INCREMENTS: u16 = 1 << 3;
 /// "q15"). A q15 blob without it has the layout before that (2D × p rows) and is refused:
 /// readers of that layout refuse this bit in turn, so neither misreads the other's blobs.
 pub const FLAG_Q15_INTERLEAVED: u16 = 1 << 4;
+/// Flag bit, set in every q15 blob and only there (with [`FLAG_Q15_INTERLEAVED`]): the
+/// bilinear filter's four factors are stored output-major, each the transpose of its `input ×
+/// output` matrix with one scale per output (BLOB.md "q15"), so that each output of a factor's
+/// product is one integer dot over a contiguous row. A q15 blob without it is of the layout
+/// before (2026-12-24) and is refused, as readers before refuse the bit.
+pub const FLAG_Q15_FACTORS_BY_OUTPUT: u16 = 1 << 5;
+
+/// Both bits every q15 blob sets: the integer path's layouts.
+const Q15_LAYOUT: u16 = FLAG_Q15_INTERLEAVED | FLAG_Q15_FACTORS_BY_OUTPUT;
 
 /// How the weight tensors are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -142,7 +151,7 @@ impl Header {
             | if regenerated { FLAG_REGENERATED } else { 0 }
             | if increments { FLAG_INCREMENTS } else { 0 }
             | if matches!(weights, WeightType::Q15) {
-                FLAG_Q15_INTERLEAVED
+                Q15_LAYOUT
             } else {
                 0
             }
@@ -365,10 +374,15 @@ pub fn parse_header(blob: &[u8]) -> Result<Header, Error> {
         2 => WeightType::I8,
         _ => WeightType::Q15,
     };
-    // The interleaved projections' bit goes with the q15 weight type, both ways.
-    let interleaved = flags & FLAG_Q15_INTERLEAVED != 0;
-    if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS | FLAG_Q15_INTERLEAVED) != 0
-        || interleaved != matches!(weights, WeightType::Q15)
+    // The q15 layouts' bits go with the q15 weight type, both ways: both set in a q15 blob,
+    // neither in another.
+    let q15_layout = if matches!(weights, WeightType::Q15) {
+        Q15_LAYOUT
+    } else {
+        0
+    };
+    if flags & !(0b11 | FLAG_REGENERATED | FLAG_INCREMENTS | Q15_LAYOUT) != 0
+        || flags & Q15_LAYOUT != q15_layout
     {
         return Err(Error::BadFlags { found: flags });
     }
@@ -665,12 +679,20 @@ pub(crate) fn model_from_payload<'a>(
                 });
             }
             let f = &b.factors;
+            // A factor `input × output`; in a q15 blob its transpose (flag bit 5).
+            let factor = |w: &WeightWire<'a>, input: usize, output: usize| {
+                if matches!(header.weights, WeightType::Q15) {
+                    weight(w, output, input)
+                } else {
+                    weight(w, input, output)
+                }
+            };
             Some(BilinearRef {
                 rank,
-                u_q: weight(&f[0], pp, rank)?,
-                u_o: weight(&f[1], p_o, rank)?,
-                u_a: weight(&f[2], p_a, rank)?,
-                u_out: weight(&f[3], rank, pp)?,
+                u_q: factor(&f[0], pp, rank)?,
+                u_o: factor(&f[1], p_o, rank)?,
+                u_a: factor(&f[2], p_a, rank)?,
+                u_out: factor(&f[3], rank, pp)?,
                 radius: b.radius,
             })
         }
@@ -1002,18 +1024,37 @@ mod tests {
         let mut b = GOLDEN;
         b[6] = 0x10;
         assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 0x10 }));
-        // Weight type 3 (q15) passes the flags with the interleaved projections' bit (the
-        // changed byte then fails the CRC), and without it is refused: a q15 blob of the
-        // layout before; that bit with another weight type is refused too.
-        b[6] = 3 | 0x10;
+        // Weight type 3 (q15) passes the flags with both of its layouts' bits (the changed
+        // byte then fails the CRC), and without either is refused: a q15 blob of a layout
+        // before; those bits with another weight type are refused too.
+        b[6] = 3 | 0x30;
         assert!(matches!(parse_header(&b), Err(Error::Crc { .. })));
-        b[6] = 3;
-        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 3 }));
-        b[6] = 1 | 0x10;
-        assert_eq!(parse_header(&b), Err(Error::BadFlags { found: 0x11 }));
+        for (flags, names) in [(3, "bit 4"), (3 | 0x10, "bit 5"), (3 | 0x20, "bit 4")] {
+            b[6] = flags;
+            let err = parse_header(&b).unwrap_err();
+            assert_eq!(
+                err,
+                Error::BadFlags {
+                    found: flags as u16
+                }
+            );
+            extern crate std;
+            let msg = std::format!("{err}");
+            assert!(msg.contains(names), "{msg}");
+            assert!(msg.contains("export the model again"), "{msg}");
+        }
+        for flags in [1 | 0x10, 1 | 0x20, 0x30] {
+            b[6] = flags;
+            assert_eq!(
+                parse_header(&b),
+                Err(Error::BadFlags {
+                    found: flags as u16
+                })
+            );
+        }
         assert_eq!(
             Header::flags(WeightType::Q15, false, false),
-            3 | FLAG_Q15_INTERLEAVED
+            3 | FLAG_Q15_INTERLEAVED | FLAG_Q15_FACTORS_BY_OUTPUT
         );
         assert_eq!(
             parse_header(&GOLDEN[..20]),

@@ -65,7 +65,8 @@ pub enum Error {
         supported: u16,
     },
     /// A blob's flags name an unknown weight type or set reserved bits, or a q15 blob lacks
-    /// the bit of its interleaved projections (the layout before it: re-export the model).
+    /// a bit of its layouts (interleaved projections, output-major bilinear factors: a blob
+    /// of the layout before them; re-export the model).
     BadFlags {
         /// The flags field.
         found: u16,
@@ -163,10 +164,15 @@ impl fmt::Display for Error {
                 "blob flags {found:#06x}: a q15 blob of the layout before interleaved \
                  projections (flag bit 4), which this build does not read; export the model again"
             ),
+            Error::BadFlags { found } if found & 0b11 == 3 && found & 0x20 == 0 => write!(
+                f,
+                "blob flags {found:#06x}: a q15 blob of the layout before output-major bilinear \
+                 factors (flag bit 5), which this build does not read; export the model again"
+            ),
             Error::BadFlags { found } => write!(
                 f,
                 "blob flags {found:#06x} name no known weight type, set reserved bits, or set \
-                 bit 4 (q15 projections) without the q15 weight type"
+                 bit 4 or 5 (the q15 layouts) without the q15 weight type"
             ),
             Error::Length { expected, found } => {
                 write!(f, "blob has {found} bytes, its header says {expected}")

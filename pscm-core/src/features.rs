@@ -89,12 +89,29 @@ impl FeatureMapRef<'_> {
     ///
     /// Cost: `2·d + D·d + 2D·p` multiply-adds and `D` cos/sin pairs.
     pub fn apply<S: Real>(&self, x: &[S], out: &mut [S]) {
-        let d = self.input_dim().min(MAX_FEATURE_INPUT);
-        let mut s = [S::ZERO; MAX_FEATURE_INPUT];
+        // The standardised input on the stack, in an array no longer than it needs (a
+        // one-coordinate map clears one element, not MAX_FEATURE_INPUT).
+        match self.input_dim() {
+            0..=1 => self.apply_sized::<S, 1>(x, out),
+            2..=16 => self.apply_sized::<S, 16>(x, out),
+            _ => self.apply_sized::<S, MAX_FEATURE_INPUT>(x, out),
+        }
+    }
+
+    /// [`FeatureMapRef::apply`] with the standardised input in an `N`-element array.
+    #[inline(always)]
+    fn apply_sized<S: Real, const N: usize>(&self, x: &[S], out: &mut [S]) {
+        let d = self.input_dim().min(N);
+        let mut s = [S::ZERO; N];
         for (i, (si, &xi)) in s.iter_mut().zip(x).take(d).enumerate() {
             *si = (xi - self.offset.get(i)) * self.inv_scale.get(i);
         }
-        let s = &s[..d];
+        self.apply_standardised(&s[..d], out);
+    }
+
+    /// [`FeatureMapRef::apply`] of the standardised input `s`.
+    #[inline(never)]
+    fn apply_standardised<S: Real>(&self, s: &[S], out: &mut [S]) {
         out.iter_mut().for_each(|v| *v = S::ZERO);
         let n_freq = self.num_freqs();
         let r = S::ONE / S::from_f64(n_freq as f64).sqrt();
@@ -128,12 +145,31 @@ impl FeatureMapRef<'_> {
     /// BLOB.md "q15"): an output's sum over a block of 16 frequencies reads the frequency's
     /// two weights and its pair side by side, two 16×16 products (one dual multiply-add,
     /// `smlad`, on cores with the DSP extension) summed in 32 bits and shifted right by 4, the
-    /// block's 16 such sums in an `i32` held in a register, one conversion a block and output,
-    /// and `r·scale` once an output at the end (`out` starts at zero). The order of a block's
-    /// products does not matter: integer sums are exact (the bits of the frequency-major
-    /// loop this replaced).
-    #[inline(never)]
+    /// block's 16 such sums in an `i32` held in a register and converted once; the blocks'
+    /// sums are added on the scale of the shifted products and brought to `2^(4 − 15)`, then
+    /// `r·scale`, once an output at the end (`out` starts at zero; a power of two is exact, so
+    /// these are the bits of each block's sum scaled before it is added). The order of a
+    /// block's products does not matter: integer sums are exact.
+    /// A one-coordinate input's phases need one coordinate in turns (`Turns<1>`); any other,
+    /// a block of them.
     fn apply_q15<S: Real>(&self, s: &[S], r: S, data: &[u8], scales: &[u8], out: &mut [S]) {
+        if s.len() == 1 {
+            self.apply_q15_turns::<S, 1>(s, r, data, scales, out)
+        } else {
+            self.apply_q15_turns::<S, { fixed::BLOCK }>(s, r, data, scales, out)
+        }
+    }
+
+    /// [`FeatureMapRef::apply_q15`] with the input in turns held in a `Turns<N>`.
+    #[inline(never)]
+    fn apply_q15_turns<S: Real, const N: usize>(
+        &self,
+        s: &[S],
+        r: S,
+        data: &[u8],
+        scales: &[u8],
+        out: &mut [S],
+    ) {
         const FREQS: usize = fixed::BLOCK / 2;
         const PAIR_SHIFT: u32 = 4;
         let (n_freq, p) = (self.num_freqs(), self.out_dim());
@@ -141,28 +177,23 @@ impl FeatureMapRef<'_> {
             Some(b) => S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
             None => S::ZERO,
         };
-        let mut m = [0i32; fixed::BLOCK];
+        // The block's pairs as 16-bit integers side by side, as the weights are.
         let mut pairs = [0i16; fixed::BLOCK];
-        let turns = fixed::Turns::of(s);
+        let turns = fixed::Turns::<N>::of(s);
         // An output's stored row: D pairs of i16 weights, 4 bytes a frequency.
-        let row_bytes = n_freq.saturating_mul(4);
+        let row_bytes = n_freq.saturating_mul(4).max(1);
         let width = p.min(out.len());
         let mut j0 = 0;
         while j0 < n_freq {
             let n = FREQS.min(n_freq - j0);
-            if !self.pairs_q15(turns.as_ref(), s, j0, &mut m[..2 * n]) {
+            if !self.pairs_q15(turns.as_ref(), s, j0, &mut pairs[..2 * n]) {
                 fixed::poison(out);
             } else {
-                // The pairs as 16-bit integers side by side, as the weights are (both within
-                // ±32767: the table's range).
-                for (x, &v) in pairs.iter_mut().zip(&m[..2 * n]) {
-                    *x = v as i16;
-                }
                 let pairs = &pairs[..2 * n];
-                S::note_integer_products(2 * n * width);
-                for (k, o) in out[..width].iter_mut().enumerate() {
-                    let at = k.saturating_mul(row_bytes).saturating_add(j0 * 4);
-                    let Some(row) = data.get(at..at.saturating_add(4 * n)) else {
+                S::note_integer_pair_products(2 * n * width);
+                let (from, to) = (4 * j0, 4 * (j0 + n));
+                for (o, row) in out[..width].iter_mut().zip(data.chunks_exact(row_bytes)) {
+                    let Some(block) = row.get(from..to) else {
                         break;
                     };
                     // Σ_j (cos_j·U[j, k] + sin_j·U[D+j, k]) >> 4: each product at most
@@ -170,41 +201,43 @@ impl FeatureMapRef<'_> {
                     // (16·2·(2^15 − 1)^2/2^4 < 2^31). Two adjacent 16-bit reads of each side
                     // (arrays of the chunk, not byte reads): the M4's dual multiply `smlad`.
                     let mut acc = 0i32;
-                    for (w, x) in row.chunks_exact(4).zip(pairs.chunks_exact(2)) {
+                    for (w, x) in block.chunks_exact(4).zip(pairs.chunks_exact(2)) {
                         let wc = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
                         let ws = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
                         acc += (wc * x[0] as i32 + ws * x[1] as i32) >> PAIR_SHIFT;
                     }
-                    *o += S::from_mantissa(acc, PAIR_SHIFT as i32 - fixed::MANTISSA_BITS);
+                    *o += S::from_i32(acc);
                 }
             }
             j0 += n;
         }
+        let unit = S::from_mantissa(1, PAIR_SHIFT as i32 - fixed::MANTISSA_BITS);
         let factor = r * scale;
-        out.iter_mut().take(p).for_each(|o| *o *= factor);
+        out.iter_mut().take(p).for_each(|o| *o = *o * unit * factor);
     }
 
     /// The Q15 pairs `(cos u_j, sin u_j)`, `u_j = ω_jᵀs`, of the frequencies `j0..j0 + n`
-    /// into `m` (`2n` long); false if one is not finite. Frequencies stored as `f32` or Q15
+    /// into `m` (`2n` long; each within ±32767, the table's range and `32767·sin`'s); false if
+    /// one is not finite. Frequencies stored as `f32` or Q15
     /// rows take the integer phase `θ_j = ω_jᵀs/2π` of [`fixed::Turns`] and
     /// [`fixed::sin_cos_of_turn`] (no float operation per frequency); any other storage, or
     /// an input of more than [`fixed::BLOCK`] coordinates, `u_j` in float and
     /// [`fixed::sin_cos_q15`].
-    fn pairs_q15<S: Real>(
+    fn pairs_q15<S: Real, const N: usize>(
         &self,
-        turns: Option<&fixed::Turns>,
+        turns: Option<&fixed::Turns<N>>,
         s: &[S],
         j0: usize,
-        m: &mut [i32],
+        m: &mut [i16],
     ) -> bool {
         let d = self.freqs.cols;
         let mut finite = true;
-        let put = |pair: &mut [i32], phase: Option<u32>| match phase {
+        let put = |pair: &mut [i16], phase: Option<u32>| match phase {
             Some(phase) => {
                 S::note_integer_products(d);
                 S::note_integer_sin_cos();
                 let (sin, cos) = fixed::sin_cos_of_turn(phase);
-                (pair[0], pair[1]) = (cos, sin);
+                (pair[0], pair[1]) = (cos as i16, sin as i16);
                 true
             }
             None => false,
@@ -238,7 +271,7 @@ impl FeatureMapRef<'_> {
                 self.freqs.dot_rows(j0, s, &mut u[..n]);
                 for (pair, &uj) in m.chunks_exact_mut(2).zip(&u[..n]) {
                     match fixed::sin_cos_q15(uj) {
-                        Some((sin, cos)) => (pair[0], pair[1]) = (cos, sin),
+                        Some((sin, cos)) => (pair[0], pair[1]) = (cos as i16, sin as i16),
                         None => finite = false,
                     }
                 }

@@ -41,22 +41,43 @@ pub const MANTISSA_MAX: i32 = (1 << MANTISSA_BITS) - 1;
 /// ±[`MANTISSA_MAX`]. An all-zero block is all-zero mantissas with `exp = 0`. `None` when a
 /// value is not finite (the caller makes its outputs NaN, so the filter's finiteness checks
 /// see it).
+/// The mantissas may be `i32` or, side by side as 16-bit weights are, `i16` ([`Mantissa`]).
 #[inline]
-pub fn quantise<S: Real>(f: &[S], m: &mut [i32]) -> Option<i32> {
+pub fn quantise<S: Real, M: Mantissa>(f: &[S], m: &mut [M]) -> Option<i32> {
     // exponent(max |f_j|) = max exponent(f_j): the exponent grows with the magnitude.
-    let key = f.iter().map(|x| x.block_key()).max().unwrap_or(i32::MIN);
+    let key = S::max_block_key(f);
     if key == i32::MAX {
         return None;
     }
     if key == i32::MIN {
-        m.iter_mut().take(f.len()).for_each(|mj| *mj = 0);
+        m.iter_mut().take(f.len()).for_each(|mj| *mj = M::of(0));
         return Some(0);
     }
     let shift = MANTISSA_BITS - key;
     for (mj, &x) in m.iter_mut().zip(f) {
-        *mj = x.to_mantissa(shift).clamp(-MANTISSA_MAX, MANTISSA_MAX);
+        *mj = M::of(x.to_mantissa(shift).clamp(-MANTISSA_MAX, MANTISSA_MAX));
     }
     Some(-shift)
+}
+
+/// An integer a [`quantise`]d mantissa (within ±[`MANTISSA_MAX`]) is stored in.
+pub trait Mantissa: Copy {
+    /// `v`, which is within ±[`MANTISSA_MAX`].
+    fn of(v: i32) -> Self;
+}
+
+impl Mantissa for i32 {
+    #[inline(always)]
+    fn of(v: i32) -> Self {
+        v
+    }
+}
+
+impl Mantissa for i16 {
+    #[inline(always)]
+    fn of(v: i32) -> Self {
+        v as i16
+    }
 }
 
 /// A block's sum `acc·2^exp` as a float: `(acc >> 5)·2^(exp + 5)` (the shift floors; `acc`
@@ -229,7 +250,7 @@ const TABLE_BITS: u32 = 10;
 
 /// `round(32767·sin(2πi/1024))`, i = 0..1024 (test `the_table_is_the_rounded_sine`).
 #[rustfmt::skip]
-static SIN_Q15: [i16; 1 << TABLE_BITS] = [
+const SIN_Q15: [i16; 1 << TABLE_BITS] = [
     0, 201, 402, 603, 804, 1005, 1206, 1407, 1608, 1809, 2009, 2210, 2410, 2611, 2811, 3012,
     3212, 3412, 3612, 3811, 4011, 4210, 4410, 4609, 4808, 5007, 5205, 5404, 5602, 5800, 5998, 6195,
     6393, 6590, 6786, 6983, 7179, 7375, 7571, 7767, 7962, 8157, 8351, 8545, 8739, 8933, 9126, 9319,
@@ -328,18 +349,36 @@ pub fn sin_cos_q15<S: Real>(u: S) -> Option<(i32, i32)> {
     ))
 }
 
+/// [`SIN_Q15`] with each entry's step to the next beside it, one word an entry: `y_i` in the
+/// low 16 bits, `y_{i+1} − y_i` (the last entry's to the first) in the high 16, so that an
+/// interpolated sine reads one word, not two entries. Built at compile time from the table
+/// (flash: 4 KB; `SIN_Q15` itself is a constant and takes none).
+static SIN_STEP_Q15: [u32; 1 << TABLE_BITS] = {
+    let n = 1 << TABLE_BITS;
+    let mut t = [0u32; 1 << TABLE_BITS];
+    let mut i = 0;
+    while i < n {
+        let y0 = SIN_Q15[i] as i32;
+        let y1 = SIN_Q15[(i + 1) % n] as i32;
+        t[i] = (y0 as u16 as u32) | (((y1 - y0) as u16 as u32) << 16);
+        i += 1;
+    }
+    t
+};
+
 /// `32767·sin(2π·phase/2^24)` from [`SIN_Q15`] at the phase's top 10 bits, interpolated
-/// linearly over the other 14 and rounded (bits above the 24th are whole turns, ignored).
+/// linearly over the other 14 and rounded (bits above the 24th are whole turns, ignored):
+/// one word of [`SIN_STEP_Q15`], the entry and its step.
 #[inline(always)]
 fn sine_at(phase: u32) -> i32 {
     let phase = phase & ((1 << PHASE_BITS) - 1);
     let frac_bits = PHASE_BITS - TABLE_BITS;
     let i = (phase >> frac_bits) as usize;
     let frac = (phase & ((1 << frac_bits) - 1)) as i32;
-    let y0 = SIN_Q15[i] as i32;
-    let y1 = SIN_Q15[(i + 1) & ((1 << TABLE_BITS) - 1)] as i32;
+    let entry = SIN_STEP_Q15[i & ((1 << TABLE_BITS) - 1)];
+    let (y0, step) = (entry as i16 as i32, (entry as i32) >> 16);
     // y0 + (y1 − y0)·frac/2^14, rounded (|y1 − y0| ≤ 202, so the product fits 22 bits)
-    y0 + (((y1 - y0) * frac + (1 << (frac_bits - 1))) >> frac_bits)
+    y0 + ((step * frac + (1 << (frac_bits - 1))) >> frac_bits)
 }
 
 /// `(sin 2πθ, cos 2πθ)` as Q15 integers for a phase `θ = turn/2^32` (a fraction of a turn,
@@ -380,27 +419,29 @@ fn turn_of(x: i64, e: i32) -> u32 {
 ///
 /// Each `t_i = m_i·2^{e_i}` (`|m_i| < 2^30`: `s_i`'s split ([`Real::split`]) normalised to
 /// 30 bits, times `round(2^32/2π)`, the top 30 bits kept), and the same values as one block
-/// of 15-bit mantissas `q_i·2^{q_exp}` for frequencies stored as Q15 rows.
-pub struct Turns {
-    m: [i32; BLOCK],
-    e: [i32; BLOCK],
-    q: [i32; BLOCK],
+/// of 15-bit mantissas `q_i·2^{q_exp}` for frequencies stored as Q15 rows. `N` coordinates
+/// at most (at most [`BLOCK`]): a one-coordinate map's `Turns<1>` is three words to set, not
+/// three blocks.
+pub struct Turns<const N: usize = BLOCK> {
+    m: [i32; N],
+    e: [i32; N],
+    q: [i32; N],
     q_exp: i32,
     len: usize,
 }
 
-impl Turns {
-    /// `s` in turns; `None` when it has more than [`BLOCK`] coordinates or one that is not
-    /// finite (the caller then takes the float phase, which makes the outputs NaN for the
-    /// latter).
+impl<const N: usize> Turns<N> {
+    /// `s` in turns; `None` when it has more than `N` (or [`BLOCK`]) coordinates or one that
+    /// is not finite (the caller then takes the float phase, which makes the outputs NaN for
+    /// the latter).
     pub fn of<S: Real>(s: &[S]) -> Option<Self> {
-        if s.len() > BLOCK {
+        if s.len() > N || s.len() > BLOCK {
             return None;
         }
         let mut t = Turns {
-            m: [0; BLOCK],
-            e: [0; BLOCK],
-            q: [0; BLOCK],
+            m: [0; N],
+            e: [0; N],
+            q: [0; N],
             q_exp: 0,
             len: s.len(),
         };
@@ -454,10 +495,24 @@ impl Turns {
     /// `θ = ω·t_0` for a frequency of a one-coordinate input: [`Turns::phase_of_f32_row`] of
     /// a one-element row (the same bits) without the row's loop, which is most of a
     /// one-coordinate map's per-frequency work. `None` for a frequency that is not finite.
+    ///
+    /// A normal `ω` whose product lands within 62 bits of the phase's scale (every frequency
+    /// of a model in practice) takes the significand from the bits and one right shift, the
+    /// case [`turn_of`] reaches through its branches; any other `ω`, the general split.
     #[inline]
     pub fn phase_of_f32(&self, omega: f32) -> Option<u32> {
+        let (m0, e0) = (self.m.first().copied()?, self.e.first().copied()?);
+        let bits = omega.to_bits();
+        let biased = ((bits >> 23) & 0xff) as i32;
+        // turn_of(mw·m0, ew + e0), ew = biased − 150: a right shift by −(ew + e0 + 32).
+        let right = 118i32.saturating_sub(biased).saturating_sub(e0);
+        if biased != 0 && biased != 0xff && (0..=62).contains(&right) {
+            let mw = ((bits & 0x7f_ffff) | 0x80_0000) as i32;
+            let mw = if bits >> 31 == 1 { -mw } else { mw };
+            return Some(((mw as i64 * m0 as i64) >> right) as u32);
+        }
         let (mw, ew) = omega.split()?;
-        Some(turn_of(mw as i64 * self.m[0] as i64, ew + self.e[0]))
+        Some(turn_of(mw as i64 * m0 as i64, ew + e0))
     }
 
     /// `θ = scale·Σ_i w_i·t_i` for a frequency row stored as Q15 integers `w_i` (`row` its
@@ -530,12 +585,57 @@ mod tests {
         assert_eq!(block_sum::<f64>(most, 0), ((most >> 5) << 5) as f64);
     }
 
+    /// f32's key of the largest magnitude, found on the bits, is the largest of the keys:
+    /// across signs, zeros, subnormals, normals, infinities and NaN; and `i16` mantissas are
+    /// the `i32` ones.
+    #[test]
+    fn the_largest_key_on_the_bits_is_the_keys_maximum() {
+        let specials = [
+            0.0f32,
+            -0.0,
+            1e-45,
+            -3e-41,
+            1.2e-38,
+            -1.0,
+            3.5,
+            -f32::MAX,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        for k in 0..5_000u64 {
+            let n = (k % 9) as usize;
+            let xs: [f32; 8] = core::array::from_fn(|i| {
+                let pick = standard_normal(31, k, i as u64);
+                if pick > 1.0 {
+                    specials[(k as usize + i) % specials.len()]
+                } else {
+                    (pick * [1e-40, 1e-3, 1.0, 1e30][(k % 4) as usize]) as f32
+                }
+            });
+            let xs = &xs[..n.min(8)];
+            let want = xs.iter().map(|x| x.block_key()).max().unwrap_or(i32::MIN);
+            assert_eq!(f32::max_block_key(xs), want, "{xs:?}");
+            let (mut a, mut b) = ([0i32; 8], [0i16; 8]);
+            assert_eq!(quantise(xs, &mut a), quantise(xs, &mut b));
+            assert!(a.iter().zip(&b).all(|(&a, &b)| a == b as i32));
+        }
+    }
+
     /// The table is `round(32767·sin(2πi/1024))` by libm.
     #[test]
     fn the_table_is_the_rounded_sine() {
         for (i, &v) in SIN_Q15.iter().enumerate() {
             let x = 32767.0 * libm::sin(2.0 * core::f64::consts::PI * i as f64 / 1024.0);
             assert_eq!(v as f64, libm::round(x), "entry {i}");
+            // The packed table: the entry and its step to the next (the last to the first).
+            let next = SIN_Q15[(i + 1) % 1024];
+            let e = SIN_STEP_Q15[i];
+            assert_eq!(
+                (e as i16, (e as i32) >> 16),
+                (v, next as i32 - v as i32),
+                "{i}"
+            );
         }
     }
 
@@ -603,13 +703,16 @@ mod tests {
                 core::array::from_fn(|i| (standard_normal(23, k, i as u64) * size) as f32);
             let w: [f32; 7] =
                 core::array::from_fn(|i| (standard_normal(24, k, i as u64) * 3.0) as f32);
-            let t = Turns::of(&s[..d]).unwrap();
+            let t = Turns::<BLOCK>::of(&s[..d]).unwrap();
             let row: [u8; 28] = core::array::from_fn(|b| w[b / 4].to_le_bytes()[b % 4]);
             let exact: f64 = (0..d).map(|i| w[i] as f64 * s[i] as f64).sum::<f64>() / tau;
             let got = t.phase_of_f32_row(&row[..4 * d]).unwrap();
             if d == 1 {
-                // The one-coordinate phase is the one-element row's, to the bit.
+                // The one-coordinate phase is the one-element row's, to the bit, in a
+                // `Turns<1>` as in a block's.
                 assert_eq!(t.phase_of_f32(w[0]), Some(got));
+                let t1 = Turns::<1>::of(&s[..1]).unwrap();
+                assert_eq!(t1.phase_of_f32(w[0]), Some(got));
             }
             // t_i to 2^−28 relative (30 bits, floored; the constant's rounding), each term
             // floored to 2^−32 turns.
@@ -633,9 +736,26 @@ mod tests {
             let bound = terms * top * 2f64.powi(-14) + 2f64.powi(-30);
             assert!(distance(got, exact).abs() <= bound, "{k}: {got} {exact}");
         }
-        assert!(Turns::of(&[1.0f32, f32::NAN]).is_none());
-        assert!(Turns::of(&[0.5f32; BLOCK + 1]).is_none());
-        let t = Turns::of(&[0.0f32, 2.0]).unwrap();
+        // Frequencies on either side of the one-coordinate phase's single shift (zeros,
+        // subnormals, products below a phase unit or past whole turns): the row's bits.
+        for s0 in [1e-30f32, -2e-3, 1.0, -7.5, 3e4, 1e30] {
+            let t = Turns::<1>::of(&[s0]).unwrap();
+            for w0 in [
+                0.0f32, -0.0, 1e-45, -3e-41, 1e-38, 2e-20, -1.0, 0.75, 4e9, -3e38,
+            ] {
+                let row = w0.to_le_bytes();
+                assert_eq!(
+                    t.phase_of_f32(w0),
+                    t.phase_of_f32_row(&row),
+                    "ω {w0:e}, s {s0:e}"
+                );
+            }
+            assert_eq!(t.phase_of_f32(f32::NAN), None);
+        }
+        assert!(Turns::<1>::of(&[1.0f32, 2.0]).is_none());
+        assert!(Turns::<BLOCK>::of(&[1.0f32, f32::NAN]).is_none());
+        assert!(Turns::<BLOCK>::of(&[0.5f32; BLOCK + 1]).is_none());
+        let t = Turns::<BLOCK>::of(&[0.0f32, 2.0]).unwrap();
         assert_eq!(t.phase_of_f32_row(&[0u8; 8]), Some(0));
         let inf = f32::INFINITY.to_le_bytes();
         assert_eq!(
@@ -644,7 +764,7 @@ mod tests {
         );
         assert_eq!(t.phase_of_q15_row(&[1, 0, 1, 0], f32::NAN), None);
         // A quarter turn: ω·s = π/2.
-        let t = Turns::of(&[core::f32::consts::FRAC_PI_2]).unwrap();
+        let t = Turns::<BLOCK>::of(&[core::f32::consts::FRAC_PI_2]).unwrap();
         let (sin, cos) = sin_cos_of_turn(t.phase_of_f32_row(&1.0f32.to_le_bytes()).unwrap());
         assert_eq!((sin, cos), (32767, 0));
     }

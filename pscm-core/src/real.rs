@@ -62,11 +62,23 @@ pub trait Real:
             self.exponent()
         }
     }
+    /// The largest [`Real::block_key`] of `xs` (`i32::MIN` for none): a block's scale in one
+    /// pass.
+    #[inline]
+    fn max_block_key(xs: &[Self]) -> i32 {
+        xs.iter().map(|x| x.block_key()).max().unwrap_or(i32::MIN)
+    }
     /// `round(x·2^shift)` (halves away from zero), saturated to the `i32` range (NaN is 0):
     /// a value's integer mantissa on the scale `2^−shift`.
     fn to_mantissa(self, shift: i32) -> i32;
     /// `m·2^exp`, rounded once (in the conversion of `m`, for |m| > 2^24 in f32).
     fn from_mantissa(m: i32, exp: i32) -> Self;
+    /// `m` converted (rounded to nearest where it has more bits than the significand): the
+    /// bits of `from_mantissa(m, 0)`, without its exponent's checks.
+    #[inline]
+    fn from_i32(m: i32) -> Self {
+        Self::from_mantissa(m, 0)
+    }
     /// `x = m·2^e` with `|m| ≤ 2^30` (`(0, 0)` for ±0), `None` for a value that is not
     /// finite: exact for `f32` (its 24-bit significand, from the bits), rounded to 31 bits
     /// for `f64`. The integer phases of [`crate::fixed::Turns`] multiply these mantissas.
@@ -82,6 +94,14 @@ pub trait Real:
     /// `f64`): the hook by which the trainer's operation counter sees work done outside `Self`.
     #[inline(always)]
     fn note_integer_products(n: usize) {
+        let _ = n;
+    }
+    /// Told by the integer path that it has summed `n` integer products two at a time over
+    /// contiguous rows of 16-bit pairs (the feature maps' projections and [`crate::Tensor::dot_rows`];
+    /// one dual multiply-add `smlad` a pair on the M4), which cost a core less a product than
+    /// the others ([`Real::note_integer_products`]): the same counter's second kind.
+    #[inline(always)]
+    fn note_integer_pair_products(n: usize) {
         let _ = n;
     }
     /// Told by the integer path that it has computed one sine–cosine pair in integers (nothing
@@ -140,6 +160,10 @@ impl Real for f64 {
     #[inline]
     fn from_mantissa(m: i32, exp: i32) -> Self {
         libm::scalbn(m as f64, exp)
+    }
+    #[inline]
+    fn from_i32(m: i32) -> Self {
+        m as f64
     }
 }
 
@@ -208,6 +232,16 @@ impl Real for f32 {
             biased - 126
         }
     }
+    /// The key of the largest magnitude, found on the bits: `|x|`'s bits order as `|x|` does
+    /// (and every non-finite value's above every finite one's), so one integer maximum and
+    /// one key — the bits of the keys' maximum.
+    #[inline]
+    fn max_block_key(xs: &[Self]) -> i32 {
+        let top = xs
+            .iter()
+            .fold(0u32, |m, x| m.max(x.to_bits() & 0x7fff_ffff));
+        f32::from_bits(top).block_key()
+    }
     /// From the bits: the 24-bit significand shifted into place and rounded half away from
     /// zero in integers — exactly `roundf(scalbnf(x, shift))`, which it takes for subnormal
     /// and non-finite `x` and for results of 2^31 and beyond.
@@ -258,6 +292,10 @@ impl Real for f32 {
             return libm::scalbnf(x, exp);
         }
         f32::from_bits((bits & !(0xff << 23)) | ((moved as u32) << 23))
+    }
+    #[inline]
+    fn from_i32(m: i32) -> Self {
+        m as f32
     }
 }
 

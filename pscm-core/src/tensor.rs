@@ -344,10 +344,10 @@ impl<'a> Tensor<'a> {
     pub fn dot_rows<S: Real>(&self, r0: usize, x: &[S], out: &mut [S]) {
         let cols = self.cols;
         let width = cols.min(x.len());
-        out.iter_mut().for_each(|o| *o = S::ZERO);
         if let Storage::Q15 { data, scales } = self.storage {
             return q15_dot_rows(I16s { data, scales }, r0, cols, &x[..width], out);
         }
+        out.iter_mut().for_each(|o| *o = S::ZERO);
         dispatch!(self, e => {
             column_blocks!(width, wide(&e), c0, N => dot_columns::<S, _, N>(e, r0, cols, c0, x, out));
             for (j, o) in out.iter_mut().enumerate() {
@@ -530,35 +530,92 @@ const Q15_COLUMNS: usize = 32;
 /// [`Tensor::dot_rows`] on a Q15 tensor ([`crate::fixed`]): `x` quantised a block of
 /// [`fixed::BLOCK`] elements at a time, each row's products with the block summed in integers,
 /// the blocks' sums added in order, then the row's scale. Out of line, as [`q15_axpy_rows`].
+///
+/// A row's products are taken two at a time, the row's two adjacent 16-bit weights against two
+/// adjacent 16-bit mantissas (`|m| ≤ 2^15 − 1`, `|q| ≤ 2^15`: the pair's sum fits an `i32`),
+/// one 64-bit addition a pair (the M4's dual multiply-add `smuad`); integer sums are exact, so
+/// the bits are those of the element-by-element loop.
 #[inline(never)]
 fn q15_dot_rows<S: Real>(e: I16s<'_>, r0: usize, cols: usize, x: &[S], out: &mut [S]) {
-    let mut m = [0i32; fixed::BLOCK];
+    // The block's mantissas as 16-bit integers side by side, as the weights are.
+    let mut pairs = [0i16; fixed::BLOCK];
+    // The rows from r0 on, each `2·cols` bytes, walked in step with the outputs (no index
+    // arithmetic per output).
+    let row_bytes = cols.saturating_mul(2).max(1);
+    let rows = e.data.get(r0.saturating_mul(row_bytes)..).unwrap_or(&[]);
+    let scales = e.scales.get(r0.saturating_mul(4)..).unwrap_or(&[]);
+    // Each row's scale (0 past the stored ones, as `f32_at` reads them), one word read.
+    let scales = scales
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
+        .chain(core::iter::repeat(0.0));
+    // Whole rows of one block (the bilinear factors, W x of a short x): each output's dot,
+    // its conversion and its scale in one pass over exactly-sized rows — the bits of the
+    // general loop below (`0 + s` is `s`; the block's sum is never −0).
+    if x.len() == cols && cols <= fixed::BLOCK {
+        let Some(exp) = fixed::quantise(x, &mut pairs) else {
+            out.iter_mut().for_each(|o| *o = S::ZERO);
+            fixed::poison(out);
+            for (o, scale) in out.iter_mut().zip(scales) {
+                *o = scaled(*o, Some(S::from_f32(scale)));
+            }
+            return;
+        };
+        let n = x.len();
+        let (whole, last) = pairs[..n].split_at(n & !1);
+        // Every output with a row is written; any past the stored rows is 0.
+        let mut written = 0;
+        for ((o, row), scale) in out.iter_mut().zip(rows.chunks_exact(row_bytes)).zip(scales) {
+            written += 1;
+            let words = row.chunks_exact(4);
+            let tail = words.remainder();
+            let mut acc = 0i64;
+            for (w, x) in words.zip(whole.chunks_exact(2)) {
+                let w0 = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
+                let w1 = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
+                acc += (w0 * x[0] as i32 + w1 * x[1] as i32) as i64;
+            }
+            if let ([w0, w1], [x]) = (tail, last) {
+                acc += (i16::from_le_bytes([*w0, *w1]) as i32 * *x as i32) as i64;
+            }
+            S::note_integer_pair_products(n);
+            *o = fixed::block_sum::<S>(acc, exp) * S::from_f32(scale);
+        }
+        out.iter_mut().skip(written).for_each(|o| *o = S::ZERO);
+        return;
+    }
+    out.iter_mut().for_each(|o| *o = S::ZERO);
     for (b, xb) in x.chunks(fixed::BLOCK).enumerate() {
-        let c0 = b * fixed::BLOCK;
-        let Some(exp) = fixed::quantise(xb, &mut m) else {
+        let at = 2 * b * fixed::BLOCK;
+        let Some(exp) = fixed::quantise(xb, &mut pairs) else {
             fixed::poison(out);
             continue;
         };
-        let m = &m[..xb.len()];
-        for (j, o) in out.iter_mut().enumerate() {
-            let start = r0.saturating_add(j).saturating_mul(cols).saturating_add(c0);
-            let bytes = e
-                .data
-                .get(start.saturating_mul(2)..)
-                .unwrap_or(&[])
-                .chunks_exact(2);
+        let n = xb.len();
+        let (whole, last) = pairs[..n].split_at(n & !1);
+        for (o, row) in out.iter_mut().zip(rows.chunks(row_bytes)) {
+            let bytes = row.get(at..).unwrap_or(&[]);
+            let bytes = bytes.get(..2 * n).unwrap_or(bytes);
+            let words = bytes.chunks_exact(4);
+            let tail = words.remainder();
             let mut acc = 0i64;
-            let mut n = 0;
-            for (&mc, w) in m.iter().zip(bytes) {
-                acc += (mc * i16::from_le_bytes([w[0], w[1]]) as i32) as i64;
-                n += 1;
+            let mut terms = 0;
+            for (w, x) in words.zip(whole.chunks_exact(2)) {
+                let w0 = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
+                let w1 = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
+                acc += (w0 * x[0] as i32 + w1 * x[1] as i32) as i64;
+                terms += 2;
             }
-            S::note_integer_products(n);
+            if let ([w0, w1], [x]) = (tail, last) {
+                acc += (i16::from_le_bytes([*w0, *w1]) as i32 * *x as i32) as i64;
+                terms += 1;
+            }
+            S::note_integer_pair_products(terms);
             *o += fixed::block_sum::<S>(acc, exp);
         }
     }
-    for (j, o) in out.iter_mut().enumerate() {
-        *o = scaled(*o, e.scale::<S>(r0.saturating_add(j)));
+    for (o, scale) in out.iter_mut().zip(scales) {
+        *o = scaled(*o, Some(S::from_f32(scale)));
     }
 }
 
@@ -1489,6 +1546,68 @@ mod tests {
         let mut y = [0.0f32; C];
         t.axpy_rows(0, &[1.0, f32::INFINITY], &mut y);
         assert!(y.iter().all(|v| v.is_nan()));
+    }
+
+    /// `dot_rows` over a Q15 tensor, whole rows of one block (its fast path, odd and even
+    /// lengths) and rows past a block or longer than `x` (the general loop): the written-out
+    /// arithmetic of `crate::fixed` — `x` quantised a block at a time, each row's products
+    /// summed in integers, the blocks' sums added in order, then the row's scale — bit for bit.
+    #[test]
+    fn q15_dot_rows_are_the_written_out_integer_arithmetic() {
+        const R: usize = 6;
+        const C: usize = 45;
+        let w: [f64; R * C] = core::array::from_fn(|i| standard_normal(4, 7, i as u64));
+        for cols in [10, 11, 32, 45] {
+            let (mut data, mut scales) = ([0u8; 2 * R * C], [0u8; 4 * R]);
+            for r in 0..R {
+                let max = (0..cols).map(|c| w[r * C + c].abs()).fold(0.0, f64::max);
+                let s = (max / 32767.0) as f32;
+                scales[4 * r..4 * r + 4].copy_from_slice(&s.to_le_bytes());
+                for c in 0..cols {
+                    let q = libm::round(w[r * C + c] / s as f64) as i16;
+                    data[2 * (r * cols + c)..2 * (r * cols + c) + 2]
+                        .copy_from_slice(&q.to_le_bytes());
+                }
+            }
+            let t = Tensor {
+                storage: Storage::Q15 {
+                    data: &data[..2 * R * cols],
+                    scales: &scales,
+                },
+                rows: R,
+                cols,
+            };
+            let q = |r: usize, c: usize| {
+                let at = 2 * (r * cols + c);
+                i16::from_le_bytes([data[at], data[at + 1]]) as i32
+            };
+            let scale = |r: usize| f32::from_le_bytes(scales[4 * r..4 * r + 4].try_into().unwrap());
+            let x: [f32; C] =
+                core::array::from_fn(|i| (standard_normal(6, 2, i as u64) * 0.9) as f32);
+            for (r0, len) in [(0, cols), (1, cols), (2, cols - 3)] {
+                let x = &x[..len];
+                let mut out = [7.0f32; R];
+                let out = &mut out[..R - r0];
+                t.dot_rows(r0, x, out);
+                for (j, &o) in out.iter().enumerate() {
+                    let mut want = 0.0f32;
+                    for (b, xb) in x.chunks(crate::fixed::BLOCK).enumerate() {
+                        let mut m = [0i32; 32];
+                        let exp = crate::fixed::quantise(xb, &mut m).unwrap();
+                        let acc: i64 = (0..xb.len())
+                            .map(|c| (m[c] * q(r0 + j, 32 * b + c)) as i64)
+                            .sum();
+                        want += crate::fixed::block_sum::<f32>(acc, exp);
+                    }
+                    let want = want * scale(r0 + j);
+                    assert_eq!(
+                        o.to_bits(),
+                        want.to_bits(),
+                        "cols {cols} r0 {r0} x {len} row {j}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -103,6 +103,17 @@ fn interleaved_q15(u: &[f64], num_freqs: usize, p: usize) -> Quantised {
     Quantised { data, scales }
 }
 
+/// A q15 blob's bilinear factor `U` (`input × output`, row-major, `outputs` columns):
+/// stored as its transpose (`output × input`), each output's row quantised with its own scale
+/// (BLOB.md "q15", flag bit 5), so the device sums each output over a contiguous row.
+fn factor_q15(u: &[f64], outputs: usize) -> Quantised {
+    let inputs = u.len().checked_div(outputs).unwrap_or(0);
+    let transposed: Vec<f64> = (0..outputs)
+        .flat_map(|k| (0..inputs).map(move |i| u[i * outputs + k]))
+        .collect();
+    quantise(&transposed, inputs, WeightType::Q15)
+}
+
 impl Quantised {
     fn wire(&self) -> WeightWire<'_> {
         WeightWire {
@@ -337,13 +348,18 @@ fn encode_blob(
         + recursive.as_ref().map_or(0, |(_, b)| {
             b.offset.len() + b.inv_scale.len() + b.freqs.len() + b.proj.data.len() + 64
         });
-    // The bilinear filter's factors, in the blob's weight type as the filter's other weights.
+    // The bilinear filter's factors, in the blob's weight type as the filter's other weights
+    // (a q15 blob's output-major, one scale per output: `factor_q15`).
+    let factor = |u: &[f64], outputs: usize| match kind {
+        WeightType::Q15 => factor_q15(u, outputs),
+        _ => quantise(u, outputs, kind),
+    };
     let factors = model.bilinear.as_ref().map(|b| {
         [
-            quantise(&b.u_q, b.rank, kind),
-            quantise(&b.u_o, b.rank, kind),
-            quantise(&b.u_a, b.rank, kind),
-            quantise(&b.u_out, d.p, kind),
+            factor(&b.u_q, b.rank),
+            factor(&b.u_o, b.rank),
+            factor(&b.u_a, b.rank),
+            factor(&b.u_out, d.p),
         ]
     });
     let bilinear_wire = model
@@ -462,6 +478,35 @@ mod tests {
         assert_eq!(scale1, 1.0, "an all-zero row keeps a finite scale");
         let q16 = quantise(&w, 3, WeightType::I16);
         assert_eq!(i16::from_le_bytes([q16.data[2], q16.data[3]]), -32767);
+    }
+
+    /// A q15 bilinear factor (`input × output`) is stored transposed, each output's row with
+    /// its own scale (BLOB.md "q15", flag bit 5); the model's factors load with those shapes.
+    #[test]
+    fn a_q15_bilinear_factor_is_stored_output_major_with_a_scale_per_output() {
+        // U (3 inputs × 2 outputs), row-major.
+        let u = [1.0, -8.0, 2.0, 4.0, -3.0, 0.5];
+        let q = factor_q15(&u, 2);
+        let scales: Vec<f32> = q
+            .scales
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        assert_eq!(
+            scales,
+            vec![(3.0f64 / 32767.0) as f32, (8.0f64 / 32767.0) as f32]
+        );
+        let got: Vec<i16> = q
+            .data
+            .chunks_exact(2)
+            .map(|b| i16::from_le_bytes([b[0], b[1]]))
+            .collect();
+        // Row k of the stored matrix is column k of U.
+        let want: Vec<i16> = [(0, 1.0), (0, 2.0), (0, -3.0), (1, -8.0), (1, 4.0), (1, 0.5)]
+            .iter()
+            .map(|&(k, x): &(usize, f64)| (x / scales[k] as f64).round() as i16)
+            .collect();
+        assert_eq!(got, want);
     }
 
     /// A q15 projection: one scale, output-major, each frequency's cosine and sine weight side

@@ -816,6 +816,8 @@ mod recursive_tests {
         for (kind, tolerance) in [
             (pscm_core::blob::WeightType::F32, 1e-3),
             (pscm_core::blob::WeightType::I16, 1e-2),
+            // The integer path, its factors stored transposed (BLOB.md "q15"): the 2 %.
+            (pscm_core::blob::WeightType::Q15, 2e-2),
         ] {
             let blob = crate::device::export::to_blob(&m, kind, true).unwrap();
             assert_eq!(pscm_core::blob::parse_header(&blob).unwrap().version, 8);
