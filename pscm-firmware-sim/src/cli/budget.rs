@@ -99,7 +99,7 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         budget.ram
     )?;
     outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>8}{:>14}",
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}",
         "per",
         "mul-add",
         "add",
@@ -108,6 +108,7 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         "sin/cos",
         "regen. freq",
         "int mul-add",
+        "int pair m-a",
         "conv",
         "int sin/cos"
     )?;
@@ -158,7 +159,7 @@ pub fn run(a: BudgetArgs) -> Result<()> {
 /// One row of `budget`'s table of operations.
 fn ops_row(name: &str, o: &OpCounts, normals: u64) -> std::io::Result<()> {
     outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>8}{:>14}",
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}",
         name,
         o.mac(),
         o.add,
@@ -167,6 +168,7 @@ fn ops_row(name: &str, o: &OpCounts, normals: u64) -> std::io::Result<()> {
         o.trig,
         normals,
         o.imac,
+        o.idot,
         o.conv,
         o.itrig
     )

@@ -24,8 +24,12 @@ pub struct OpCounts {
     pub trig: u64,
     /// Comparisons.
     pub cmp: u64,
-    /// Integer multiply-adds (the integer path's sums over q15 weights).
+    /// Integer multiply-adds (the integer path's sums over q15 weights, taken one at a time:
+    /// the filter's products by columns, the solve's, the phases').
     pub imac: u64,
+    /// Integer multiply-adds taken two a pair over contiguous rows (the feature maps'
+    /// projections, the output-major products of `Tensor::dot_rows`: `smlad` on the M4).
+    pub idot: u64,
     /// Conversions between a float and an integer mantissa (the integer path's quantisation
     /// of its operands, one per value, and of each block's sum back to float).
     pub conv: u64,
@@ -49,6 +53,7 @@ impl OpCounts {
             trig: self.trig - before.trig,
             cmp: self.cmp - before.cmp,
             imac: self.imac - before.imac,
+            idot: self.idot - before.idot,
             conv: self.conv - before.conv,
             itrig: self.itrig - before.itrig,
         }
@@ -56,7 +61,7 @@ impl OpCounts {
 }
 
 thread_local! {
-    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0, imac: 0, conv: 0, itrig: 0 }) };
+    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0, imac: 0, idot: 0, conv: 0, itrig: 0 }) };
 }
 
 /// Increments one counter (the operator impls call it, hence the module-level allow).
@@ -179,6 +184,9 @@ impl Real for Counted {
     }
     fn note_integer_products(n: usize) {
         bump(|c| c.imac += n as u64);
+    }
+    fn note_integer_pair_products(n: usize) {
+        bump(|c| c.idot += n as u64);
     }
     fn note_integer_sin_cos() {
         bump(|c| c.itrig += 1);

@@ -17,15 +17,18 @@
 //! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
 //! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
 //! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
-//! forecast. The integer path (q15 blobs; refitted 2026-12-24 by `scripts/profile-fit` over
-//! the 24 runs of `WEIGHTS=q15 scripts/qemu-sweep` of the interleaved projections' build, the
-//! other costs held) adds an integer multiply-add with its loads (`imac`: 8.2 / 8.7 / 17.7
-//! instructions on the M4F / M7 / M0), a conversion between a float and a mantissa (`conv`:
-//! 62.5 / 56.7 / 101.7, with the block's search for its largest value and the loops around it)
-//! and an integer sine–cosine pair with its phase (`itrig`: 92.1 / 97.0 / 195.5), within
-//! −20…+20 % of every step and forecast. The sweep's
-//! models do not separate the first two (their counts grow together): the sum is what
-//! predicts, not either figure alone (docs/DEVICE.md). The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
+//! forecast. The integer path (q15 blobs; refitted 2026-12-25 by `scripts/profile-fit` over
+//! the 51 runs of `WEIGHTS=q15 FILTERS="kbr bilinear" scripts/qemu-sweep` — both filters —
+//! of the build with the integer kernels' fast paths, the other costs held) adds an integer
+//! multiply-add taken one at a time with its loads (`imac`: 12.3 / 12.6 / 23.1 instructions on
+//! the M4F / M7 / M0), one taken two a pair over a contiguous row (`idot`, the feature maps'
+//! projections and the output-major products: 1.2 / 1.3 / 10.4), a conversion between a float
+//! and a mantissa (`conv`: 45.0 / 46.1 / 102.1, with the block's search for its largest value
+//! and the loops around it) and an integer sine–cosine pair with its phase (`itrig`: 80.1 /
+//! 80.0 / 163.4), within −21.5…+21.5 % (M4F), −20.8…+20.8 % (M7) and −8…+8 % (M0) of every
+//! step and forecast. The sweep's
+//! models do not separate the costs well (their counts grow together): the sum is what
+//! predicts, not any figure alone (docs/DEVICE.md). The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
 //! Xtensa LX7 has a single-precision FPU with pipelined add/mul/madd but no divide or square
@@ -63,6 +66,11 @@ pub struct Profile {
     /// weights, with their loads); `mul` when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub imac: Option<f64>,
+    /// Cycles per integer multiply-add taken two a pair over contiguous rows (the feature
+    /// maps' projections and the output-major products: the M4's dual multiply-add);
+    /// `imac` when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idot: Option<f64>,
     /// Cycles per conversion between a float and an integer mantissa (the integer path's
     /// quantisation and its block sums' conversion back); `mul` when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -91,7 +99,7 @@ fn profile(
     ram_kib: usize,
     ops: [f64; 7],
     quantised_mul: Option<[f64; 2]>,
-    integer: Option<[f64; 3]>,
+    integer: Option<[f64; 4]>,
 ) -> Profile {
     let [add, mul, div, sqrt, trig, cmp, normal] = ops;
     Profile {
@@ -105,8 +113,9 @@ fn profile(
         mul_i16: quantised_mul.map(|m| m[0]),
         mul_i8: quantised_mul.map(|m| m[1]),
         imac: integer.map(|c| c[0]),
-        conv: integer.map(|c| c[1]),
-        itrig: integer.map(|c| c[2]),
+        idot: integer.map(|c| c[1]),
+        conv: integer.map(|c| c[2]),
+        itrig: integer.map(|c| c[3]),
         div,
         sqrt,
         trig,
@@ -126,7 +135,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
-            Some([8.2, 62.5, 92.1]),
+            Some([12.3, 1.2, 45.0, 80.1]),
         ),
         profile(
             "cortex-m7",
@@ -136,7 +145,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
-            Some([8.7, 56.7, 97.0]),
+            Some([12.6, 1.3, 46.1, 80.0]),
         ),
         profile(
             "cortex-m0plus",
@@ -146,7 +155,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
-            Some([17.7, 101.7, 195.5]),
+            Some([23.1, 10.4, 102.1, 163.4]),
         ),
         profile(
             "esp32-s3",
@@ -189,6 +198,7 @@ impl Profile {
             + ops.trig as f64 * self.trig
             + ops.cmp as f64 * self.cmp
             + ops.imac as f64 * self.imac.unwrap_or(self.mul)
+            + ops.idot as f64 * self.idot.or(self.imac).unwrap_or(self.mul)
             + ops.conv as f64 * self.conv.unwrap_or(self.mul)
             + ops.itrig as f64 * self.itrig.unwrap_or(self.trig)
             + normals as f64 * self.normal
@@ -224,15 +234,17 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
-        // The integer path's operations: 10 integer multiply-adds at 8.2, 2 conversions at
-        // 62.5, one integer sine–cosine pair at 92.1; q15's float multiplications are f32's.
+        // The integer path's operations: 10 integer multiply-adds at 12.3, 20 taken two a
+        // pair at 1.2, 2 conversions at 45.0, one integer sine–cosine pair at 80.1; q15's
+        // float multiplications are f32's.
         let int = OpCounts {
             imac: 10,
+            idot: 20,
             conv: 2,
             itrig: 1,
             ..ops
         };
-        let q15 = 1226.4 + 82.0 + 125.0 + 92.1;
+        let q15 = 1226.4 + 123.0 + 24.0 + 90.0 + 80.1;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
@@ -257,11 +269,12 @@ mod tests {
         // Without the integer path's costs its operations are priced as their float kin.
         let ops = OpCounts {
             imac: 1,
+            idot: 1,
             conv: 1,
             itrig: 1,
             ..OpCounts::default()
         };
-        assert_eq!(p.cycles(&ops, 0, WeightType::Q15), 4.0 + 4.0 + p.trig);
+        assert_eq!(p.cycles(&ops, 0, WeightType::Q15), 4.0 + 4.0 + 4.0 + p.trig);
         let m7 = find("cortex-m7").unwrap();
         let back: Profile = serde_json::from_str(&serde_json::to_string(&m7).unwrap()).unwrap();
         assert_eq!(back, m7);
