@@ -35,9 +35,11 @@ pub struct Board {
     pub part: &'static str,
     /// The `budget` profile calibrated on it.
     pub profile: &'static str,
-    /// Flash the firmware's code takes on it besides the blob, with margin: measured 124.4 KB
-    /// (stm32f405), 107.1 KB (cortex-m7) and 110.3 KB (nrf51) since the integer path
-    /// (`docs/DEVICE.md`).
+    /// Flash the firmware's code takes on it besides the blob, with margin: measured at most
+    /// 141.6 KB (stm32f405), 124.8 KB (cortex-m7) and 123.6 KB (nrf51) over the sweep of
+    /// `docs/DEVICE.md` since the integer kernels' fast paths (2026-12-25). A blob that passes
+    /// this check and still overflows at link time is refused as not fitting all the same
+    /// ([`build`]).
     pub code_reserve: usize,
 }
 
@@ -52,7 +54,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 128 * 1024,
         part: "STM32F405, Cortex-M4F (single-precision FPU) at 168 MHz",
         profile: "cortex-m4f",
-        code_reserve: 126 * 1024,
+        code_reserve: 144 * 1024,
     },
     Board {
         name: "cortex-m7",
@@ -63,7 +65,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 4096 * 1024,
         part: "MPS2 AN500, Cortex-M7 (double-precision FPU) at 25 MHz",
         profile: "cortex-m7",
-        code_reserve: 110 * 1024,
+        code_reserve: 127 * 1024,
     },
     Board {
         name: "nrf51",
@@ -74,7 +76,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 16 * 1024,
         part: "nRF51822, Cortex-M0 without FPU (soft float) at 16 MHz",
         profile: "cortex-m0plus",
-        code_reserve: 112 * 1024,
+        code_reserve: 126 * 1024,
     },
 ];
 
@@ -507,6 +509,14 @@ pub fn build(
         .context("cargo does not run")?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
+        if let Some(over) = flash_overflow(&err) {
+            let blob = std::fs::metadata(blob_path).map_or(0, |m| m.len());
+            bail!(
+                "the blob has {blob} bytes, and with the firmware's code it overflows the {}'s {} bytes of flash by {over} bytes (the linker's count): it does not fit (a smaller D, i8 weights or regenerated frequencies shrink it)",
+                board.name,
+                board.flash_bytes
+            );
+        }
         let tail: Vec<&str> = err.lines().rev().take(25).collect();
         bail!(
             "building the firmware for {} failed:\n{}",
@@ -517,6 +527,18 @@ pub fn build(
     Ok(build_dir
         .join(board.target)
         .join("release/pscm-cortex-m-firmware"))
+}
+
+/// The bytes by which the linker found the image overflowing the board's flash, from its
+/// message (`section '…' will not fit in region 'FLASH': overflowed by N bytes`).
+fn flash_overflow(stderr: &str) -> Option<u64> {
+    stderr
+        .lines()
+        .filter(|l| l.contains("will not fit in region 'FLASH'"))
+        .find_map(|l| {
+            let rest = &l[l.find("overflowed by ")? + "overflowed by ".len()..];
+            rest.split_whitespace().next()?.parse().ok()
+        })
 }
 
 /// Runs `elf` under QEMU on `board`, instruction-counted, and returns its output; stops it
@@ -834,5 +856,21 @@ mod tests {
         assert_eq!(board("nrf51").unwrap().target, "thumbv6m-none-eabi");
         let e = board("esp32").unwrap_err().to_string();
         assert!(e.contains("stm32f405, cortex-m7, nrf51"), "{e}");
+    }
+
+    /// rust-lld's words for an image larger than the board's flash (the sweep's p = 20 q15
+    /// model on the nRF51) give the overflow; any other link error gives none.
+    #[test]
+    fn a_flash_overflow_is_read_from_the_linker() {
+        let lld = "  = note: rust-lld: error: section '.rodata' will not fit in region 'FLASH': overflowed by 3840 bytes\n          rust-lld: error: section '.data' will not fit in region 'FLASH': overflowed by 3840 bytes";
+        assert_eq!(flash_overflow(lld), Some(3840));
+        assert_eq!(
+            flash_overflow("rust-lld: error: undefined symbol: main"),
+            None
+        );
+        assert_eq!(
+            flash_overflow("will not fit in region 'FLASH': overflowed by many bytes"),
+            None
+        );
     }
 }
