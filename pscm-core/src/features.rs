@@ -172,6 +172,7 @@ impl FeatureMapRef<'_> {
     ) {
         const FREQS: usize = fixed::BLOCK / 2;
         const PAIR_SHIFT: u32 = 4;
+        S::note_integer_call();
         let (n_freq, p) = (self.num_freqs(), self.out_dim());
         let scale = match scales.get(..4) {
             Some(b) => S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),

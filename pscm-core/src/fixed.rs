@@ -187,6 +187,7 @@ impl Quantised {
     /// `a`: `a` one block, each dot summed in integers (`X` `rows×len(a)`, `out` `rows` long).
     /// Non-finite `a` makes every output NaN.
     pub fn dots_with_rows<S: Real>(&self, a: &[S], out: &mut [S]) {
+        S::note_integer_call();
         let mut ma = [0i32; BLOCK];
         let n = self.cols.min(a.len());
         let Some(ea) = quantise(&a[..n], &mut ma) else {
@@ -203,6 +204,7 @@ impl Quantised {
     /// `out[c] = Σ_r a[r]·X[r, c]` for a column-quantised `X` (`len(a) = rows`): `a` one
     /// block, each column's sum in integers. Non-finite `a` makes every output NaN.
     pub fn combine_rows<S: Real>(&self, a: &[S], out: &mut [S]) {
+        S::note_integer_call();
         let mut ma = [0i32; BLOCK];
         let n = self.rows.min(a.len());
         let Some(ea) = quantise(&a[..n], &mut ma) else {
@@ -219,6 +221,7 @@ impl Quantised {
     /// The lower triangle of `XᵀX` for a column-quantised `X` (`g[i·n + j]`, `j ≤ i`, `n` the
     /// columns; the rest of `g` is left): each sum over the rows in integers.
     pub fn gram_lower<S: Real>(&self, g: &mut [S]) {
+        S::note_integer_call();
         let (rows, n) = (self.rows, self.cols);
         let column = |c: usize| &self.m[c * rows..(c + 1) * rows];
         let mut ci = [0i32; BLOCK];

@@ -108,6 +108,12 @@ pub trait Real:
     /// in `f32` and `f64`), for the same counter.
     #[inline(always)]
     fn note_integer_sin_cos() {}
+    /// Told by the integer path that it has entered one of its kernels (a feature map's
+    /// projection, a q15 tensor's product, a quantised matrix's products): the fixed work of a
+    /// call — its set-up, its arrays cleared, its loops' ends — which the counts per operation
+    /// do not carry, for the same counter.
+    #[inline(always)]
+    fn note_integer_call() {}
 }
 
 impl Real for f64 {

@@ -400,6 +400,7 @@ fn q15_axpy_rows<S: Real>(
     y: &mut [S],
 ) {
     let mut a = a;
+    S::note_integer_call();
     let mut scales = e.scales_from::<S>(r0, stride);
     let mut f = [S::ZERO; fixed::BLOCK];
     let mut m = [0i32; fixed::BLOCK];
@@ -537,6 +538,7 @@ const Q15_COLUMNS: usize = 32;
 /// the bits are those of the element-by-element loop.
 #[inline(never)]
 fn q15_dot_rows<S: Real>(e: I16s<'_>, r0: usize, cols: usize, x: &[S], out: &mut [S]) {
+    S::note_integer_call();
     // The block's mantissas as 16-bit integers side by side, as the weights are.
     let mut pairs = [0i16; fixed::BLOCK];
     // The rows from r0 on, each `2·cols` bytes, walked in step with the outputs (no index

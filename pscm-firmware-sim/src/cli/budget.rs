@@ -99,7 +99,7 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         budget.ram
     )?;
     outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}",
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}{:>11}",
         "per",
         "mul-add",
         "add",
@@ -110,7 +110,8 @@ pub fn run(a: BudgetArgs) -> Result<()> {
         "int mul-add",
         "int pair m-a",
         "conv",
-        "int sin/cos"
+        "int sin/cos",
+        "int calls"
     )?;
     ops_row("step", s, budget.normals_step)?;
     ops_row("forecast", f, budget.normals_forecast)?;
@@ -159,7 +160,7 @@ pub fn run(a: BudgetArgs) -> Result<()> {
 /// One row of `budget`'s table of operations.
 fn ops_row(name: &str, o: &OpCounts, normals: u64) -> std::io::Result<()> {
     outln!(
-        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}",
+        "{:<10}{:>12}{:>10}{:>8}{:>8}{:>10}{:>12}{:>12}{:>13}{:>8}{:>14}{:>11}",
         name,
         o.mac(),
         o.add,
@@ -170,6 +171,7 @@ fn ops_row(name: &str, o: &OpCounts, normals: u64) -> std::io::Result<()> {
         o.imac,
         o.idot,
         o.conv,
-        o.itrig
+        o.itrig,
+        o.icall
     )
 }

@@ -35,6 +35,9 @@ pub struct OpCounts {
     pub conv: u64,
     /// Sine–cosine pairs computed in integers (the integer path's table and interpolation).
     pub itrig: u64,
+    /// Calls of the integer path's kernels (a feature map's projection, a q15 tensor's
+    /// product, a quantised matrix's products): each call's fixed work.
+    pub icall: u64,
 }
 
 impl OpCounts {
@@ -56,12 +59,13 @@ impl OpCounts {
             idot: self.idot - before.idot,
             conv: self.conv - before.conv,
             itrig: self.itrig - before.itrig,
+            icall: self.icall - before.icall,
         }
     }
 }
 
 thread_local! {
-    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0, imac: 0, idot: 0, conv: 0, itrig: 0 }) };
+    static COUNTS: Cell<OpCounts> = const { Cell::new(OpCounts { add: 0, mul: 0, div: 0, sqrt: 0, trig: 0, cmp: 0, imac: 0, idot: 0, conv: 0, itrig: 0, icall: 0 }) };
 }
 
 /// Increments one counter (the operator impls call it, hence the module-level allow).
@@ -190,5 +194,8 @@ impl Real for Counted {
     }
     fn note_integer_sin_cos() {
         bump(|c| c.itrig += 1);
+    }
+    fn note_integer_call() {
+        bump(|c| c.icall += 1);
     }
 }

@@ -20,14 +20,15 @@
 //! forecast. The integer path (q15 blobs; refitted 2026-12-25 by `scripts/profile-fit` over
 //! the 51 runs of `WEIGHTS=q15 FILTERS="kbr bilinear" scripts/qemu-sweep` — both filters —
 //! of the build with the integer kernels' fast paths, the other costs held) adds an integer
-//! multiply-add taken one at a time with its loads (`imac`: 12.3 / 12.6 / 23.1 instructions on
+//! multiply-add taken one at a time with its loads (`imac`: 14.1 / 15.1 / 29.4 instructions on
 //! the M4F / M7 / M0), one taken two a pair over a contiguous row (`idot`, the feature maps'
-//! projections and the output-major products: 1.2 / 1.3 / 10.4), a conversion between a float
-//! and a mantissa (`conv`: 45.0 / 46.1 / 102.1, with the block's search for its largest value
-//! and the loops around it) and an integer sine–cosine pair with its phase (`itrig`: 80.1 /
-//! 80.0 / 163.4), within −21.5…+21.5 % (M4F), −20.8…+20.8 % (M7) and −8…+8 % (M0) of every
-//! step and forecast. The sweep's
-//! models do not separate the costs well (their counts grow together): the sum is what
+//! projections and the output-major products: 3.9 / 4.6 / 17.2), a conversion between a float
+//! and a mantissa (`conv`: 12.6 / 3.1 / 23.4), an integer sine–cosine pair with its phase
+//! (`itrig`: 56.6 / 51.3 / 57.6) and a call of one of the integer kernels (`icall`, its set-up
+//! and loop ends: 467 / 623 / 1,265), within −18.5…+18.6 % (M4F), −16.7…+17.0 % (M7) and
+//! −6.4…+6.3 % (M0) of every step and forecast. The sweep's
+//! models do not separate the costs well (their counts grow together; the M4F and the M7 run
+//! the same code, and their fits split it differently): the sum is what
 //! predicts, not any figure alone (docs/DEVICE.md). The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
@@ -79,6 +80,10 @@ pub struct Profile {
     /// `trig` when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub itrig: Option<f64>,
+    /// Cycles per call of one of the integer path's kernels (its set-up and loop ends, which
+    /// the costs per operation do not carry); none when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub icall: Option<f64>,
     /// Cycles per division.
     pub div: f64,
     /// Cycles per square root.
@@ -99,7 +104,7 @@ fn profile(
     ram_kib: usize,
     ops: [f64; 7],
     quantised_mul: Option<[f64; 2]>,
-    integer: Option<[f64; 4]>,
+    integer: Option<[f64; 5]>,
 ) -> Profile {
     let [add, mul, div, sqrt, trig, cmp, normal] = ops;
     Profile {
@@ -116,6 +121,7 @@ fn profile(
         idot: integer.map(|c| c[1]),
         conv: integer.map(|c| c[2]),
         itrig: integer.map(|c| c[3]),
+        icall: integer.map(|c| c[4]),
         div,
         sqrt,
         trig,
@@ -135,7 +141,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
-            Some([12.3, 1.2, 45.0, 80.1]),
+            Some([14.1, 3.9, 12.6, 56.6, 467.2]),
         ),
         profile(
             "cortex-m7",
@@ -145,7 +151,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
-            Some([12.6, 1.3, 46.1, 80.0]),
+            Some([15.1, 4.6, 3.1, 51.3, 622.8]),
         ),
         profile(
             "cortex-m0plus",
@@ -155,7 +161,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
-            Some([23.1, 10.4, 102.1, 163.4]),
+            Some([29.4, 17.2, 23.4, 57.6, 1264.7]),
         ),
         profile(
             "esp32-s3",
@@ -201,6 +207,7 @@ impl Profile {
             + ops.idot as f64 * self.idot.or(self.imac).unwrap_or(self.mul)
             + ops.conv as f64 * self.conv.unwrap_or(self.mul)
             + ops.itrig as f64 * self.itrig.unwrap_or(self.trig)
+            + ops.icall as f64 * self.icall.unwrap_or(0.0)
             + normals as f64 * self.normal
     }
 
@@ -234,17 +241,18 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
-        // The integer path's operations: 10 integer multiply-adds at 12.3, 20 taken two a
-        // pair at 1.2, 2 conversions at 45.0, one integer sine–cosine pair at 80.1; q15's
-        // float multiplications are f32's.
+        // The integer path's operations: 10 integer multiply-adds at 14.1, 20 taken two a
+        // pair at 3.9, 2 conversions at 12.6, one integer sine–cosine pair at 56.6, 3 calls
+        // of its kernels at 467.2; q15's float multiplications are f32's.
         let int = OpCounts {
             imac: 10,
             idot: 20,
             conv: 2,
             itrig: 1,
+            icall: 3,
             ..ops
         };
-        let q15 = 1226.4 + 123.0 + 24.0 + 90.0 + 80.1;
+        let q15 = 1226.4 + 141.0 + 78.0 + 25.2 + 56.6 + 1401.6;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
@@ -266,12 +274,14 @@ mod tests {
         ] {
             assert_eq!(p.mul_of(w), 4.0);
         }
-        // Without the integer path's costs its operations are priced as their float kin.
+        // Without the integer path's costs its operations are priced as their float kin,
+        // and its kernels' calls at nothing.
         let ops = OpCounts {
             imac: 1,
             idot: 1,
             conv: 1,
             itrig: 1,
+            icall: 5,
             ..OpCounts::default()
         };
         assert_eq!(p.cycles(&ops, 0, WeightType::Q15), 4.0 + 4.0 + 4.0 + p.trig);
