@@ -79,9 +79,9 @@ pub const FLAG_INCREMENTS: u16 = 1 << 3;
 /// readers of that layout refuse this bit in turn, so neither misreads the other's blobs.
 pub const FLAG_Q15_INTERLEAVED: u16 = 1 << 4;
 /// Flag bit, set in every q15 blob and only there (with [`FLAG_Q15_INTERLEAVED`]): the
-/// bilinear filter's four factors are stored output-major, each the transpose of its `input ×
-/// output` matrix with one scale per output (BLOB.md "q15"), so that each output of a factor's
-/// product is one integer dot over a contiguous row. A q15 blob without it is of the layout
+/// bilinear filter's four factors and the forecast's `W_h` are stored output-major, each the
+/// transpose of its `input × output` matrix with one scale per output (BLOB.md "q15"), so that
+/// each output of their products is one integer dot over a contiguous row. A q15 blob without it is of the layout
 /// before (2026-12-24) and is refused, as readers before refuse the bit.
 pub const FLAG_Q15_FACTORS_BY_OUTPUT: u16 = 1 << 5;
 
@@ -713,7 +713,12 @@ pub(crate) fn model_from_payload<'a>(
         u_oo: weight(&w[3], p_o.saturating_mul(p_o), p_oo)?,
         u_xo: weight(&w[4], p_fo.saturating_mul(p_o), p_xo)?,
         u_st: weight(&w[5], p_fo.saturating_mul(p_fa), pp)?,
-        w_h: weight(&w[6], pp.saturating_mul(p_fa), k.saturating_mul(d_o))?,
+        // In a q15 blob W_h's transpose, one row an output (flag bit 5).
+        w_h: if matches!(header.weights, WeightType::Q15) {
+            weight(&w[6], k.saturating_mul(d_o), pp.saturating_mul(p_fa))?
+        } else {
+            weight(&w[6], pp.saturating_mul(p_fa), k.saturating_mul(d_o))?
+        },
         q0: vector(v[0], pp),
         obs_mean: vector(v[1], d_o),
         obs_scale: vector(v[2], d_o),

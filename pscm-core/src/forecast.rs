@@ -46,13 +46,16 @@ pub fn forecast<S: Real, const P: usize, const W: usize, const H: usize>(
     m.fut_act_map.apply(future_actions, psi_a);
 
     // ô = Σ_{s,j} q_s·ψa_j·W_h[(s, j), :]: every row of W_h in order, its coefficient
-    // q_s·ψa_j made as the block kernel reaches it
+    // q_s·ψa_j made as the block kernel reaches it; a q15 blob stores W_h output-major
+    // (BLOB.md "q15", flag bit 5), each output one integer dot with the coefficients
     out.iter_mut().for_each(|x| *x = S::ZERO);
     let psi_a = &*psi_a;
     let coeffs = q
         .iter()
         .flat_map(|&qs| psi_a.iter().map(move |&pa| qs * pa));
-    m.w_h.axpy_rows_from(0, 1, coeffs, out);
+    if !m.w_h.q15_dot_rows_from(0, coeffs.clone(), out) {
+        m.w_h.axpy_rows_from(0, 1, coeffs, out);
+    }
     // ô += W_linᵀ x_t, the linear path's part (crate::linear)
     let history_len = crate::linear::model_history_len(model);
     if history_len > H {

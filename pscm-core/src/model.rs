@@ -6,7 +6,7 @@
 use crate::bilinear::BilinearRef;
 use crate::linear::LinearRef;
 use crate::policy::PolicyRef;
-use crate::{Error, FeatureMapRef, Real, Tensor};
+use crate::{Error, FeatureMapRef, Real, Storage, Tensor};
 
 /// The dimensions of a model. All matrices are row-major, shaped `input × output`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -128,7 +128,8 @@ pub struct ModelParts<'a> {
     pub u_xo: Tensor<'a>,
     /// `U_st`: `(p_fo·p_fa) × p`, the state projection.
     pub u_st: Tensor<'a>,
-    /// `W_h`: `(p·p_fa) × (k·d_o)`, the horizon predictor (outputs in standardised units).
+    /// `W_h`: `(p·p_fa) × (k·d_o)`, the horizon predictor (outputs in standardised units);
+    /// a Q15 `W_h` is its transpose, one row an output (BLOB.md "q15", flag bit 5).
     pub w_h: Tensor<'a>,
     /// Initial state `q_0` (`p×1`).
     pub q0: Tensor<'a>,
@@ -190,6 +191,12 @@ impl<'a> ModelRef<'a> {
         parts
             .fut_act_map
             .validate("fut_act_map", mul(d.k, d.d_a, "k·d_a")?, d.p_fa)?;
+        // W_h is `p·p_fa × k·d_o`, in a q15 blob its transpose (flag bit 5: each output a row).
+        let (w_h_rows, w_h_cols) = (mul(d.p, d.p_fa, "w_h")?, mul(d.k, d.d_o, "w_h")?);
+        let (w_h_rows, w_h_cols) = match parts.w_h.storage {
+            Storage::Q15 { .. } => (w_h_cols, w_h_rows),
+            _ => (w_h_rows, w_h_cols),
+        };
         let tensors: [(&'static str, &Tensor<'a>, usize, usize); 12] = [
             ("w_ex", &parts.w_ex, d.p, mul(d.p_xo, d.p_xa, "w_ex")?),
             ("w_oo", &parts.w_oo, d.p, mul(d.p_oo, d.p_a, "w_oo")?),
@@ -197,12 +204,7 @@ impl<'a> ModelRef<'a> {
             ("u_oo", &parts.u_oo, mul(d.p_o, d.p_o, "u_oo")?, d.p_oo),
             ("u_xo", &parts.u_xo, mul(d.p_fo, d.p_o, "u_xo")?, d.p_xo),
             ("u_st", &parts.u_st, mul(d.p_fo, d.p_fa, "u_st")?, d.p),
-            (
-                "w_h",
-                &parts.w_h,
-                mul(d.p, d.p_fa, "w_h")?,
-                mul(d.k, d.d_o, "w_h")?,
-            ),
+            ("w_h", &parts.w_h, w_h_rows, w_h_cols),
             ("q0", &parts.q0, d.p, 1),
             ("obs_mean", &parts.obs_mean, d.d_o, 1),
             ("obs_scale", &parts.obs_scale, d.d_o, 1),

@@ -97,9 +97,10 @@ pub trait Real:
         let _ = n;
     }
     /// Told by the integer path that it has summed `n` integer products two at a time over
-    /// contiguous rows of 16-bit pairs (the feature maps' projections and [`crate::Tensor::dot_rows`];
-    /// one dual multiply-add `smlad` a pair on the M4), which cost a core less a product than
-    /// the others ([`Real::note_integer_products`]): the same counter's second kind.
+    /// contiguous rows of 16-bit pairs in one pass (the feature maps' projections and the
+    /// one-block rows of [`crate::Tensor::dot_rows`]; one dual multiply-add `smlad` a pair on
+    /// the M4), which cost a core less a product than the sums taken block by block
+    /// ([`Real::note_integer_products`]): the same counter's second kind.
     #[inline(always)]
     fn note_integer_pair_products(n: usize) {
         let _ = n;

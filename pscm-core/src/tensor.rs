@@ -356,6 +356,23 @@ impl<'a> Tensor<'a> {
         })
     }
 
+    /// For a Q15 tensor, `out[j] = W[r0 + j, :]·x` with `x` drawn from an iterator (as much of
+    /// it as a row holds): [`Tensor::dot_rows`] without a buffer for the whole of `x`, a block
+    /// of [`fixed::BLOCK`] at a time — the forecast's `q_s·ψa_j` against `W_h`, which a q15
+    /// blob stores output-major. False, `out` untouched, for any other storage.
+    pub fn q15_dot_rows_from<S: Real>(
+        &self,
+        r0: usize,
+        x: impl Iterator<Item = S>,
+        out: &mut [S],
+    ) -> bool {
+        let Storage::Q15 { data, scales } = self.storage else {
+            return false;
+        };
+        q15_dot_rows_iter(I16s { data, scales }, r0, self.cols, x, out);
+        true
+    }
+
     /// `f(k, W[r, k·n .. (k+1)·n]·x)` for each whole segment `k` of row `r`, `n = x.len()`:
     /// a row read as `cols/n` consecutive vectors (as `W_oo`'s row is `p_oo` blocks of `p_a`)
     /// — the bits of [`Tensor::dot_row`] per segment; four segments at a time share the
@@ -541,16 +558,7 @@ fn q15_dot_rows<S: Real>(e: I16s<'_>, r0: usize, cols: usize, x: &[S], out: &mut
     S::note_integer_call();
     // The block's mantissas as 16-bit integers side by side, as the weights are.
     let mut pairs = [0i16; fixed::BLOCK];
-    // The rows from r0 on, each `2·cols` bytes, walked in step with the outputs (no index
-    // arithmetic per output).
-    let row_bytes = cols.saturating_mul(2).max(1);
-    let rows = e.data.get(r0.saturating_mul(row_bytes)..).unwrap_or(&[]);
-    let scales = e.scales.get(r0.saturating_mul(4)..).unwrap_or(&[]);
-    // Each row's scale (0 past the stored ones, as `f32_at` reads them), one word read.
-    let scales = scales
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
-        .chain(core::iter::repeat(0.0));
+    let (rows, row_bytes, scales) = rows_from(e, r0, cols);
     // Whole rows of one block (the bilinear factors, W x of a short x): each output's dot,
     // its conversion and its scale in one pass over exactly-sized rows — the bits of the
     // general loop below (`0 + s` is `s`; the block's sum is never −0).
@@ -586,35 +594,102 @@ fn q15_dot_rows<S: Real>(e: I16s<'_>, r0: usize, cols: usize, x: &[S], out: &mut
         out.iter_mut().skip(written).for_each(|o| *o = S::ZERO);
         return;
     }
+    q15_dot_rows_blocks(rows, row_bytes, scales, x.iter().copied(), out);
+}
+
+/// [`Tensor::q15_dot_rows_from`]'s kernel, out of line as [`q15_dot_rows`].
+#[inline(never)]
+fn q15_dot_rows_iter<S: Real>(
+    e: I16s<'_>,
+    r0: usize,
+    cols: usize,
+    x: impl Iterator<Item = S>,
+    out: &mut [S],
+) {
+    S::note_integer_call();
+    let (rows, row_bytes, scales) = rows_from(e, r0, cols);
+    q15_dot_rows_blocks(rows, row_bytes, scales, x.take(cols), out);
+}
+
+/// A Q15 tensor's rows from `r0` on (each `2·cols` bytes, walked in step with the outputs: no
+/// index arithmetic per output), the bytes of a row, and each row's scale (0 past the stored
+/// ones, as `f32_at` reads them), one word read.
+#[inline(always)]
+fn rows_from<'t>(
+    e: I16s<'t>,
+    r0: usize,
+    cols: usize,
+) -> (&'t [u8], usize, impl Iterator<Item = f32> + 't) {
+    let row_bytes = cols.saturating_mul(2).max(1);
+    let rows = e.data.get(r0.saturating_mul(row_bytes)..).unwrap_or(&[]);
+    let scales = e.scales.get(r0.saturating_mul(4)..).unwrap_or(&[]);
+    let scales = scales
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
+        .chain(core::iter::repeat(0.0));
+    (rows, row_bytes, scales)
+}
+
+/// The general loop of [`q15_dot_rows`], `x` drawn from an iterator a block of
+/// [`fixed::BLOCK`] at a time (no buffer for the whole of it: the forecast's `q_s·ψa_j`
+/// against `W_h` stored output-major, [`Tensor::q15_dot_rows_from`]): each block quantised,
+/// each row's products with it summed in integers two a pair, the blocks' sums added in
+/// order, then each row's scale. `rows` are the stored rows from the first output on
+/// (`row_bytes` each), `scales` their scales. Inlined into its two callers, each out of line.
+#[inline(always)]
+fn q15_dot_rows_blocks<S: Real>(
+    rows: &[u8],
+    row_bytes: usize,
+    scales: impl Iterator<Item = f32>,
+    x: impl Iterator<Item = S>,
+    out: &mut [S],
+) {
+    let mut pairs = [0i16; fixed::BLOCK];
+    let mut xb = [S::ZERO; fixed::BLOCK];
+    let mut x = x;
     out.iter_mut().for_each(|o| *o = S::ZERO);
-    for (b, xb) in x.chunks(fixed::BLOCK).enumerate() {
-        let at = 2 * b * fixed::BLOCK;
-        let Some(exp) = fixed::quantise(xb, &mut pairs) else {
-            fixed::poison(out);
-            continue;
-        };
-        let n = xb.len();
-        let (whole, last) = pairs[..n].split_at(n & !1);
-        for (o, row) in out.iter_mut().zip(rows.chunks(row_bytes)) {
-            let bytes = row.get(at..).unwrap_or(&[]);
-            let bytes = bytes.get(..2 * n).unwrap_or(bytes);
-            let words = bytes.chunks_exact(4);
-            let tail = words.remainder();
-            let mut acc = 0i64;
-            let mut terms = 0;
-            for (w, x) in words.zip(whole.chunks_exact(2)) {
-                let w0 = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
-                let w1 = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
-                acc += (w0 * x[0] as i32 + w1 * x[1] as i32) as i64;
-                terms += 2;
-            }
-            if let ([w0, w1], [x]) = (tail, last) {
-                acc += (i16::from_le_bytes([*w0, *w1]) as i32 * *x as i32) as i64;
-                terms += 1;
-            }
-            S::note_integer_pair_products(terms);
-            *o += fixed::block_sum::<S>(acc, exp);
+    let mut at = 0;
+    loop {
+        let mut n = 0;
+        for (t, v) in xb.iter_mut().zip(&mut x) {
+            *t = v;
+            n += 1;
         }
+        if n == 0 {
+            break;
+        }
+        let xb = &xb[..n];
+        if let Some(exp) = fixed::quantise(xb, &mut pairs) {
+            let (whole, last) = pairs[..n].split_at(n & !1);
+            for (o, row) in out.iter_mut().zip(rows.chunks(row_bytes)) {
+                let bytes = row.get(at..).unwrap_or(&[]);
+                let bytes = bytes.get(..2 * n).unwrap_or(bytes);
+                let words = bytes.chunks_exact(4);
+                let tail = words.remainder();
+                let mut acc = 0i64;
+                let mut terms = 0;
+                for (w, x) in words.zip(whole.chunks_exact(2)) {
+                    let w0 = i16::from_le_bytes(w[..2].try_into().unwrap_or([0; 2])) as i32;
+                    let w1 = i16::from_le_bytes(w[2..].try_into().unwrap_or([0; 2])) as i32;
+                    acc += (w0 * x[0] as i32 + w1 * x[1] as i32) as i64;
+                    terms += 2;
+                }
+                if let ([w0, w1], [x]) = (tail, last) {
+                    acc += (i16::from_le_bytes([*w0, *w1]) as i32 * *x as i32) as i64;
+                    terms += 1;
+                }
+                // Block by block, each output's sum and its loop paid a block: the
+                // counter's first kind (budget's `imac`), not the one-pass dots'.
+                S::note_integer_products(terms);
+                *o += fixed::block_sum::<S>(acc, exp);
+            }
+        } else {
+            fixed::poison(out);
+        }
+        if n < fixed::BLOCK {
+            break;
+        }
+        at += 2 * fixed::BLOCK;
     }
     for (o, scale) in out.iter_mut().zip(scales) {
         *o = scaled(*o, Some(S::from_f32(scale)));
@@ -1591,6 +1666,14 @@ mod tests {
                 let mut out = [7.0f32; R];
                 let out = &mut out[..R - r0];
                 t.dot_rows(r0, x, out);
+                // x drawn from an iterator, a block at a time: the same bits (the one-block
+                // fast path's among them).
+                let mut from = [-3.0f32; R];
+                let from = &mut from[..R - r0];
+                assert!(t.q15_dot_rows_from(r0, x.iter().copied(), from));
+                for (a, b) in from.iter().zip(out.iter()) {
+                    assert_eq!(a.to_bits(), b.to_bits(), "cols {cols} r0 {r0} x {len}");
+                }
                 for (j, &o) in out.iter().enumerate() {
                     let mut want = 0.0f32;
                     for (b, xb) in x.chunks(crate::fixed::BLOCK).enumerate() {
@@ -1609,6 +1692,15 @@ mod tests {
                     );
                 }
             }
+            // Any other storage: not this kernel's, `out` untouched.
+            let f = Tensor {
+                storage: Storage::F32(&data[..4 * R]),
+                rows: R,
+                cols: 2,
+            };
+            let mut out = [7.0f32; R];
+            assert!(!f.q15_dot_rows_from(0, x.iter().copied(), &mut out));
+            assert_eq!(out, [7.0; R]);
         }
     }
 

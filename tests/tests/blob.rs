@@ -145,8 +145,18 @@ fn export_load_gives_the_same_parameters() {
             (&p.u_st, &m.u_st),
             (&p.w_h, &m.w_h),
         ];
-        for (t, w) in tensors {
+        for (i, (t, w)) in tensors.into_iter().enumerate() {
             let tensor_max = w.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+            // A q15 blob stores W_h transposed, one row and scale an output (BLOB.md "q15").
+            let w = if kind == WeightType::Q15 && i == 6 {
+                let outputs = m.dims.k * m.dims.d_o;
+                assert_eq!((t.rows, t.cols), (outputs, w.len() / outputs));
+                (0..outputs)
+                    .flat_map(|c| w.iter().skip(c).step_by(outputs).copied())
+                    .collect()
+            } else {
+                w.clone()
+            };
             for (r, row) in w.chunks(t.cols).enumerate() {
                 let amax = row.iter().fold(0.0f64, |a, x| a.max(x.abs()));
                 let tol = match kind {

@@ -103,7 +103,7 @@ fn interleaved_q15(u: &[f64], num_freqs: usize, p: usize) -> Quantised {
     Quantised { data, scales }
 }
 
-/// A q15 blob's bilinear factor `U` (`input × output`, row-major, `outputs` columns):
+/// A q15 blob's bilinear factor or `W_h`, `U` (`input × output`, row-major, `outputs` columns):
 /// stored as its transpose (`output × input`), each output's row quantised with its own scale
 /// (BLOB.md "q15", flag bit 5), so the device sums each output over a contiguous row.
 fn factor_q15(u: &[f64], outputs: usize) -> Quantised {
@@ -257,7 +257,12 @@ fn encode_blob(
         quantise(&model.u_oo, d.p_oo, kind),
         quantise(&model.u_xo, d.p_xo, kind),
         quantise(&model.u_st, d.p, kind),
-        quantise(&model.w_h, d.k * d.d_o, kind),
+        // A q15 blob's W_h output-major, one scale per output (flag bit 5): the forecast's
+        // each output one integer dot.
+        match kind {
+            WeightType::Q15 => factor_q15(&model.w_h, d.k * d.d_o),
+            _ => quantise(&model.w_h, d.k * d.d_o, kind),
+        },
     ];
     let vectors = [
         &model.q0,
