@@ -24,11 +24,12 @@ pub struct OpCounts {
     pub trig: u64,
     /// Comparisons.
     pub cmp: u64,
-    /// Integer multiply-adds (the integer path's sums over q15 weights, taken one at a time:
-    /// the filter's products by columns, the solve's, the phases').
+    /// Integer multiply-adds of sums taken block by block (the integer path's sums over q15
+    /// weights: the filter's products by columns, the dots of more than one block — the
+    /// forecast's `W_h` —, the solve's, the phases').
     pub imac: u64,
-    /// Integer multiply-adds taken two a pair over contiguous rows (the feature maps'
-    /// projections, the output-major products of `Tensor::dot_rows`: `smlad` on the M4).
+    /// Integer multiply-adds of one-pass dots over contiguous rows, two a pair (the feature
+    /// maps' projections, the one-block dots of `Tensor::dot_rows`: `smlad` on the M4).
     pub idot: u64,
     /// Conversions between a float and an integer mantissa (the integer path's quantisation
     /// of its operands, one per value, and of each block's sum back to float).

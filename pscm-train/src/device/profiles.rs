@@ -17,18 +17,18 @@
 //! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
 //! square root held at an earlier fit's 450, which the fits leave undetermined). The fit is
 //! within −13…+13 % (M4F), −16…+15 % (M7) and −10…+10 % (M0) of every measured step and
-//! forecast. The integer path (q15 blobs; refitted 2026-12-25 by `scripts/profile-fit` over
-//! the 51 runs of `WEIGHTS=q15 FILTERS="kbr bilinear" scripts/qemu-sweep` — both filters —
-//! of the build with the integer kernels' fast paths, the other costs held) adds an integer
-//! multiply-add taken one at a time with its loads (`imac`: 14.1 / 15.1 / 29.4 instructions on
-//! the M4F / M7 / M0), one taken two a pair over a contiguous row (`idot`, the feature maps'
-//! projections and the output-major products: 3.9 / 4.6 / 17.2), a conversion between a float
-//! and a mantissa (`conv`: 12.6 / 3.1 / 23.4), an integer sine–cosine pair with its phase
-//! (`itrig`: 56.6 / 51.3 / 57.6) and a call of one of the integer kernels (`icall`, its set-up
-//! and loop ends: 467 / 623 / 1,265), within −18.5…+18.6 % (M4F), −16.7…+17.0 % (M7) and
-//! −6.4…+6.3 % (M0) of every step and forecast. The sweep's
-//! models do not separate the costs well (their counts grow together; the M4F and the M7 run
-//! the same code, and their fits split it differently): the sum is what
+//! forecast. The integer path (q15 blobs; refitted 2026-12-25 by `HOLD=conv=20
+//! scripts/profile-fit` over the 51 runs of `WEIGHTS=q15 FILTERS="kbr bilinear"
+//! scripts/qemu-sweep` — both filters — of the build with W_h output-major, the other costs
+//! held) adds an integer multiply-add of a sum taken block by block (`imac`, the products by
+//! columns, the general dots, the solve's, the phases': 12.5 / 13.0 / 25.2 instructions on the
+//! M4F / M7 / M0), one of a one-pass dot over a contiguous row, two a pair (`idot`, the feature
+//! maps' projections and the one-block dots: 1.6 / 1.9 / 14.1), a conversion between a float
+//! and a mantissa (`conv`: 20, held — the free fit makes it negative), an integer sine–cosine
+//! pair with its phase (`itrig`: 71.1 / 69.8 / 115.1) and a call of one of the integer kernels
+//! (`icall`, its set-up and loop ends: 798 / 797 / 1,837), within −14.5…+14.4 % (M4F),
+//! −14.1…+14.1 % (M7) and −4.7…+4.7 % (M0) of every step and forecast. The sweep's
+//! models do not separate the costs well (their counts grow together): the sum is what
 //! predicts, not any figure alone (docs/DEVICE.md). The regenerated frequency's cost (6,260, 411 and 18,870) is the former fit's:
 //! that path did not change. They count instructions, used here as cycles: flash wait states and stalls (more cycles) and the M7's
 //! dual issue (fewer) are not in them. The ESP32-S3's figures are unmeasured estimates (its
@@ -141,7 +141,7 @@ pub fn builtin() -> Vec<Profile> {
             192,
             [1.0, 5.5, 215.0, 215.0, 73.2, 2.0, 6260.0],
             Some([6.8, 6.7]),
-            Some([14.1, 3.9, 12.6, 56.6, 467.2]),
+            Some([12.5, 1.6, 20.0, 71.1, 798.0]),
         ),
         profile(
             "cortex-m7",
@@ -151,7 +151,7 @@ pub fn builtin() -> Vec<Profile> {
             1024,
             [1.0, 4.5, 191.0, 191.0, 72.2, 1.0, 411.0],
             Some([5.9, 5.8]),
-            Some([15.1, 4.6, 3.1, 51.3, 622.8]),
+            Some([13.0, 1.9, 20.0, 69.8, 797.4]),
         ),
         profile(
             "cortex-m0plus",
@@ -161,7 +161,7 @@ pub fn builtin() -> Vec<Profile> {
             144,
             [104.0, 104.0, 450.0, 450.0, 1757.4, 30.0, 18870.0],
             Some([160.1, 152.8]),
-            Some([29.4, 17.2, 23.4, 57.6, 1264.7]),
+            Some([25.2, 14.1, 20.0, 115.1, 1837.1]),
         ),
         profile(
             "esp32-s3",
@@ -241,9 +241,9 @@ mod tests {
         // The quantised types' multiplications: 6.8 and 6.7 cycles, not 5.5.
         assert!((p.cycles(&ops, 0, WeightType::I16) - (1226.4 + 130.0)).abs() < 1e-9);
         assert!((p.cycles(&ops, 0, WeightType::I8) - (1226.4 + 120.0)).abs() < 1e-9);
-        // The integer path's operations: 10 integer multiply-adds at 14.1, 20 taken two a
-        // pair at 3.9, 2 conversions at 12.6, one integer sine–cosine pair at 56.6, 3 calls
-        // of its kernels at 467.2; q15's float multiplications are f32's.
+        // The integer path's operations: 10 integer multiply-adds at 12.5, 20 taken two a
+        // pair at 1.6, 2 conversions at 20, one integer sine–cosine pair at 71.1, 3 calls
+        // of its kernels at 798; q15's float multiplications are f32's.
         let int = OpCounts {
             imac: 10,
             idot: 20,
@@ -252,7 +252,7 @@ mod tests {
             icall: 3,
             ..ops
         };
-        let q15 = 1226.4 + 141.0 + 78.0 + 25.2 + 56.6 + 1401.6;
+        let q15 = 1226.4 + 125.0 + 32.0 + 40.0 + 71.1 + 2394.0;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
