@@ -7,7 +7,7 @@
 //! `z` is never stored: each frequency's cos/sin is folded into `φ` as soon as it is computed.
 
 use crate::fixed;
-use crate::tensor::{Elements, F32s, F64s, I8s, I16s};
+use crate::tensor::{Elements, F32s, F64s, I8s, I16s, WIDE, column_blocks};
 use crate::{Error, Real, Storage, Tensor};
 
 /// Largest input dimension a feature map takes (the standardised input lives on the stack).
@@ -122,6 +122,9 @@ impl FeatureMapRef<'_> {
         match (f, u) {
             (Storage::F64(f), Storage::F64(u)) => {
                 apply_kinds(s, F64s(f), F64s(u), n_freq, d, p, r, out)
+            }
+            (Storage::F32(f), Storage::F32(u)) if WIDE => {
+                apply_f32_blocks(s, F32s(f), F32s(u), n_freq, d, p, r, out)
             }
             (Storage::F32(f), Storage::F32(u)) => {
                 apply_kinds(s, F32s(f), F32s(u), n_freq, d, p, r, out)
@@ -298,9 +301,10 @@ impl FeatureMapRef<'_> {
 /// [`FeatureMapRef::apply`]'s loop over frequencies, monomorphic in the storage kinds of the
 /// frequencies `F` (`D×d`) and the projection `U` (`2D×p`): the very operations of the
 /// generic row kernels, in the same order, so the same bits (tested), with each row's
-/// storage matched at compile time instead of in every row kernel call.
+/// storage matched at compile time instead of in every row kernel call. Out of line, one
+/// function a pair of kinds, as [`apply_f32_blocks`] is.
 #[allow(clippy::too_many_arguments)]
-#[inline(always)]
+#[inline(never)]
 fn apply_kinds<S: Real, F: Elements, U: Elements>(
     s: &[S],
     freqs: F,
@@ -332,6 +336,104 @@ fn apply_kinds<S: Real, F: Elements, U: Elements>(
             *o += fb * ws;
         }
     }
+}
+
+/// Frequencies whose pairs [`apply_f32_blocks`] computes before the projection's columns
+/// take them (two stack arrays of this many coefficients).
+const FREQ_BLOCK: usize = 16;
+
+/// [`apply_kinds`] for f32 frequencies and an f32 projection on a core with a float unit
+/// ([`crate::tensor::WIDE`]; the blobs' f32 weights on the M4F and M7), with the same bits.
+///
+/// A block of [`FREQ_BLOCK`] frequencies at a time: their coefficients
+/// `a_j = D^{−1/2}·cos(ω_jᵀs)` and `b_j = D^{−1/2}·sin(ω_jᵀs)`, then the projection a block
+/// of columns at a time ([`pair_columns`]: tens, then an eight or a five, then 4, 2, 1 — a
+/// state of p = 5, 10 or 20 in whole blocks — with the block's sums in registers). Each `φ_k` still takes `+= a_j·U[j, k]`
+/// then `+= b_j·U[D+j, k]` for `j` in order: the very sums of [`apply_kinds`], with each
+/// `φ_k` read and written once a block instead of once a frequency (tested).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn apply_f32_blocks<S: Real>(
+    s: &[S],
+    freqs: F32s<'_>,
+    proj: F32s<'_>,
+    n_freq: usize,
+    d: usize,
+    p: usize,
+    r: S,
+    out: &mut [S],
+) {
+    let width = p.min(out.len());
+    let (mut a, mut b) = ([S::ZERO; FREQ_BLOCK], [S::ZERO; FREQ_BLOCK]);
+    let mut j0 = 0;
+    while j0 < n_freq {
+        let n = FREQ_BLOCK.min(n_freq - j0);
+        let mut m = 0;
+        for ((_, omega), (aj, bj)) in freqs
+            .rows::<S>(j0, d, n)
+            .zip(a.iter_mut().zip(b.iter_mut()))
+        {
+            // u_j = ω_jᵀ s
+            let mut u = S::ZERO;
+            for (&sc, w) in s.iter().zip(omega) {
+                u += sc * w;
+            }
+            let (sin, cos) = u.sin_cos();
+            (*aj, *bj) = (cos * r, sin * r);
+            m += 1;
+        }
+        let (a, b) = (&a[..m], &b[..m]);
+        // Blocks of ten, then one of eight or five, then 4, 2, 1: p = 5, 10, 20 in whole
+        // blocks (each block a pass over the rows, which costs its row steps).
+        let mut c0 = 0;
+        while c0 + 10 <= width {
+            pair_columns::<S, 10>(proj, j0, n_freq, p, c0, a, b, out);
+            c0 += 10;
+        }
+        if c0 + 8 <= width {
+            pair_columns::<S, 8>(proj, j0, n_freq, p, c0, a, b, out);
+            c0 += 8;
+        } else if c0 + 5 <= width {
+            pair_columns::<S, 5>(proj, j0, n_freq, p, c0, a, b, out);
+            c0 += 5;
+        }
+        column_blocks!(width - c0, true, k0, N => pair_columns::<S, N>(proj, j0, n_freq, p, c0 + k0, a, b, out));
+        if m < n {
+            break;
+        }
+        j0 += n;
+    }
+}
+
+/// `φ[c0 + i] += a_j·U[j0 + j, c0 + i]`, then `+= b_j·U[D + j0 + j, c0 + i]`, for each `j`
+/// of the block in order and `i < N`: the `N` sums held in registers across the block's
+/// frequencies. `out` is at least `c0 + N` long. Out of line: each block's loop is compiled
+/// on its own, whatever the others around it.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn pair_columns<S: Real, const N: usize>(
+    proj: F32s<'_>,
+    j0: usize,
+    n_freq: usize,
+    p: usize,
+    c0: usize,
+    a: &[S],
+    b: &[S],
+    out: &mut [S],
+) {
+    let Some(block) = out.get_mut(c0..c0 + N) else {
+        return;
+    };
+    let mut acc: [S; N] = core::array::from_fn(|i| block[i]);
+    let cos_rows = proj.row_columns::<S, N>(j0, p, a.len(), c0);
+    let sin_rows = proj.row_columns::<S, N>(n_freq + j0, p, b.len(), c0);
+    for ((&aj, &bj), (wc, ws)) in a.iter().zip(b).zip(cos_rows.zip(sin_rows)) {
+        for ((t, &c), &s) in acc.iter_mut().zip(wc.iter()).zip(ws.iter()) {
+            *t += aj * c;
+            *t += bj * s;
+        }
+    }
+    block.copy_from_slice(&acc);
 }
 
 #[cfg(test)]
@@ -424,6 +526,51 @@ mod tests {
                     rows.map(f32::to_bits),
                     "{storage:?}"
                 );
+            }
+        }
+    }
+
+    /// The f32 maps' block loop has the bits of the frequency-by-frequency one for widths
+    /// that take every block (10, 8, 4, 2, 1) and a frequency count with a partial block.
+    #[test]
+    fn the_f32_block_loop_has_the_bits_of_the_frequency_loop() {
+        const D: usize = 37;
+        let freqs = draw::<{ D * D_IN }>(3);
+        let freq_bytes: [u8; 4 * D * D_IN] =
+            core::array::from_fn(|i| (freqs[i / 4] as f32).to_le_bytes()[i % 4]);
+        for p in [1usize, 3, 5, 7, 8, 10, 16, 20, 25, 33] {
+            let proj: [f64; 2 * D * 33] = draw::<{ 2 * D * 33 }>(4);
+            let mut bytes = [0u8; 4 * 2 * D * 33];
+            for (b, &w) in bytes.chunks_exact_mut(4).zip(&proj[..2 * D * p]) {
+                b.copy_from_slice(&(w as f32).to_le_bytes());
+            }
+            let bytes = &bytes[..4 * 2 * D * p];
+            for k in 0..20u64 {
+                let s: [f32; D_IN] =
+                    core::array::from_fn(|i| (2.0 * standard_normal(5, k, i as u64)) as f32);
+                let r = 1.0 / libm::sqrtf(D as f32);
+                let (mut blocks, mut freq) = ([0.0f32; 33], [0.0f32; 33]);
+                apply_f32_blocks(
+                    &s,
+                    F32s(&freq_bytes),
+                    F32s(bytes),
+                    D,
+                    D_IN,
+                    p,
+                    r,
+                    &mut blocks[..p],
+                );
+                apply_kinds(
+                    &s,
+                    F32s(&freq_bytes),
+                    F32s(bytes),
+                    D,
+                    D_IN,
+                    p,
+                    r,
+                    &mut freq[..p],
+                );
+                assert_eq!(blocks.map(f32::to_bits), freq.map(f32::to_bits), "p = {p}");
             }
         }
     }

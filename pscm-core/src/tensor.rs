@@ -723,15 +723,32 @@ fn axpy_columns<S: Real, E: Elements, const N: usize>(
         return;
     };
     let mut acc: [S; N] = core::array::from_fn(|i| block[i]);
-    for (&fj, w) in f
-        .iter()
-        .zip(e.columns::<S, N>(r0, cols, stride, f.len(), c0))
-    {
+    // Consecutive rows take the cut checked once for the block (on a core with a float
+    // unit; on the others a product's library call dwarfs the cut, and the code is smaller).
+    if E::ROW_CUT && WIDE && stride == 1 {
+        add_columns(&mut acc, f, e.row_columns::<S, N>(r0, cols, f.len(), c0));
+    } else {
+        add_columns(
+            &mut acc,
+            f,
+            e.columns::<S, N>(r0, cols, stride, f.len(), c0),
+        );
+    }
+    block.copy_from_slice(&acc);
+}
+
+/// `acc[i] += Σ_j f[j]·w_j[i]` over the rows `w_j` in order.
+#[inline(always)]
+fn add_columns<S: Real, const N: usize>(
+    acc: &mut [S; N],
+    f: &[S],
+    rows: impl Iterator<Item = [S; N]>,
+) {
+    for (&fj, w) in f.iter().zip(rows) {
         for (t, &wi) in acc.iter_mut().zip(w.iter()) {
             *t += fj * wi;
         }
     }
-    block.copy_from_slice(&acc);
 }
 
 /// `out[j] += Σ_{i<N} x[c0 + i]·w[j, c0 + i]` (the stored elements of row `r0 + j`, in
@@ -749,10 +766,24 @@ fn dot_columns<S: Real, E: Elements, const N: usize>(
         return;
     };
     let xb: [S; N] = core::array::from_fn(|i| xb[i]);
-    let rows = e.columns::<S, N>(r0, cols, 1, out.len(), c0);
+    // As in [`axpy_columns`]: the cut checked once on a core with a float unit.
+    if E::ROW_CUT && WIDE {
+        dot_rows_into(&xb, e.row_columns::<S, N>(r0, cols, out.len(), c0), out);
+    } else {
+        dot_rows_into(&xb, e.columns::<S, N>(r0, cols, 1, out.len(), c0), out);
+    }
+}
+
+/// `out[j] += Σ_i x[i]·w_j[i]` over the rows `w_j` in order.
+#[inline(always)]
+fn dot_rows_into<S: Real, const N: usize>(
+    x: &[S; N],
+    rows: impl Iterator<Item = [S; N]>,
+    out: &mut [S],
+) {
     for (o, w) in out.iter_mut().zip(rows) {
         let mut t = *o;
-        for (&xi, &wi) in xb.iter().zip(w.iter()) {
+        for (&xi, &wi) in x.iter().zip(w.iter()) {
             t += xi * wi;
         }
         *o = t;
@@ -892,6 +923,9 @@ use dispatch;
 pub(crate) trait Elements: Copy {
     /// Whether column blocks pay for this kind ([`WIDE`]).
     const BLOCKS: bool = true;
+    /// Whether [`Elements::row_columns`] has a cut of its own (else it is `columns`, and the
+    /// kernels do not build a second copy of their loop for it).
+    const ROW_CUT: bool = false;
     /// Elements `start..end` of the row-major layout, unscaled (an integer kind's stored
     /// integers), ending early where the storage does.
     fn span<S: Real>(self, start: usize, end: usize) -> impl Iterator<Item = S>;
@@ -931,6 +965,19 @@ pub(crate) trait Elements: Copy {
             Some(w)
         })
     }
+    /// [`Elements::columns`] of `n` consecutive rows (stride 1), the rows cut from one
+    /// slice checked once: a row costs an iterator step (what kinds without a faster cut
+    /// take: `columns` itself).
+    #[inline(always)]
+    fn row_columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        self.columns::<S, N>(r0, cols, 1, n, c0)
+    }
     /// Rows `r0..r0 + n` of a `cols`-column layout, each as its scale and its elements
     /// (unscaled), sliced once for the block: a row costs an iterator step, not a bounds
     /// computation. Ends early where the storage does.
@@ -955,6 +1002,26 @@ fn byte_rows(
         .unwrap_or(&[])
         .chunks_exact(width.max(1))
         .take(if width == 0 { 0 } else { n })
+}
+
+/// Rows `r0..r0 + n` of a `cols`-column layout of `size`-byte elements, whole (each chunk
+/// `size·cols` long), for a block of columns `c0..c0 + N`: none unless `c0 + N ≤ cols`, checked
+/// once here, so the block's bytes `size·c0..size·(c0 + N)` are in every row and their reads
+/// need no check of their own.
+#[inline(always)]
+fn column_rows<const N: usize>(
+    bytes: &[u8],
+    size: usize,
+    r0: usize,
+    cols: usize,
+    n: usize,
+    c0: usize,
+) -> core::iter::Take<core::slice::ChunksExact<'_, u8>> {
+    let width = cols.saturating_mul(size);
+    match c0.checked_add(N) {
+        Some(end) if end <= cols => byte_rows(bytes, r0, width, n),
+        _ => byte_rows(&[], 0, width, 0),
+    }
 }
 
 /// Row scales from row `r0`, as f32 values.
@@ -1031,6 +1098,23 @@ impl Elements for F64s<'_> {
 }
 
 impl Elements for F32s<'_> {
+    const ROW_CUT: bool = true;
+    #[inline(always)]
+    fn row_columns<S: Real, const N: usize>(
+        self,
+        r0: usize,
+        cols: usize,
+        n: usize,
+        c0: usize,
+    ) -> impl Iterator<Item = [S; N]> {
+        let from = 4 * c0;
+        column_rows::<N>(self.0, 4, r0, cols, n, c0).map(move |row| {
+            core::array::from_fn(|i| {
+                let b = &row[from + 4 * i..from + 4 * i + 4];
+                S::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            })
+        })
+    }
     #[inline(always)]
     fn columns<S: Real, const N: usize>(
         self,
@@ -1487,6 +1571,45 @@ mod tests {
                 "dot_row {storage:?}"
             );
         }
+    }
+
+    /// The f32 cut of consecutive rows checked once (`row_columns`) reads the elements of the
+    /// general strided one (`columns`, stride 1) for every block of columns and row range,
+    /// and none when the block passes the last column.
+    #[test]
+    fn row_columns_read_what_columns_read() {
+        const R: usize = 5;
+        const C: usize = 7;
+        let w: [f64; R * C] = core::array::from_fn(|i| (i as f64 * 0.37).sin() * 100.0);
+        let f32b: [u8; 4 * R * C] =
+            core::array::from_fn(|i| (w[i / 4] as f32).to_le_bytes()[i % 4]);
+        fn check<E: Elements, const N: usize>(e: E) {
+            for r0 in 0..R {
+                for n in 0..=R - r0 {
+                    for c0 in 0..=C {
+                        let fast: [[f32; N]; R] = {
+                            let mut out = [[f32::NAN; N]; R];
+                            let mut count = 0;
+                            for (o, w) in out.iter_mut().zip(e.row_columns::<f32, N>(r0, C, n, c0))
+                            {
+                                *o = w;
+                                count += 1;
+                            }
+                            assert_eq!(count, if c0 + N <= C { n } else { 0 }, "{r0} {n} {c0}");
+                            out
+                        };
+                        if c0 + N <= C {
+                            for (j, w) in e.columns::<f32, N>(r0, C, 1, n, c0).enumerate() {
+                                assert_eq!(w.map(f32::to_bits), fast[j].map(f32::to_bits));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        check::<_, 1>(F32s(&f32b));
+        check::<_, 4>(F32s(&f32b));
+        check::<_, 8>(F32s(&f32b));
     }
 
     /// The integer axpy by rows (the M0's) and by column blocks (the other targets') give

@@ -36,10 +36,10 @@ pub struct Board {
     /// The `budget` profile calibrated on it.
     pub profile: &'static str,
     /// Flash the firmware's code takes on it besides the blob, with margin: measured at most
-    /// 141.6 KB (stm32f405), 124.8 KB (cortex-m7) and 123.6 KB (nrf51) over the sweep of
-    /// `docs/DEVICE.md` since the integer kernels' fast paths (2026-12-25). A blob that passes
-    /// this check and still overflows at link time is refused as not fitting all the same
-    /// ([`build`]).
+    /// 152,797 B (stm32f405), 135,661 B (cortex-m7) and 134,857 B (nrf51), a bilinear f32
+    /// model's firmware the largest (`docs/DEVICE.md` "The f32 feature maps in blocks",
+    /// 2026-12-25). A blob that passes this check and still overflows at link time is refused
+    /// as not fitting all the same ([`build`]).
     pub code_reserve: usize,
 }
 
@@ -54,7 +54,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 128 * 1024,
         part: "STM32F405, Cortex-M4F (single-precision FPU) at 168 MHz",
         profile: "cortex-m4f",
-        code_reserve: 144 * 1024,
+        code_reserve: 156 * 1024,
     },
     Board {
         name: "cortex-m7",
@@ -65,7 +65,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 4096 * 1024,
         part: "MPS2 AN500, Cortex-M7 (double-precision FPU) at 25 MHz",
         profile: "cortex-m7",
-        code_reserve: 127 * 1024,
+        code_reserve: 138 * 1024,
     },
     Board {
         name: "nrf51",
@@ -76,7 +76,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 16 * 1024,
         part: "nRF51822, Cortex-M0 without FPU (soft float) at 16 MHz",
         profile: "cortex-m0plus",
-        code_reserve: 126 * 1024,
+        code_reserve: 138 * 1024,
     },
 ];
 
