@@ -7,7 +7,7 @@
 //! `z` is never stored: each frequency's cos/sin is folded into `φ` as soon as it is computed.
 
 use crate::fixed;
-use crate::tensor::{Elements, F32s, F64s, I8s, I16s, WIDE, column_blocks};
+use crate::tensor::{Elements, F32s, F64s, I8s, I16s, WIDE, column_blocks, dot_columns};
 use crate::{Error, Real, Storage, Tensor};
 
 /// Largest input dimension a feature map takes (the standardised input lives on the stack).
@@ -368,21 +368,17 @@ fn apply_f32_blocks<S: Real>(
     let mut j0 = 0;
     while j0 < n_freq {
         let n = FREQ_BLOCK.min(n_freq - j0);
-        let mut m = 0;
-        for ((_, omega), (aj, bj)) in freqs
-            .rows::<S>(j0, d, n)
-            .zip(a.iter_mut().zip(b.iter_mut()))
-        {
-            // u_j = ω_jᵀ s
-            let mut u = S::ZERO;
-            for (&sc, w) in s.iter().zip(omega) {
-                u += sc * w;
-            }
-            let (sin, cos) = u.sin_cos();
+        // u_j = ω_jᵀ s for the block's frequencies, into `a`: the dot kernel's blocks of
+        // inputs held in registers across the rows, each sum in input order from zero (the
+        // bits of the frequency loop's).
+        let u = &mut a[..n];
+        u.fill(S::ZERO);
+        column_blocks!(d.min(s.len()), true, c0, N => dot_columns::<S, _, N>(freqs, j0, d, c0, s, u));
+        for (aj, bj) in a[..n].iter_mut().zip(b[..n].iter_mut()) {
+            let (sin, cos) = aj.sin_cos();
             (*aj, *bj) = (cos * r, sin * r);
-            m += 1;
         }
-        let (a, b) = (&a[..m], &b[..m]);
+        let (a, b) = (&a[..n], &b[..n]);
         // Blocks of ten, then one of eight or five, then 4, 2, 1: p = 5, 10, 20 in whole
         // blocks (each block a pass over the rows, which costs its row steps).
         let mut c0 = 0;
@@ -398,9 +394,6 @@ fn apply_f32_blocks<S: Real>(
             c0 += 5;
         }
         column_blocks!(width - c0, true, k0, N => pair_columns::<S, N>(proj, j0, n_freq, p, c0 + k0, a, b, out));
-        if m < n {
-            break;
-        }
         j0 += n;
     }
 }

@@ -754,7 +754,7 @@ fn add_columns<S: Real, const N: usize>(
 /// `out[j] += Σ_{i<N} x[c0 + i]·w[j, c0 + i]` (the stored elements of row `r0 + j`, in
 /// order), the `N` elements of `x` held in registers across the rows.
 #[inline(always)]
-fn dot_columns<S: Real, E: Elements, const N: usize>(
+pub(crate) fn dot_columns<S: Real, E: Elements, const N: usize>(
     e: E,
     r0: usize,
     cols: usize,
