@@ -302,7 +302,16 @@ impl<'a> Tensor<'a> {
                     m += 1;
                 }
                 let f = &f[..m];
-                column_blocks!(width, wide(&e), c0, N => axpy_columns::<S, _, N>(e, rk, cols, stride, c0, f, y));
+                // f32 rows on a core with a float unit: blocks of ten first (a state of
+                // p = 10 or 20, an output of k·d_o = 10, in whole blocks).
+                let mut c0 = 0;
+                if row_cut(&e) {
+                    while c0 + 10 <= width {
+                        axpy_columns::<S, _, 10>(e, rk, cols, stride, c0, f, y);
+                        c0 += 10;
+                    }
+                }
+                column_blocks!(width - c0, wide(&e), k0, N => axpy_columns::<S, _, N>(e, rk, cols, stride, c0 + k0, f, y));
                 if m < ROWS {
                     break;
                 }
@@ -349,7 +358,15 @@ impl<'a> Tensor<'a> {
         }
         out.iter_mut().for_each(|o| *o = S::ZERO);
         dispatch!(self, e => {
-            column_blocks!(width, wide(&e), c0, N => dot_columns::<S, _, N>(e, r0, cols, c0, x, out));
+            // As in [`Tensor::axpy_rows_from`]: f32 rows take blocks of ten first.
+            let mut c0 = 0;
+            if row_cut(&e) {
+                while c0 + 10 <= width {
+                    dot_columns::<S, _, 10>(e, r0, cols, c0, x, out);
+                    c0 += 10;
+                }
+            }
+            column_blocks!(width - c0, wide(&e), k0, N => dot_columns::<S, _, N>(e, r0, cols, c0 + k0, x, out));
             for (j, o) in out.iter_mut().enumerate() {
                 *o = scaled(*o, e.scale::<S>(r0.saturating_add(j)));
             }
@@ -846,6 +863,13 @@ pub(crate) const WIDE: bool = !cfg!(all(target_arch = "arm", target_abi = "eabi"
 #[inline(always)]
 fn wide<E: Elements>(_: &E) -> bool {
     WIDE && E::BLOCKS
+}
+
+/// Whether a kind's kernels take its cut of consecutive rows ([`Elements::ROW_CUT`]) and its
+/// wider blocks: f32 rows on a core with a float unit ([`WIDE`]).
+#[inline(always)]
+fn row_cut<E: Elements>(_: &E) -> bool {
+    E::ROW_CUT && WIDE
 }
 
 /// `$body` for each block of columns `$c0..$c0 + $n` of `0..$width`, `$n` a `const` of the
