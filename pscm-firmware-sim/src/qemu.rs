@@ -36,7 +36,7 @@ pub struct Board {
     /// The `budget` profile calibrated on it.
     pub profile: &'static str,
     /// Flash the firmware's code takes on it besides the blob, with margin: measured at most
-    /// 152,797 B (stm32f405), 135,661 B (cortex-m7) and 134,857 B (nrf51), a bilinear f32
+    /// 155,781 B (stm32f405), 138,993 B (cortex-m7) and 134,857 B (nrf51), a bilinear f32
     /// model's firmware the largest (`docs/DEVICE.md` "The f32 feature maps in blocks",
     /// 2026-12-25). A blob that passes this check and still overflows at link time is refused
     /// as not fitting all the same ([`build`]).

@@ -13,14 +13,15 @@
 //! `docs/DEVICE.md`; the M4F's and M7's multiplications and sine refitted 2026-12-25 by
 //! `FIT=mul,mul_i16,mul_i8,trig scripts/profile-fit` over the 54 f32, i16 and i8 runs a
 //! board of `WEIGHTS="f32 i16 i8" FILTERS="kbr bilinear" scripts/qemu-sweep` on the build
-//! with the f32 feature maps in blocks): STM32F405 (`cortex-m4f`: a multiply-add 6.4 / 8.5 / 8.2 instructions in an
-//! f32 / i16 / i8 model, a sine or cosine 52.6, a division or square root 215), MPS2 AN500
-//! Cortex-M7 with a double-precision FPU (`cortex-m7`: 5.2 / 7.4 / 7.1, 58.7 and 191), nRF51
-//! Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.0 / 264.1 / 256.8 and
-//! 1,757, all in soft float, the addition priced as the f32 multiplication, its division and
-//! square root held at an earlier fit's 450, which the fits leave undetermined; its code did
-//! not change). The fit is within −17.4…+17.6 % (M4F), −17.5…+17.9 % (M7) and
-//! −11.7…+10.2 % (M0) of every measured step and forecast of those sweeps. The integer path (q15 blobs; refitted 2026-12-25 by `HOLD=conv=20
+//! with the f32 feature maps in blocks): STM32F405 (`cortex-m4f`: a multiply-add 5.2 / 8.3 /
+//! 8.0 instructions in an f32 / i16 / i8 model, a sine or cosine 60.0, a division or square
+//! root 215), MPS2 AN500 Cortex-M7 with a double-precision FPU (`cortex-m7`: 4.4 / 7.4 / 7.1,
+//! 59.4 and 191), nRF51 Cortex-M0 (`cortex-m0plus`, the same ARMv6-M instruction set: 208.0 /
+//! 264.1 / 256.8 and 1,757, all in soft float, the addition priced as the f32 multiplication,
+//! its division and square root held at an earlier fit's 450, which the fits leave
+//! undetermined; its code did not change). The fit is within −15.9…+15.4 % (M4F),
+//! −17.3…+18.0 % (M7) and −11.7…+10.2 % (M0) of every measured step and forecast of those
+//! sweeps. The integer path (q15 blobs; refitted 2026-12-25 by `HOLD=conv=20
 //! scripts/profile-fit` over the 51 runs of `WEIGHTS=q15 FILTERS="kbr bilinear"
 //! scripts/qemu-sweep` — both filters — of the build with W_h output-major, the other costs
 //! held) adds an integer multiply-add of a sum taken block by block (`imac`, the products by
@@ -142,8 +143,8 @@ pub fn builtin() -> Vec<Profile> {
             168.0,
             1024,
             192,
-            [1.0, 5.4, 215.0, 215.0, 52.6, 2.0, 6260.0],
-            Some([7.5, 7.2]),
+            [1.0, 4.2, 215.0, 215.0, 60.0, 2.0, 6260.0],
+            Some([7.3, 7.0]),
             Some([12.5, 1.6, 20.0, 71.1, 798.0]),
         ),
         profile(
@@ -152,7 +153,7 @@ pub fn builtin() -> Vec<Profile> {
             480.0,
             2048,
             1024,
-            [1.0, 4.2, 191.0, 191.0, 58.7, 1.0, 411.0],
+            [1.0, 3.4, 191.0, 191.0, 59.4, 1.0, 411.0],
             Some([6.4, 6.1]),
             Some([13.0, 1.9, 20.0, 69.8, 797.4]),
         ),
@@ -236,14 +237,14 @@ mod tests {
             trig: 2,
             ..OpCounts::default()
         };
-        // 100·1 + 100·5.4 + 215 + 215 + 2·52.6 = 1175.2 cycles at 168 MHz
+        // 100·1 + 100·4.2 + 215 + 215 + 2·60 = 1070 cycles at 168 MHz
         let f32 = WeightType::F32;
-        assert!((p.cycles(&ops, 0, f32) - 1175.2).abs() < 1e-9);
-        assert!((p.micros(&ops, 0, f32) - 1175.2 / 168.0).abs() < 1e-9);
+        assert!((p.cycles(&ops, 0, f32) - 1070.0).abs() < 1e-9);
+        assert!((p.micros(&ops, 0, f32) - 1070.0 / 168.0).abs() < 1e-9);
         assert!((p.cycles(&OpCounts::default(), 2, f32) - 12520.0).abs() < 1e-9);
-        // The quantised types' multiplications: 7.5 and 7.2 cycles, not 5.4.
-        assert!((p.cycles(&ops, 0, WeightType::I16) - (1175.2 + 210.0)).abs() < 1e-9);
-        assert!((p.cycles(&ops, 0, WeightType::I8) - (1175.2 + 180.0)).abs() < 1e-9);
+        // The quantised types' multiplications: 7.3 and 7.0 cycles, not 4.2.
+        assert!((p.cycles(&ops, 0, WeightType::I16) - (1070.0 + 310.0)).abs() < 1e-9);
+        assert!((p.cycles(&ops, 0, WeightType::I8) - (1070.0 + 280.0)).abs() < 1e-9);
         // The integer path's operations: 10 integer multiply-adds at 12.5, 20 taken two a
         // pair at 1.6, 2 conversions at 20, one integer sine–cosine pair at 71.1, 3 calls
         // of its kernels at 798; q15's float multiplications are f32's.
@@ -255,7 +256,7 @@ mod tests {
             icall: 3,
             ..ops
         };
-        let q15 = 1175.2 + 125.0 + 32.0 + 40.0 + 71.1 + 2394.0;
+        let q15 = 1070.0 + 125.0 + 32.0 + 40.0 + 71.1 + 2394.0;
         assert!((p.cycles(&int, 0, WeightType::Q15) - q15).abs() < 1e-9);
         assert_eq!(builtin().len(), 4);
         assert!(find("z80").is_none());
