@@ -35,11 +35,13 @@ pub struct Board {
     pub part: &'static str,
     /// The `budget` profile calibrated on it.
     pub profile: &'static str,
-    /// Flash the firmware's code takes on it besides the blob, with margin: measured at most
-    /// 155,781 B (stm32f405), 138,993 B (cortex-m7) and 134,857 B (nrf51), a bilinear f32
-    /// model's firmware the largest (`docs/DEVICE.md` "The f32 feature maps in blocks",
-    /// 2026-12-25). A blob that passes this check and still overflows at link time is refused
-    /// as not fitting all the same ([`build`]).
+    /// Flash set aside for the firmware's code in the check before anything is built. The
+    /// code depends on the model: over the sweeps of `docs/DEVICE.md` 134.7–155.8 KB
+    /// (stm32f405), 118.0–139.0 KB (cortex-m7) and 123.1–134.9 KB (nrf51), a kernel-Bayes-rule
+    /// q15 model's firmware the least, a bilinear f32 model's the most. The reserve lies in
+    /// that range: a blob that passes the check can still overflow at link time, and is then
+    /// refused as not fitting with the linker's count ([`build`]); a reserve at the largest
+    /// would refuse blobs that fit (the nRF51's p = 20 i16 and i8 kernel-Bayes-rule models).
     pub code_reserve: usize,
 }
 
@@ -54,7 +56,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 128 * 1024,
         part: "STM32F405, Cortex-M4F (single-precision FPU) at 168 MHz",
         profile: "cortex-m4f",
-        code_reserve: 156 * 1024,
+        code_reserve: 144 * 1024,
     },
     Board {
         name: "cortex-m7",
@@ -65,7 +67,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 4096 * 1024,
         part: "MPS2 AN500, Cortex-M7 (double-precision FPU) at 25 MHz",
         profile: "cortex-m7",
-        code_reserve: 138 * 1024,
+        code_reserve: 127 * 1024,
     },
     Board {
         name: "nrf51",
@@ -76,7 +78,7 @@ pub const BOARDS: [Board; 3] = [
         ram_bytes: 16 * 1024,
         part: "nRF51822, Cortex-M0 without FPU (soft float) at 16 MHz",
         profile: "cortex-m0plus",
-        code_reserve: 138 * 1024,
+        code_reserve: 126 * 1024,
     },
 ];
 
